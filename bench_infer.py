@@ -57,6 +57,8 @@ def random_agent(vocab, feature_dim, preset="smoke", phase="rpa", share=True, se
     torch.manual_seed(seed)
     model = rpa.Agent(len(vocab), feature_dim, cfg, rpa=phase == "rpa").eval()
     with torch.no_grad():
+        if cfg.predictor_residual and phase == "rpa":  # its last layer starts at zero: draw it, so parity tests it
+            torch.nn.init.normal_(model.predictor[4].weight, std=0.05)
         for name, p in model.named_parameters():
             if name.endswith("weight"):
                 p.mul_(spread)

@@ -568,6 +568,12 @@ class Episodes:
         sub.by_id = {iid: i for i, iid in enumerate(sub.instr_ids)}
         return sub
 
+    def shuffled(self, seed=0):
+        """The same episodes, their instructions permuted across episodes: does an agent use language?"""
+        sub, p = copy.copy(self), np.random.default_rng(seed).permutation(len(self))
+        sub.instr, sub.instr_len, sub.instructions = self.instr[p], self.instr_len[p], [self.instructions[i] for i in p]
+        return sub
+
 
 def teacher_action(world, vp, view, goal):
     """The shortest-path teacher of the original R2R baseline, vectorised over the batch: (B,) actions."""

@@ -118,8 +118,9 @@ def policy_head(p, feat):
     return linear(p["head"]["2"], np.tanh(linear(p["head"]["0"], feat)))
 
 
-def environment_model(p, s, a):
-    """Sec. 3.3: s (..., F), a (...) -> s_{t+1} (..., F) through a sigmoid, r_t (...); s broadcasts against a.
+def environment_model(p, s, a, residual=False):
+    """Sec. 3.3: s (..., F), a (...) -> s_{t+1} (..., F), r_t (...); s broadcasts against a. s_{t+1} comes
+    through a sigmoid, or with env_residual is s plus f_transition's linear output.
 
     f_proj reads [s, embed(a)]. As W [s; e_a] = W_s s + (W_a E)[a], the action's share is a lookup in a table
     of A rows, and a state paired with J actions has its share computed once, not J times.
@@ -128,7 +129,8 @@ def environment_model(p, s, a):
     by_action = p["action_embedding"]["weight"] @ proj["weight"][:, F:].T  # (A, env_proj)
     z = relu(linear({"weight": proj["weight"][:, :F], "bias": proj["bias"]}, s) + by_action[a])  # (..., env_proj)
     tr, rw = p["transition"], p["reward"]
-    s1 = sigmoid(linear(tr["4"], relu(linear(tr["2"], relu(linear(tr["0"], z))))))  # (..., F)
+    out = linear(tr["4"], relu(linear(tr["2"], relu(linear(tr["0"], z)))))  # (..., F)
+    s1 = s + out if residual else sigmoid(out)  # (..., F)
     return s1, linear(rw["2"], relu(linear(rw["0"], z)))[..., 0]  # (..., F), (...)
 
 
@@ -146,7 +148,7 @@ def look_ahead(params, cfg, text, s, h, m):
     h, m = np.broadcast_to(h[:, None], (B, J, h.shape[-1])), np.broadcast_to(m[:, None], (B, J, m.shape[-1]))  # (B, J, H)
     states, rewards = [], []
     for d in range(cfg["depth"]):
-        s_j, r_j = environment_model(params["env_model"], s_j, a)  # (B, J, F), (B, J)
+        s_j, r_j = environment_model(params["env_model"], s_j, a, cfg.get("env_residual", False))  # (B, J, F), (B, J)
         states.append(s_j)
         rewards.append(r_j)
         if d + 1 < cfg["depth"]:
@@ -194,6 +196,8 @@ def rollout(params, cfg, env, obs):
             else:
                 tau = look_ahead(params, cfg, text, s[:, 0], h[:, 0], m[:, 0])  # (B, J traj_hidden)
             logits = predictor(params["predictor"], np.concatenate([tau, feat], -1))  # (B, A)
+            if cfg.get("predictor_residual", False):
+                logits = logits + policy_head(params["policy"], feat)  # (B, A)
         else:
             logits = policy_head(params["policy"], feat)  # (B, A)
         no_fwd = ~obs["can_forward"][:, None] & (np.arange(A) == E.FORWARD)  # (B, A)

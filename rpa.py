@@ -69,7 +69,7 @@ class Config:
     lr: float = 1e-4
     """Adam learning rate of policy learning (appendix: 1e-4)"""
     weight_decay: float = 5e-4
-    """Adam weight decay (appendix: 5e-4)"""
+    """Adam's L2 weight decay, coupled as in the original R2R code (appendix: 5e-4; the cpu preset uses 0)"""
     clip: float = 5.0
     """gradient clipping norm (appendix: 5)"""
     iters: int = 40000
@@ -94,6 +94,10 @@ class Config:
     """action embedding of the environment model (appendix: 256)"""
     env_proj: int = 512
     """size of the environment model's projection f_proj (appendix: 512)"""
+    env_dropout: float = 0.5
+    """dropout on f_proj's output while the environment model learns (appendix: 0.5)"""
+    env_residual: bool = False
+    """f_transition predicts the change s'_{t+1} - s_t (True) or s'_{t+1} through a sigmoid (False, the paper's)"""
     p_human: float = 0.95
     """randomized teacher: probability of the teacher's action, else a uniform random action (appendix: 0.95)"""
     reward_loss_weight: float = 0.001
@@ -104,6 +108,9 @@ class Config:
     """look-ahead depth M (appendix: 2)"""
     traj_hidden: int = 256
     """trajectory encoder LSTM size (appendix: 256)"""
+    predictor_residual: bool = False
+    """the action predictor's logits add to the model-free head's, its last layer starting at zero so that RPA
+    starts as its --init policy (True, our deviation), or they stand alone (False, the paper's)"""
     share_lookahead: bool = True
     """the look-ahead policy is the model-free path's recurrent policy (True) or a frozen copy of --init (False)"""
     val_every: int = 1000
@@ -116,7 +123,11 @@ class Config:
 
 PRESETS = {
     "paper": {},
-    "cpu": dict(hidden=256, enc_hidden=256, traj_hidden=128, lr=1e-3, iters=1000, w_sl_T=330.0, env_iters=1000, env_lr=1e-4,
+    # cpu: an hour on 2 cores. No weight decay: at lr 1e-3 Adam's coupled L2 outweighs the data gradient of the
+    # word embedding and wipes out the instruction within a few hundred iterations (README, deviations). The
+    # environment model learns without dropout, at lr 1e-3, predicting the change of the state.
+    "cpu": dict(hidden=256, enc_hidden=256, traj_hidden=128, lr=1e-3, weight_decay=0.0, iters=1000, w_sl_T=330.0,
+                env_iters=3000, env_lr=1e-3, env_dropout=0.0, env_residual=True, predictor_residual=True,
                 val_every=250, val_max=0, ckpt_every=100),
     "smoke": dict(batch_size=8, max_steps=8, word_emb=16, enc_hidden=16, hidden=16, action_emb=8, env_action_emb=16,
                   env_proj=32, traj_hidden=16, lr=1e-3, env_lr=1e-3, iters=4, env_iters=4, w_sl_T=2.0,
@@ -209,27 +220,31 @@ class RecurrentPolicy(nn.Module):
 
 
 class EnvironmentModel(nn.Module):
-    """Sec. 3.3: from (s_t, a_t), predict the next state s_{t+1} (through a sigmoid) and the reward r_t.
+    """Sec. 3.3: from (s_t, a_t), predict the next state s'_{t+1} and the reward r'_t (Eqs. 2-3).
 
     The paper's text gives the environment model a language encoder of its own, but its appendix lists no
     language input for f_proj, f_transition or f_reward; we build what the appendix specifies (a model of
-    the environment, which does not depend on the instruction).
+    the environment, which does not depend on the instruction). With env_residual (our deviation, off in
+    the paper preset) f_transition's last layer is linear and predicts the change of the state, so that
+    "nothing changes" (stop, up at the top) is the easy prediction rather than a sigmoid's to learn.
     """
 
     def __init__(self, feature_dim, cfg):
         super().__init__()
+        self.residual = cfg.env_residual
         self.action_embedding = nn.Embedding(A, cfg.env_action_emb)
         self.proj = nn.Sequential(nn.Linear(feature_dim + cfg.env_action_emb, cfg.env_proj), nn.ReLU())  # f_proj
         self.transition = nn.Sequential(  # f_transition
             nn.Linear(cfg.env_proj, 256), nn.ReLU(), nn.Linear(256, 512), nn.ReLU(), nn.Linear(512, feature_dim),
-            nn.Sigmoid())
+            nn.Identity() if cfg.env_residual else nn.Sigmoid())
         self.reward = nn.Sequential(nn.Linear(cfg.env_proj, 256), nn.ReLU(), nn.Linear(256, 1))  # f_reward
-        self.drop = nn.Dropout(cfg.dropout)
+        self.drop = nn.Dropout(cfg.env_dropout)
 
     def forward(self, s, a):
-        """s (..., F), a (...) -> s_{t+1} (..., F), r_t (...)."""
+        """s (..., F), a (...) -> s'_{t+1} (..., F), r'_t (...)."""
         z = self.drop(self.proj(torch.cat([s, self.action_embedding(a)], -1)))  # (..., env_proj)
-        return self.transition(z), self.reward(z)[..., 0]
+        s_next = s + self.transition(z) if self.residual else self.transition(z)  # (..., F)
+        return s_next, self.reward(z)[..., 0]
 
 
 class Agent(nn.Module):
@@ -252,6 +267,9 @@ class Agent(nn.Module):
             self.predictor = nn.Sequential(  # the action predictor
                 nn.Linear(cfg.J * cfg.traj_hidden + 2 * cfg.hidden, 512), nn.ReLU(), nn.Linear(512, 256), nn.ReLU(),
                 nn.Linear(256, A))
+            if cfg.predictor_residual:  # RPA starts as the model-free policy; the look-ahead learns what to add
+                nn.init.zeros_(self.predictor[4].weight)
+                nn.init.zeros_(self.predictor[4].bias)
 
     def train(self, mode=True):
         super().train(mode)
@@ -333,21 +351,26 @@ def returns(cfg, dist, active):
 
 
 def losses(cfg, roll, iteration, rl):
-    """Algorithm 1: - w_SL J_sl - (1 - w_SL) J_rl, with J_sl the log-likelihood of the teacher's actions.
+    """Algorithm 1: l_policy = - w_SL J_sl - (1 - w_SL) J_rl.
 
-    J_rl is REINFORCE with a baseline (our deviation, for variance): the mean return of the batch's
-    running episodes at the same step.
+    J_sl = sum_t mean_b log pi(a_h | s_t) (Eq. 10), over the running episodes of each step, and J_rl its
+    REINFORCE surrogate sum_t mean_b log pi(a_t | s_t) (R_t - b_t) (Eq. 13). Summing the per-step means
+    over the steps is the original R2R code's normalisation; it sets how strongly Adam's coupled L2 decay
+    pulls against the data (a mean over all steps would make the decay ten to twenty times stronger).
+    The baseline b_t (our deviation, for variance) is the mean return of the batch's running episodes at
+    step t.
     """
     active = roll["active"]  # (T, B)
-    n = active.sum().clamp(min=1)
+    n_t = active.sum(1).clamp(min=1)  # (T,) running episodes per step
     logp = torch.log_softmax(roll["logits"], -1)  # (T, B, A)
-    xe = -(logp.gather(-1, roll["teacher"][..., None])[..., 0] * active).sum() / n
+    log_pi_h = logp.gather(-1, roll["teacher"][..., None])[..., 0]  # (T, B) log pi(a_h)
+    xe = -((log_pi_h * active).sum(1) / n_t).sum()  # -J_sl
     if not rl:
         return xe, {"xe": xe.item()}
-    R = returns(cfg, roll["dist"], active)  # (T, B)
-    b = (R * active).sum(1, keepdim=True) / active.sum(1, keepdim=True).clamp(min=1)  # (T, 1)
-    adv = (R - b) * active
-    pg = -(logp.gather(-1, roll["actions"][..., None])[..., 0] * adv).sum() / n
+    R = returns(cfg, roll["dist"], active)  # (T, B) Eq. (12), or the other rewards of Table 2
+    b = (R * active).sum(1, keepdim=True) / n_t[:, None]  # (T, 1) the baseline b_t
+    log_pi_a = logp.gather(-1, roll["actions"][..., None])[..., 0]  # (T, B) log pi(a_t)
+    pg = -((log_pi_a * (R - b) * active).sum(1) / n_t).sum()  # -J_rl
     w = w_sl(cfg, iteration)
     return w * xe + (1 - w) * pg, {"xe": xe.item(), "rl": pg.item(), "w_sl": w,
                                    "reward": (R[0] * active[0]).sum().item() / max(active[0].sum().item(), 1)}
@@ -384,7 +407,10 @@ def rollout(model, env, obs, mode, device):
             else:
                 _, la_h, la_m = model.lookahead_policy.step(la_text, s, a_prev, la_h, la_m)
                 tau = model.look_ahead(la_text, s[:, 0], la_h[:, 0], la_m[:, 0])
-            logits = model.predictor(torch.cat([tau, model.drop(feat)], -1))  # (B, A)
+            feat = model.drop(feat)
+            logits = model.predictor(torch.cat([tau, feat], -1))  # (B, A) the action predictor
+            if cfg.predictor_residual:
+                logits = logits + model.policy.head(feat)  # (B, A)
         else:
             logits = model.policy.head(model.drop(feat))  # (B, A)
         no_fwd = T(~obs["can_forward"], torch.bool)[:, None] & (torch.arange(A, device=device) == E.FORWARD)
@@ -565,19 +591,27 @@ def envmodel_losses(model, batch, device):
 
 def val_transition_losses(cfg, model, world, val_sets, device):
     """Both losses on the randomized teacher's transitions of each val split (a fixed seed, so every
-    validation sees the same transitions)."""
+    validation sees the same transitions), beside two predictors that imagine nothing: the average next
+    state of those transitions (mean_state) and a copy of the current state (copy_state); overall and per
+    action."""
     model.eval()
     res = {}
     with torch.no_grad():
         for name, ep in val_sets.items():
             env, gen = E.R2RBatch(world, ep, cfg.batch_size, max_steps=cfg.max_steps), np.random.default_rng(12345)
             n = len(ep) if cfg.val_max <= 0 else min(cfg.val_max, len(ep))
-            tot = np.zeros(3)
-            for s in range(0, n, cfg.batch_size):
-                batch = transitions(cfg, env, env.reset(np.arange(s, min(s + cfg.batch_size, n))), gen)
-                l_t, l_r = envmodel_losses(model, batch, device)
-                tot += [l_t.item() * len(batch[0]), l_r.item() * len(batch[0]), len(batch[0])]
-            res[name] = {"l_transition": float(tot[0] / tot[2]), "l_reward": float(tot[1] / tot[2])}
+            batches = [transitions(cfg, env, env.reset(np.arange(s, min(s + cfg.batch_size, n))), gen)
+                       for s in range(0, n, cfg.batch_size)]
+            s, a, s1, r = (np.concatenate(x) for x in zip(*batches))  # (N, F), (N,), (N, F), (N,)
+            s_pred, r_pred = model(torch.as_tensor(s, device=device).float(), torch.as_tensor(a, device=device).long())
+            err = {"model": ((s_pred.cpu().numpy() - s1) ** 2).mean(1),  # (N,) squared error per transition
+                   "mean_state": ((s1.mean(0) - s1) ** 2).mean(1), "copy_state": ((s - s1) ** 2).mean(1)}
+            res[name] = {"l_transition": float(err["model"].mean()),
+                         "l_reward": float(((r_pred.cpu().numpy() - r) ** 2).mean()),
+                         "mean_state": float(err["mean_state"].mean()), "copy_state": float(err["copy_state"].mean()),
+                         "per_action": {E.ACTIONS[k]: {**{p: float(e[a == k].mean()) for p, e in err.items()},
+                                                       "n": int((a == k).sum())}
+                                        for k in range(A) if (a == k).any()}}
     model.train()
     return res
 
@@ -784,7 +818,8 @@ def main(argv=None):
     sub = p.add_subparsers(dest="cmd", required=True, parser_class=E.ArgParser)
     t = sub.add_parser("train", help="train one phase", formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     t.add_argument("--phase", required=True, choices=["xe", "rl", "envmodel", "rpa"])
-    t.add_argument("--preset", default="paper", help="paper | cpu | smoke: sizes and budget (flags override)")
+    t.add_argument("--preset", default="cpu", help="paper | cpu | smoke: sizes and budget (flags override); "
+                   "cpu, as train.sh, unless you name another")
     t.add_argument("--out", required=True, help="run directory: log.jsonl, last.pt, best.pt")
     t.add_argument("--init", help="rl / rpa: start the model-free path from this xe or rl checkpoint")
     t.add_argument("--envmodel", help="rpa: the trained environment model checkpoint (kept frozen)")
@@ -798,6 +833,9 @@ def main(argv=None):
     e.add_argument("--out-dir", help="write <run>_<ckpt>_<split>.results.json and .metrics.json here")
     e.add_argument("--batch", type=int, default=100)
     e.add_argument("--limit", type=int, default=0, help="only the first N instructions of each split (0: all)")
+    e.add_argument("--shuffle-instructions", action="store_true",
+                   help="permute the instructions across episodes (seed 0): SR falls to random if the agent reads them;"
+                        " --out-dir files end in .shuffled.metrics.json")
     e.add_argument("--data-dir", default="")
     e.add_argument("--features", help="override the checkpoints' feature source (e.g. resnet:PATH elsewhere)")
     e.add_argument("--device", default="auto")
@@ -843,7 +881,8 @@ def main(argv=None):
                 device = pick_device(validate(cfg))
                 for split in splits:
                     t0 = time.time()
-                    m, results = evaluate(model.to(device), world, eps[split], args.batch, device, args.limit)
+                    ep = eps[split].shuffled() if args.shuffle_instructions else eps[split]
+                    m, results = evaluate(model.to(device), world, ep, args.batch, device, args.limit)
                     name = "%s %s" % (path, split)
                     print("%s: %d episodes in %.1f s (%.0f episodes/s)" % (name, len(results), time.time() - t0,
                                                                           len(results) / (time.time() - t0)))
@@ -852,7 +891,8 @@ def main(argv=None):
                     if args.out_dir:
                         stem = os.path.join(args.out_dir, "%s_%s_%s" % (
                             os.path.basename(os.path.dirname(os.path.abspath(path))),
-                            os.path.splitext(os.path.basename(path))[0], split))
+                            os.path.splitext(os.path.basename(path))[0], split)) + (
+                            ".shuffled" if args.shuffle_instructions else "")
                         E.write_json(stem + ".results.json", results)
                         E.write_json(stem + ".metrics.json", m)
                     table[name], last.setdefault(path, {})[split] = m, m

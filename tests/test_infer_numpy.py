@@ -24,7 +24,9 @@ import rpa
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # name: (phase, share_lookahead, seed). The seeds give agents that take several different actions and stop
 # some episodes early on the real episodes (test_parity_real checks that, so the test cannot go weak).
-VARIANTS = {"model_free": ("rl", True, 0), "rpa_shared": ("rpa", True, 2), "rpa_separate": ("rpa", False, 0)}
+VARIANTS = {"model_free": ("rl", True, 0), "rpa_shared": ("rpa", True, 2), "rpa_separate": ("rpa", False, 0),
+            "rpa_residual": ("rpa", True, 2)}  # + env_residual and predictor_residual (the cpu preset's)
+RESIDUAL = dict(env_residual=True, predictor_residual=True)
 # python -c NO_TORCH SCRIPT ARGS...: runs SCRIPT with `import torch` failing
 NO_TORCH = ("import sys, runpy; sys.modules['torch'] = None; sys.argv = sys.argv[1:]; "
             "runpy.run_path(sys.argv[0], run_name='__main__')")
@@ -42,7 +44,8 @@ def _one_torch_thread():
 def make(variant, vocab, feature_dim, path):
     """(torch model, NumPy params, meta) of one variant, through rpa.export."""
     phase, share, seed = VARIANTS[variant]
-    model, ckpt = bench_infer.random_agent(vocab, feature_dim, "smoke", phase, share, seed, spread=3.0, stop_bias=1.0)
+    model, ckpt = bench_infer.random_agent(vocab, feature_dim, "smoke", phase, share, seed, spread=3.0, stop_bias=1.0,
+                                           **(RESIDUAL if variant == "rpa_residual" else {}))
     params, meta = bench_infer.exported(ckpt, str(path))
     return model, params, meta
 

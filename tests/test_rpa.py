@@ -119,7 +119,7 @@ def test_w_sl_decays_from_one_to_its_floor():
 def test_environment_model_fits_fixed_transitions():
     """A few hundred steps on fixed synthetic transitions drive the transition loss well below its start."""
     torch.manual_seed(0)
-    cfg = rpa.make_config("smoke", env_lr=1e-3, dropout=0.0)
+    cfg = rpa.make_config("smoke", env_lr=1e-3, env_dropout=0.0)
     F, N = 128, 256
     g = np.random.default_rng(0)
     s = g.random((N, F)).astype(np.float32)
