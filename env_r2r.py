@@ -42,6 +42,8 @@ HALF_VFOV = math.radians(30)
 SUCCESS_M = 3.0  # NE < 3 m counts as success (strict, as the official evaluator)
 SPLITS = ("train", "val_seen", "val_unseen", "test")
 MAX_INSTR_LEN = 80
+MAX_JSON_BYTES = 256 << 20  # refused unread: the largest real file (R2R_train.json, results of train) is under 30 MB
+MAX_MODEL_BYTES = 4 << 30  # checkpoints and exports: a resumable paper-preset last.pt is about 0.2 GB
 GEOMETRY_DIM = 128
 GEOMETRY_VERSION = 1  # bump when the geometric features change, so stale caches are not read
 METRIC_KEYS = ("TL", "NE", "SR", "OSR", "SPL", "nDTW", "SDTW", "CLS")
@@ -96,13 +98,26 @@ def load_tasks(data_dir, splits):
 TASK_KEYS = ("scan", "path_id", "path", "heading", "instructions")
 
 
+def check_size(path, limit):
+    """Refuse a file far larger than any real one before reading it whole."""
+    size = os.path.getsize(path)
+    if size > limit:
+        raise DataError("%s is %.1f GB, far larger than any file of this kind (at most %.2f GB); refused unread"
+                        % (path, size / 1e9, limit / 1e9))
+
+
 def read_json(path):
-    """A JSON file's content; a file that is not JSON is a DataError naming it."""
+    """A JSON file's content; a file that is too large, unreadable or not JSON is a DataError naming it."""
     try:
+        check_size(path, MAX_JSON_BYTES)
         with open(path) as f:
             return json.load(f)
+    except OSError as e:
+        raise DataError("cannot read %s: %s" % (path, e.strerror or e)) from None
     except ValueError as e:
         raise DataError("%s is not valid JSON: %s" % (path, e)) from None
+    except RecursionError:
+        raise DataError("%s is nested too deeply to be a file of this project; refused" % path) from None
 
 
 def read_task_file(path):
@@ -111,12 +126,29 @@ def read_task_file(path):
     return items
 
 
+def is_number(x):
+    """A finite JSON number (not a boolean)."""
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def is_list_of(x, kind):
+    return isinstance(x, list) and all(isinstance(v, kind) for v in x)
+
+
+def is_task(t):
+    return (isinstance(t, dict) and all(key in t for key in TASK_KEYS) and isinstance(t["scan"], str)
+            and isinstance(t["path_id"], (int, str)) and not isinstance(t["path_id"], bool)
+            and is_list_of(t["path"], str) and len(t["path"]) > 0 and is_number(t["heading"])
+            and is_list_of(t["instructions"], str))
+
+
 def check_tasks(items, where):
-    """Raise DataError unless items is a list of R2R task items (scan, path_id, path, heading, instructions)."""
-    bad = next((k for k, t in enumerate(items) if not isinstance(t, dict) or any(key not in t for key in TASK_KEYS)
-                or not t["path"] or not isinstance(t["instructions"], list)), None) if isinstance(items, list) else 0
+    """Raise DataError unless items is a list of R2R task items: scan (string), path_id, path (viewpoint ids),
+    heading (a number), instructions (strings)."""
+    bad = next((k for k, t in enumerate(items) if not is_task(t)), None) if isinstance(items, list) else 0
     if bad is not None:
-        raise DataError("%s: item %d is not an R2R task (needs %s)" % (where, bad, ", ".join(TASK_KEYS)))
+        raise DataError("%s: item %d is not an R2R task (needs scan, path_id, path: a list of viewpoint ids, "
+                        "heading: a number, instructions: a list of strings)" % (where, bad))
 
 
 _SPLIT_RE = re.compile(r"(\W+)")
@@ -329,17 +361,16 @@ def all_scans(data_dir):
 
 
 def check_connectivity(data, where):
-    """Raise DataError unless data is a connectivity graph: a list of viewpoints with a 4x4 pose and
-    included / visible / unobstructed flags over all viewpoints of the scan."""
-    try:
-        ok = isinstance(data, list) and len(data) > 0 and all(
-            isinstance(x["image_id"], str) and len(x["pose"]) == 16 and isinstance(x["included"], bool)
-            and len(x["visible"]) == len(data) and len(x["unobstructed"]) == len(data) for x in data)
-    except (KeyError, TypeError):
-        ok = False
+    """Raise DataError unless data is a connectivity graph: a list of viewpoints with a 4x4 pose (16 numbers)
+    and included / visible / unobstructed flags (booleans) over all viewpoints of the scan."""
+    ok = isinstance(data, list) and len(data) > 0 and all(
+        isinstance(x, dict) and isinstance(x.get("image_id"), str) and isinstance(x.get("included"), bool)
+        and isinstance(x.get("pose"), list) and len(x["pose"]) == 16 and all(map(is_number, x["pose"]))
+        and all(is_list_of(x.get(k), bool) and len(x[k]) == len(data) for k in ("visible", "unobstructed"))
+        for x in data)
     if not ok:
-        raise DataError("%s is not a connectivity graph (a list of viewpoints with image_id, pose, included, "
-                        "visible, unobstructed)" % where)
+        raise DataError("%s is not a connectivity graph (a list of viewpoints with image_id, pose: 16 numbers, "
+                        "included, visible, unobstructed: booleans)" % where)
 
 
 def read_connectivity(data_dir, scan):
@@ -438,19 +469,54 @@ def _cache_dir(data_dir):
 
 
 def atomic_save(path, write):
-    """Write a file through a temp file in the same folder, fsync and rename: never a half file."""
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), prefix=".tmp-")
+    """Write a file through a temp file in the same folder, fsync and rename: never a half file. The file gets
+    the permissions of any new file (0666 less the umask; a temp file alone would be 0600); a write that
+    fails is a DataError naming the file."""
+    folder = os.path.dirname(os.path.abspath(path))
+    tmp = None
     try:
+        os.makedirs(folder, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-")
+        umask = os.umask(0)  # read the umask: setting it is the only way
+        os.umask(umask)
+        os.fchmod(fd, 0o666 & ~umask)
         with os.fdopen(fd, "wb") as f:
             write(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
+    except BaseException as err:
+        if tmp and os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(err, OSError):
+            raise DataError("cannot write %s: %s" % (path, err.strerror or err)) from None
         raise
+
+
+def check_output(path, inputs=()):
+    """Refuse, before any work, an output path that cannot be written (a directory, under a file, a read-only
+    place) or that is one of the command's input files."""
+    for inp in inputs:
+        if inp and os.path.exists(path) and os.path.exists(inp) and os.path.samefile(path, inp):
+            raise DataError("%s is an input of this command; refusing to overwrite it (choose another output)" % path)
+    if os.path.isdir(path):
+        raise DataError("cannot write %s: it is a directory" % path)
+    folder = os.path.dirname(os.path.abspath(path))
+    while not os.path.exists(folder):  # the nearest folder that exists: the rest will be created in it
+        folder = os.path.dirname(folder)
+    if not os.path.isdir(folder):
+        raise DataError("cannot write %s: %s is a file" % (path, folder))
+    try:  # a nameless file, gone when closed: the only test of writing that holds for root too
+        tempfile.TemporaryFile(dir=folder).close()
+    except OSError as err:
+        raise DataError("cannot write %s: %s" % (path, err.strerror or err)) from None
+
+
+def geometry_cache_path(cache_dir, scan, graph):
+    """The cache file of a scan's geometric features, named by a digest of its graph (positions, navigable and
+    visible viewpoints), so that an edited graph never reuses the features of the old one."""
+    digest = hashlib.sha256(b"".join(np.ascontiguousarray(a).tobytes() for a in graph)).hexdigest()[:16]
+    return os.path.join(cache_dir, "geometry-v%d" % GEOMETRY_VERSION, "%s-%s.npy" % (scan, digest))
 
 
 def load_features(world, features, cache_dir=None, log=None):
@@ -466,18 +532,18 @@ def load_features(world, features, cache_dir=None, log=None):
     out, computed = [], 0
     t0 = time.time()
     for k, scan in enumerate(world.scans):
-        path = os.path.join(cache_dir, "geometry-v%d" % GEOMETRY_VERSION, scan + ".npy")
+        path = geometry_cache_path(cache_dir, scan, world.graph[scan])
         f = None
         if os.path.isfile(path):
             try:
                 f = np.load(path, allow_pickle=False)
-            except (ValueError, OSError):
+            except (ValueError, OSError, EOFError, MemoryError):
                 f = None  # a damaged cache file is recomputed, never trusted
-        if f is None or f.shape != (world.n_of[k], N_VIEWS, GEOMETRY_DIM):
+        if f is None or f.shape != (world.n_of[k], N_VIEWS, GEOMETRY_DIM) or f.dtype != np.float32:
             f = geometry_features(*world.graph[scan])
             try:
                 atomic_save(path, lambda fh: np.save(fh, f))
-            except OSError:
+            except DataError:
                 pass  # a read-only cache costs time, not correctness
             computed += 1
             if log:
@@ -508,6 +574,8 @@ def read_resnet_tsv(path, world):
                 raise DataError("%s:%d: features are not base64 float32" % (path, lineno)) from None
             if x.size == 0 or x.size % N_VIEWS:
                 raise DataError("%s:%d: %d floats is not 36 views" % (path, lineno, x.size))
+            if not np.isfinite(x).all():
+                raise DataError("%s:%d: features that are not finite (NaN or infinite)" % (path, lineno))
             x = x.reshape(N_VIEWS, -1)
             if feats is None:
                 feats = np.zeros((len(world.vp_ids), N_VIEWS, x.shape[1]), np.float32)
@@ -901,10 +969,7 @@ def download(dest, r2r_base=R2R_BASE, connectivity_base=CONNECTIVITY_BASE, log=p
         return out, data
 
     def save(out, data):
-        try:
-            atomic_save(out, lambda f: f.write(data))
-        except OSError as e:
-            raise DataError("cannot write %s: %s" % (out, e)) from None
+        atomic_save(out, lambda f: f.write(data))
 
     for split in SPLITS:
         name = "R2R_%s.json" % split
@@ -953,6 +1018,50 @@ class ArgParser(argparse.ArgumentParser):
         sys.exit(2)
 
 
+def bounded(kind, lo, hi=None):
+    """An argparse type: a finite int or float from lo to hi (inclusive); else a usage error (one line, exit 2)."""
+    def parse(s):
+        try:
+            x = kind(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError("%r is not a%s number" % (s, "n integer" if kind is int else "")) from None
+        if not (math.isfinite(x) and x >= lo and (hi is None or x <= hi)):
+            raise argparse.ArgumentTypeError("%s is out of range (%s)" % (
+                s, "%s to %s" % (lo, hi) if hi is not None else "at least %s" % lo))
+        return x
+    return parse
+
+
+_progress_open = False  # whether a progress line on stderr waits for its newline
+
+
+def progress(msg):
+    """Write msg to stderr as it is: progress lines start with \\r and the last message ends with a newline.
+    Remembers whether a line is left open, so that an error starts on a line of its own."""
+    global _progress_open
+    print(msg, end="", file=sys.stderr, flush=True)
+    if msg:
+        _progress_open = not msg.endswith("\n")
+
+
+def cli_exit(err):
+    """How every CLI stops on err: one line on stderr and an exit code. A user's mistake (DataError) exits 2,
+    Ctrl-C 130; output piped into a reader that has gone (| head) ends quietly with 141, as on SIGPIPE."""
+    if isinstance(err, BrokenPipeError):
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        for fd in (1, 2):  # Python flushes both at exit: a closed pipe must not raise again there
+            os.dup2(devnull, fd)
+        return 141
+    if _progress_open:
+        progress("\n")
+    if isinstance(err, KeyboardInterrupt):
+        print("error: interrupted; every file written so far is complete (a training continues with --resume)",
+              file=sys.stderr)
+        return 130
+    print("error: %s" % err, file=sys.stderr)
+    return 2
+
+
 def main(argv=None):
     p = ArgParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data-dir", help="R2R data (default: $R2R_DATA, else ./data/r2r)")
@@ -962,28 +1071,29 @@ def main(argv=None):
     e.add_argument("--agent", choices=["shortest", "random", "stop", "teacher"], default="shortest")
     e.add_argument("--split", default="val_unseen")
     e.add_argument("--out", help="write the results JSON here")
-    e.add_argument("--seed", type=int, default=0)
-    e.add_argument("--max-steps", type=int, default=None, help="default 20 (random agent: 30, as the original)")
+    e.add_argument("--seed", type=bounded(int, 0, 2 ** 32 - 1), default=0)  # what NumPy's seeding takes
+    e.add_argument("--max-steps", type=bounded(int, 1), default=None,
+                   help="default 20 (random agent: 30, as the original)")
     s = sub.add_parser("score", help="score a results JSON with the official metrics")
     s.add_argument("results")
     s.add_argument("--split", default="val_unseen")
     t = sub.add_parser("teacher", help="how often the shortest-path teacher reaches the goal")
     t.add_argument("--split", default="train")
-    t.add_argument("--cap", type=int, default=300, help="actions after which an episode counts as not reaching")
+    t.add_argument("--cap", type=bounded(int, 1), default=300,
+                   help="actions after which an episode counts as not reaching")
     sub.add_parser("features", help="load all scans of connectivity/scans.txt, computing missing features")
     b = sub.add_parser("bench", help="batched simulator steps per second (batch 100, teacher actions)")
-    b.add_argument("--seconds", type=float, default=3.0)
+    b.add_argument("--seconds", type=bounded(float, 0.1), default=3.0)
     d = sub.add_parser("download", help="fetch the R2R task files and connectivity graphs")
     d.add_argument("--dest", default=os.path.join("data", "r2r"))
     d.add_argument("--r2r-base", default=R2R_BASE)
     d.add_argument("--connectivity-base", default=CONNECTIVITY_BASE)
     args = p.parse_args(argv)
-    log = lambda msg: print(msg, end="", file=sys.stderr, flush=True)  # noqa: E731
-    kw = {"cache_dir": args.cache_dir, "log": log}
+    kw = {"cache_dir": args.cache_dir, "log": progress}
     try:
         if args.cmd == "download":
-            download(args.dest, args.r2r_base, args.connectivity_base,
-                     log=lambda m, end="\n": print(m, end=end, file=sys.stderr, flush=True))
+            check_output(os.path.join(args.dest, "connectivity", "scans.txt"))
+            download(args.dest, args.r2r_base, args.connectivity_base, log=lambda m, end="\n": progress(m + end))
             print(json.dumps({"dest": args.dest}))
         elif args.cmd == "bench":
             sps = bench(args.data_dir, seconds=args.seconds, cache_dir=args.cache_dir)
@@ -1006,10 +1116,11 @@ def main(argv=None):
                      st["mean_actions"], 100 * st["SR_20"], 100 * st["forward_off_path"]))
             print(json.dumps(st))
         elif args.cmd == "eval":
+            if args.out:
+                data_dir = resolve_data_dir(args.data_dir)
+                check_output(args.out, [os.path.join(data_dir, "R2R_%s.json" % s) for s in args.split.split(",")])
             world, ep, _ = load(args.data_dir, args.split, **kw)
             max_steps = args.max_steps or (30 if args.agent == "random" else 20)
-            if max_steps < 1:
-                raise DataError("--max-steps must be at least 1")
             env = R2RBatch(world, ep, 100, seed=args.seed, max_steps=max_steps)
             goals = all(len(x) > 1 for x in ep.paths)
             if not goals and args.agent in ("shortest", "teacher"):
@@ -1017,10 +1128,7 @@ def main(argv=None):
             results = run_agent(env, args.agent, np.arange(len(ep)), seed=args.seed)
             m = score(world, ep, results)[0] if goals else None  # test: results for the server, no score
             if args.out:
-                try:
-                    write_json(args.out, results)
-                except OSError as err:
-                    raise DataError("cannot write %s: %s" % (args.out, err)) from None
+                write_json(args.out, results)
             if m is None:
                 print(json.dumps({"instructions": len(ep), "out": args.out}))
             else:
@@ -1028,19 +1136,20 @@ def main(argv=None):
                 print(json.dumps(m))
         elif args.cmd == "score":
             world, ep, _ = load(args.data_dir, args.split, features="none")
+            if not os.path.isfile(args.results):
+                raise DataError("cannot read results %s: no such file" % args.results)
             try:
-                with open(args.results) as f:
-                    results = json.load(f)
-            except (OSError, ValueError) as err:
-                raise DataError("cannot read results %s: %s" % (args.results, err)) from None
+                results = read_json(args.results)
+            except DataError as err:
+                raise DataError("cannot read results (%s)" % err) from None
             if not isinstance(results, list):
                 raise DataError("results %s: expected a JSON list" % args.results)
             m, _ = score(world, ep, results)
             print(metrics_table({os.path.basename(args.results): m}))
             print(json.dumps(m))
-    except DataError as err:
-        print("error: %s" % err, file=sys.stderr)
-        return 2
+        sys.stdout.flush()  # here, not at exit: a reader that has gone (| head) is answered by cli_exit
+    except (DataError, KeyboardInterrupt, BrokenPipeError) as err:
+        return cli_exit(err)
     return 0
 
 

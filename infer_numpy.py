@@ -14,6 +14,7 @@ depth, A actions (6), T steps, K rows per episode (1 on the model-free path, J i
 """
 import argparse
 import json
+import math
 import os
 import sys
 import time
@@ -303,10 +304,36 @@ def nest(flat):
     return tree
 
 
+def check_array_sizes(path):
+    """Refuse an .npz whose arrays claim more data than any export holds, or than the file holds, before NumPy
+    allocates them: the sizes in the zip directory, then the shape in each array's header."""
+    if not zipfile.is_zipfile(path):
+        return  # np.load says what it is
+    header = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
+    with zipfile.ZipFile(path) as z:
+        infos = z.infolist()
+        total = sum(i.file_size for i in infos)
+        if total > E.MAX_MODEL_BYTES:
+            raise E.DataError("%s claims %.1f GB of arrays, far more than any export; refused" % (path, total / 1e9))
+        for info in infos:
+            try:
+                with z.open(info) as fh:
+                    version = np.lib.format.read_magic(fh)
+                    shape, _, dtype = header[version](fh)
+            except (KeyError, ValueError, OSError, EOFError, zipfile.BadZipFile) as err:
+                raise E.DataError("%s: array %s has no .npy header of an export (%s)"
+                                  % (path, info.filename, err)) from None
+            if math.prod(shape) * dtype.itemsize > info.file_size:
+                raise E.DataError("%s: array %s claims shape %s, more than the file holds; refused"
+                                  % (path, info.filename, shape))
+
+
 def load(path):
     """(params, meta) of an export: params nested by state_dict key, float32 and contiguous."""
     if not os.path.isfile(path):
         raise E.DataError("no model at %s" % path)
+    E.check_size(path, E.MAX_MODEL_BYTES)
+    check_array_sizes(path)
     try:
         f = np.load(path, allow_pickle=False)
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
@@ -358,19 +385,19 @@ def main(argv=None):
     p.add_argument("model", help="an .npz written by `python rpa.py export CKPT OUT.npz`")
     p.add_argument("--split", default="val_unseen", help="val_seen, val_unseen or train (scored splits)")
     p.add_argument("--out", help="write the results JSON (official format) here")
-    p.add_argument("--batch", type=int, default=100)
-    p.add_argument("--limit", type=int, default=0, help="only the first N instructions of the split (0: all)")
+    p.add_argument("--batch", type=E.bounded(int, 1), default=100)
+    p.add_argument("--limit", type=E.bounded(int, 0), default=0,
+                   help="only the first N instructions of the split (0: all)")
     p.add_argument("--data-dir", default="", help="R2R data (default: $R2R_DATA, else ./data/r2r)")
     p.add_argument("--features", help="override the model's feature source (e.g. resnet:PATH elsewhere)")
     args = p.parse_args(argv)
-    log = lambda msg: print(msg, end="", file=sys.stderr, flush=True)  # noqa: E731
     try:
-        if args.batch < 1:
-            raise E.DataError("--batch must be at least 1")
+        if args.out:
+            E.check_output(args.out, [args.model])
         params, meta = load(args.model)
         cfg = meta["config"]
         features = args.features or cfg["features"]
-        world, episodes, _ = E.load(args.data_dir or None, args.split, features, vocab=meta["vocab"], log=log)
+        world, episodes, _ = E.load(args.data_dir or None, args.split, features, vocab=meta["vocab"], log=E.progress)
         if world.feature_dim != meta["feature_dim"]:
             raise E.DataError("%s has feature dimension %d; %s gives %d"
                               % (args.model, meta["feature_dim"], features, world.feature_dim))
@@ -380,15 +407,12 @@ def main(argv=None):
         name = "%s %s" % (os.path.basename(args.model), args.split)
         print("%s: %d episodes in %.1f s (%.0f episodes/s)" % (name, len(results), dt, len(results) / dt))
         if args.out:
-            try:
-                E.write_json(args.out, results)
-            except OSError as err:
-                raise E.DataError("cannot write %s: %s" % (args.out, err)) from None
+            E.write_json(args.out, results)
         print(E.metrics_table({name: metrics}))
         print(json.dumps(metrics))
-    except E.DataError as err:
-        print("error: %s" % err, file=sys.stderr)
-        return 2
+        sys.stdout.flush()  # here, not at exit: a reader that has gone (| head) is answered by cli_exit
+    except (E.DataError, KeyboardInterrupt, BrokenPipeError) as err:
+        return E.cli_exit(err)
     return 0
 
 

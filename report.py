@@ -46,14 +46,14 @@ PAPER_SPLITS = SPLITS + ("test",)
 COLUMNS = ("TL", "NE", "SR", "OSR", "SPL", "nDTW")  # the paper's four, then SPL and nDTW
 PAPER_COLUMNS = ("TL", "NE", "SR", "OSR")
 PERCENT = ("SR", "OSR", "SPL", "nDTW", "SDTW", "CLS")  # fractions in our files, percent in the tables
-TRAINED_RUNS = ("xe_teacher", "xe_sample", "rl", "rl_cont", "rpa")
+TRAINED_RUNS = ("xe_teacher", "xe_sample", "rl", "rl_cont", "rpa", "rpa_plain")
 ABLATION_RUNS = ("rl_global", "rl_success", "rl_discounted")
 POLICY_RUNS = TRAINED_RUNS + ABLATION_RUNS
-STAGES = ("xe_teacher", "xe_sample", "rl", "rl_cont", "envmodel", "rpa") + ABLATION_RUNS
+STAGES = ("xe_teacher", "xe_sample", "rl", "rl_cont", "envmodel", "rpa", "rpa_plain") + ABLATION_RUNS
 NUMPY_TOL = 1e-9
 ENVMODEL_TARGET = 0.5  # the environment model's next-state MSE over the better trivial predictor's
 RUN_NAME = re.compile(r"^(?P<preset>[^-]+)-(?P<features>.+)-s(?P<seed>\d+)$")  # train.sh: <preset>-<features>-s<seed>
-RUN_FIELDS = {"features", "data_dir", "seed", "device", "feedback", "reward"}  # config fields not of the preset
+RUN_FIELDS = {"features", "data_dir", "seed", "device", "feedback", "reward", "iters", "predictor_residual"}  # set per run by train.sh
 STD_NOTE = "sample standard deviation over seeds (ddof=1); none with one seed"
 
 # (label, kind, name, paper row): a baseline agent of env_r2r.py, a training run evaluated from its
@@ -63,7 +63,9 @@ TABLE1 = [("Shortest", "baseline", "shortest", "Shortest"), ("Random", "baseline
           ("Stop", "baseline", "stop", None), ("Teacher-forcing", "run", "xe_teacher", "Teacher-forcing"),
           ("Student-forcing", "paper", None, "Student-forcing"), ("XE", "run", "xe_sample", "XE"),
           ("Model-free RL", "run", "rl", "Model-free RL"), ("Model-free RL, continued", "run", "rl_cont", None),
-          ("RPA", "run", "rpa", "RPA")]
+          ("RPA", "run", "rpa", "RPA"),
+          ("RPA, the paper's stand-alone action predictor", "run", "rpa_plain", None)]  # ABLATION=predictor only
+OPTIONAL_RUNS = ("rpa_plain",)  # rows shown only where a run directory has them
 TABLE2 = [("Global Distance", "run", "rl_global", "Global Distance"), ("Success", "run", "rl_success", "Success"),
           ("Discounted", "run", "rl_discounted", "Discounted"),
           ("Discounted & Success", "run", "rl", "Discounted & Success")]
@@ -479,6 +481,8 @@ def paper_cells(row, paper):
 def build_table(runs, rows, paper, key):
     table = []
     for label, kind, name, prow in rows:
+        if name in OPTIONAL_RUNS and not any(os.path.isdir(os.path.join(r["run_dir"], name)) for r in runs):
+            continue
         variants = runs[0]["tables"][key][label]
         ours = {w: {s: combine_cells([(r["seed"], r["tables"][key][label][w][s]) for r in runs]) for s in SPLITS}
                 for w in variants}
@@ -606,9 +610,11 @@ def collect(runs, wall=None, commit=None, report_command=None):
         "seeds": (first["seeds_in_checkpoints"] or [s for s in seeds if s is not None]) if len(runs) == 1 else seeds,
         "val_max": first["val_max"],
         "commit": commit or git_commit(os.path.dirname(os.path.abspath(__file__))),
-        "command": {"train": "%sPRESET=%s FEATURES=%s SEED=%s bash train.sh" % (
-                        "ABLATION=1 " if ablation else "", first["preset"], first["features"] or "?",
-                        seeds[0] if len(seeds) == 1 else "N"), "report": report_command},
+        "command": {"train": "PRESET=%s FEATURES=%s %s%s bash train.sh" % (
+                        first["preset"] if re.fullmatch(r"\w+", first["preset"]) else "?", first["features"] or "?",
+                        "SEED=%s" % seeds[0] if len(seeds) == 1 else
+                        'SEEDS="%s"' % " ".join(map(str, seeds)), " ABLATION=rewards" if ablation else ""),
+                    "report": report_command},
         "machine": machine(),
         "wall": {"stages": combine_stages(runs), "train_sh_seconds": wall,
                  "evaluation_seconds": summarize([r["evaluation_seconds"] for r in runs])},
@@ -998,9 +1004,7 @@ def render(res, plots, episode):
         "- **Preset:** %s; **seed%s:** %s; **commit:** %s" % (
             res["preset"], "s" if len(res["seeds"]) > 1 else "", ", ".join(map(str, res["seeds"])) or "unknown",
             res["commit"]),
-        "- **Command:** `%s`%s; this report: `%s`" % (
-            res["command"]["train"], " for N in %s" % ", ".join(map(str, seeds)) if several else "",
-            res["command"]["report"]),
+        "- **Command:** `%s`; this report: `%s`" % (res["command"]["train"], res["command"]["report"]),
         "- **Run directories:** %s" % ", ".join("`%s`" % d for d in res["run_dirs"]),
         "- **Machine** (that ran this report): %s; %s, %s cores; GPU: %s; Python %s" % (
             res["machine"]["platform"], res["machine"]["cpu"], res["machine"]["cores"], res["machine"]["gpu"],

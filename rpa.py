@@ -18,14 +18,18 @@ A actions (6), T steps, K rows per episode (1 on the model-free path, J in imagi
 import argparse
 import ast
 import dataclasses
+import fcntl
 import inspect
 import io
 import json
 import math
 import os
+import pickle
 import random
 import sys
+import textwrap
 import time
+import warnings
 
 import numpy as np
 import torch
@@ -137,17 +141,27 @@ CHOICES = {"feedback": ("teacher", "sample"), "reward": ("global", "success", "d
            "device": ("auto", "cpu", "cuda")}
 
 
+def field_types():
+    """{Config field: its type (bool, int, float or str)}."""
+    return {f.name: f.type if isinstance(f.type, type) else eval(f.type) for f in dataclasses.fields(Config)}
+
+
 def validate(cfg):
     """A config value out of range is a user's mistake: one line, before anything is written."""
     for k, allowed in CHOICES.items():
         if getattr(cfg, k) not in allowed:
             raise E.DataError("--%s %s: choose from %s" % (k.replace("_", "-"), getattr(cfg, k), ", ".join(allowed)))
-    checks = [("lr", cfg.lr > 0), ("env_lr", cfg.env_lr > 0), ("J", 1 <= cfg.J <= A - 1), ("depth", cfg.depth >= 1),
+    for name, kind in field_types().items():  # finite in float32, which the models compute in
+        if kind is float and not abs(getattr(cfg, name)) <= float(np.finfo(np.float32).max):
+            raise E.DataError("--%s %s: not a finite number" % (name.replace("_", "-"), getattr(cfg, name)))
+    checks = [("seed", 0 <= cfg.seed < 2 ** 32), ("J", 1 <= cfg.J <= A - 1), ("depth", cfg.depth >= 1),
+              ("lr", 0 < cfg.lr <= 1), ("env_lr", 0 < cfg.env_lr <= 1),  # Adam moves a weight by about lr a step
               ("batch_size", cfg.batch_size >= 1), ("max_steps", cfg.max_steps >= 1), ("iters", cfg.iters >= 0),
               ("env_iters", cfg.env_iters >= 0), ("gamma", 0 <= cfg.gamma <= 1), ("dropout", 0 <= cfg.dropout < 1),
               ("p_human", 0 <= cfg.p_human <= 1), ("w_sl_floor", 0 <= cfg.w_sl_floor <= 1), ("w_sl_T", cfg.w_sl_T > 0),
               ("weight_decay", cfg.weight_decay >= 0), ("clip", cfg.clip > 0), ("val_every", cfg.val_every >= 1),
-              ("ckpt_every", cfg.ckpt_every >= 1), ("val_max", cfg.val_max >= 0)]
+              ("ckpt_every", cfg.ckpt_every >= 1), ("val_max", cfg.val_max >= 0),
+              ("env_dropout", 0 <= cfg.env_dropout < 1), ("reward_loss_weight", cfg.reward_loss_weight >= 0)]
     for name in ("word_emb", "enc_hidden", "hidden", "action_emb", "env_action_emb", "env_proj", "traj_hidden"):
         checks.append((name, getattr(cfg, name) >= 1))
     for name, ok in checks:
@@ -457,18 +471,61 @@ def save_checkpoint(path, **ckpt):
     E.atomic_save(path, lambda f: f.write(buf.getvalue()))
 
 
+PHASES = ("xe", "rl", "envmodel", "rpa")
+
+
 def load_checkpoint(path, phases=None):
+    """A checkpoint of rpa.py, loaded as plain data and tensors (weights_only: no pickled code runs) and checked
+    whole before use: phase, config, vocabulary, feature dimension and finite float weights. Anything else is a
+    DataError naming the file."""
     if not os.path.isfile(path):
         raise E.DataError("no checkpoint at %s" % path)
+    E.check_size(path, E.MAX_MODEL_BYTES)
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # truncated, corrupt, or carrying pickled objects: never used
-        raise E.DataError("checkpoint %s cannot be loaded safely (%s)" % (path, str(err).splitlines()[0][:120])) from None
-    if not isinstance(ckpt, dict) or "phase" not in ckpt or "model" not in ckpt:
-        raise E.DataError("%s is not a checkpoint of rpa.py" % path)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # a warning of torch's would come before our one line
+            ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        raise E.DataError("checkpoint %s cannot be loaded safely: it is damaged or holds pickled Python objects "
+                          "(refused, none of it run)" % path) from None
+    except Exception:  # empty, truncated or not a torch file: whatever torch raises, the file is bad
+        raise E.DataError("checkpoint %s cannot be loaded: it is empty, truncated or not a torch file" % path) from None
+    problem = checkpoint_problem(ckpt)
+    if problem:
+        raise E.DataError("%s is not a checkpoint of rpa.py: %s" % (path, problem))
     if phases and ckpt["phase"] not in phases:
         raise E.DataError("%s is a %s checkpoint; expected %s" % (path, ckpt["phase"], " or ".join(phases)))
+    config_from(ckpt, path)
     return ckpt
+
+
+def checkpoint_problem(ckpt):
+    """What keeps a loaded object from being a checkpoint of rpa.py, in words; None when nothing does."""
+    if not isinstance(ckpt, dict) or ckpt.get("phase") not in PHASES:
+        return "no phase (%s)" % ", ".join(PHASES)
+    model = ckpt.get("model")
+    if not (isinstance(model, dict) and all(isinstance(v, torch.Tensor) and v.is_floating_point() for v in model.values())):
+        return "its model is not a dict of float tensors"
+    for key, ok in (("config", isinstance(ckpt.get("config"), dict)),
+                    ("vocab", E.is_list_of(ckpt.get("vocab"), str) and len(ckpt["vocab"]) > 0),
+                    ("feature_dim", isinstance(ckpt.get("feature_dim"), int) and ckpt["feature_dim"] >= 1),
+                    ("iteration", isinstance(ckpt.get("iteration"), int) and ckpt["iteration"] >= 0)):
+        if not ok:
+            return "its %s is missing or of the wrong kind" % key
+    bad = [k for k, v in model.items() if not torch.isfinite(v).all()]
+    if bad:
+        return "%d weight tensor(s) hold NaN or infinite values, e.g. %s" % (len(bad), bad[0])
+    return None
+
+
+def load_weights(module, weights, path, strict=True):
+    """module.load_state_dict(weights), weights that do not fit being a DataError naming the checkpoint."""
+    try:
+        module.load_state_dict(weights, strict=strict)
+    except RuntimeError as err:
+        lines = str(err).strip().splitlines()  # "Error(s) in loading state_dict for Agent:", then one line each
+        detail = textwrap.shorten(lines[1] if len(lines) > 1 else lines[0], 200, placeholder=" ...")
+        raise E.DataError("%s does not fit this config: %s" % (path, detail)) from None
 
 
 def rng_state(env, gen):
@@ -483,8 +540,21 @@ def set_rng_state(state, env, gen):
     gen.bit_generator.state = state["numpy"]
 
 
-def config_from(ckpt):
-    return validate(Config(**ckpt["config"]))
+def config_from(ckpt, path="checkpoint"):
+    """The Config a checkpoint carries, each field checked for its name and type, then validated as the flags."""
+    types = field_types()
+    for k, v in ckpt["config"].items():
+        kind = types.get(k)
+        if kind is None:
+            raise E.DataError("%s: its config has an unknown field %r" % (path, k))
+        ok = isinstance(v, (int, float)) if kind is float else isinstance(v, kind)
+        if not ok or (kind is not bool and isinstance(v, bool)):
+            raise E.DataError("%s: its config field %s is %r, not a%s %s" % (
+                path, k, v, "n" if kind is int else "", kind.__name__))
+    try:
+        return validate(Config(**ckpt["config"]))
+    except E.DataError as err:
+        raise E.DataError("%s: its config is invalid: %s" % (path, err)) from None
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -492,15 +562,13 @@ def config_from(ckpt):
 
 
 class Run:
-    """A run directory: log.jsonl (rows past a resumed checkpoint are dropped), and a progress line."""
+    """A run directory while one run owns it: its lock, log.jsonl (rows past a resumed checkpoint are dropped)
+    and a progress line."""
 
-    def __init__(self, out, total, name, start, quiet=False):
-        self.path, self.total, self.name, self.start, self.quiet = os.path.join(out, "log.jsonl"), total, name, start, quiet
-        os.makedirs(out, exist_ok=True)
-        rows = []
-        if os.path.isfile(self.path):
-            with open(self.path) as f:
-                rows = [r for r in f if r.strip() and json.loads(r).get("iteration", 0) <= start]
+    def __init__(self, out, lock, total, name, start, quiet=False):
+        self.path, self.lock, self.total, self.name, self.start, self.quiet = (
+            os.path.join(out, "log.jsonl"), lock, total, name, start, quiet)
+        rows = read_log(self.path, start) if start else []
         E.atomic_save(self.path, lambda f: f.write("".join(rows).encode()))
         self.t0 = time.time()
 
@@ -513,41 +581,112 @@ class Run:
             return
         rate = (it - self.start) / max(time.time() - self.t0, 1e-9)
         eta = (self.total - it) / rate if rate > 0 else 0
-        print("\r[%s] %d/%d  %.2f it/s  ETA %dm%02ds  %s   " % (self.name, it, self.total, rate, eta // 60, eta % 60, msg),
-              end="", file=sys.stderr, flush=True)
+        E.progress("\r[%s] %d/%d  %.2f it/s  ETA %dm%02ds  %s   "
+                   % (self.name, it, self.total, rate, eta // 60, eta % 60, msg))
 
     def done(self):
         if not self.quiet:
-            print(file=sys.stderr)
+            E.progress("\n")
+        self.lock.close()  # the directory is free for the next run
 
 
-def check_finite(it, terms):
-    bad = {k: v for k, v in terms.items() if not math.isfinite(v)}
-    if bad:
-        raise E.DataError("iteration %d: non-finite loss (%s); stopped, the last good checkpoint is kept"
+def read_log(path, start):
+    """The lines of log.jsonl up to iteration start. A torn last line (a run killed while writing it, so past
+    its last checkpoint) is dropped; any other line that is not a row is a DataError."""
+    if not os.path.isfile(path):
+        return []
+    E.check_size(path, E.MAX_JSON_BYTES)
+    with open(path, errors="replace") as f:
+        lines = [x for x in f.read().splitlines() if x.strip()]
+    rows = []
+    for k, line in enumerate(lines):
+        try:
+            row = json.loads(line)
+        except ValueError:
+            row = None
+        if not (isinstance(row, dict) and isinstance(row.get("iteration"), int)):
+            if k == len(lines) - 1:
+                break
+            raise E.DataError("%s, line %d, is not a row of the log; repair or remove it to resume" % (path, k + 1))
+        if row["iteration"] <= start:
+            rows.append(line + "\n")
+    return rows
+
+
+def lock_run_dir(out):
+    """Create the run directory and lock it for this run: fcntl.flock on out/.lock, which the OS releases when
+    the process ends, killed or not. A second run into the same directory is refused. Returns the held lock."""
+    try:
+        os.makedirs(out, exist_ok=True)
+        lock = open(os.path.join(out, ".lock"), "a+")
+    except OSError as err:
+        raise E.DataError("cannot write the run directory %s: %s" % (out, err.strerror or err)) from None
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        lock.seek(0)
+        owner = lock.read().strip() or "?"
+        lock.close()
+        raise E.DataError("%s is in use by another run (process %s); wait for it to end, or choose a new --out"
+                          % (out, owner)) from None
+    lock.truncate(0)
+    lock.write("%d\n" % os.getpid())
+    lock.flush()
+    return lock
+
+
+def check_finite(it, terms, model):
+    """After the optimizer step, before anything is saved: a non-finite loss or weight stops the run, so that no
+    checkpoint ever holds one (those on disk are of earlier iterations, all finite)."""
+    if not all(math.isfinite(v) for v in terms.values()):
+        raise E.DataError("iteration %d: non-finite loss (%s); stopped before saving anything of it"
                           % (it, ", ".join("%s=%s" % kv for kv in terms.items())))
+    if not torch.stack([torch.isfinite(p).all() for p in model.parameters()]).all():
+        bad = [n for n, p in model.named_parameters() if not torch.isfinite(p).all()]
+        raise E.DataError("iteration %d: the optimizer step left %d weight tensor(s) non-finite, e.g. %s (a learning "
+                          "rate or loss weight too large?); stopped before saving anything of it"
+                          % (it, len(bad), bad[0]))
 
 
-def setup_run(cfg, out, resume, make, env):
-    """Seed, build, and resume where asked: (model, optimizer, gen, start, state)."""
+def setup_run(cfg, phase, out, resume, make, env, total, quiet):
+    """Seed, build, take the run directory (refused while another run owns it) and resume where asked:
+    (model, optimizer, gen, state, run)."""
     random.seed(cfg.seed)
     np.random.seed(cfg.seed)
     torch.manual_seed(cfg.seed)
     gen = np.random.default_rng(cfg.seed + 1)
     model, opt = make()
-    start, state = 0, {}
     last = os.path.join(out, "last.pt")
-    if resume and os.path.isfile(last):
-        ckpt = load_checkpoint(last)
-        if ckpt["config"] != dataclasses.asdict(cfg):
-            raise E.DataError("%s was written with another config; resume with the same flags or a new --out" % last)
-        model.load_state_dict(ckpt["model"])
+    if resume and not os.path.isfile(last):
+        raise E.DataError("--resume: there is no %s to continue; start without --resume" % last)
+    lock = lock_run_dir(out)
+    try:
+        start, state = resume_run(cfg, phase, last, model, opt, env, gen) if resume else (0, {})
+        if not resume and os.path.exists(last):
+            raise E.DataError("%s exists; pass --resume to continue it, or choose a new --out" % last)
+        run = Run(out, lock, total, phase, start, quiet)
+    except BaseException:
+        lock.close()
+        raise
+    return model, opt, gen, state, run
+
+
+def resume_run(cfg, phase, last, model, opt, env, gen):
+    """Load last.pt into the model, optimizer and random states, if it is a run of this phase and config:
+    (start iteration, state)."""
+    ckpt = load_checkpoint(last)
+    if ckpt["phase"] != phase:
+        raise E.DataError("%s is of a --phase %s run; resume it with --phase %s, or choose a new --out"
+                          % (last, ckpt["phase"], ckpt["phase"]))
+    if ckpt["config"] != dataclasses.asdict(cfg):
+        raise E.DataError("%s was written with another config; resume with the same flags or a new --out" % last)
+    load_weights(model, ckpt["model"], last)
+    try:
         opt.load_state_dict(ckpt["optimizer"])
         set_rng_state(ckpt["rng"], env, gen)
-        start, state = ckpt["iteration"], ckpt["state"]
-    elif os.path.exists(last):
-        raise E.DataError("%s exists; pass --resume to continue it, or choose a new --out" % last)
-    return model, opt, gen, start, state
+        return ckpt["iteration"], dict(ckpt["state"])
+    except (KeyError, TypeError, ValueError, RuntimeError):
+        raise E.DataError("%s holds no resumable state (optimizer, random states): not a last.pt" % last) from None
 
 
 def pick_device(cfg):
@@ -626,18 +765,17 @@ def train_envmodel(cfg, world, train_ep, val_sets, vocab, out, resume=False, qui
         model = EnvironmentModel(world.feature_dim, cfg).to(device)
         return model, torch.optim.Adam(model.parameters(), lr=cfg.env_lr, weight_decay=cfg.weight_decay)
 
-    model, opt, gen, start, state = setup_run(cfg, out, resume, make, env)
-    run = Run(out, cfg.env_iters, "envmodel", start, quiet)
+    model, opt, gen, state, run = setup_run(cfg, "envmodel", out, resume, make, env, cfg.env_iters, quiet)
     model.train()
     row = state.get("row", {})
-    for it in range(start, cfg.env_iters):
+    for it in range(run.start, cfg.env_iters):
         l_t, l_r = envmodel_losses(model, transitions(cfg, env, env.reset(), gen), device)
         loss = l_t + cfg.reward_loss_weight * l_r  # Algorithm 1 line 6, with the appendix's weights
-        check_finite(it + 1, {"l_transition": l_t.item(), "l_reward": l_r.item()})
         opt.zero_grad()
         loss.backward()
         nn.utils.clip_grad_norm_(model.parameters(), cfg.clip)
         opt.step()
+        check_finite(it + 1, {"l_transition": l_t.item(), "l_reward": l_r.item(), "loss": loss.item()}, model)
         row = {"iteration": it + 1, "l_transition": l_t.item(), "l_reward": l_r.item()}
         if (it + 1) % cfg.val_every == 0 or it + 1 == cfg.env_iters:
             row["val"] = val_transition_losses(cfg, model, world, val_sets, device)
@@ -660,17 +798,14 @@ def make_agent(cfg, vocab, feature_dim, phase, init=None, envmodel=None):
         if ckpt["vocab"] != vocab or ckpt["feature_dim"] != feature_dim:
             raise E.DataError("%s was trained with another vocabulary or feature dimension (%d, here %d)"
                               % (path, ckpt["feature_dim"], feature_dim))
-        try:
-            if want == ("envmodel",):
-                model.env_model.load_state_dict(ckpt["model"])
-                continue
-            mf = {k: v for k, v in ckpt["model"].items() if k.startswith(("encoder.", "policy."))}
-            model.load_state_dict(mf, strict=False)
-            if phase == "rpa" and not cfg.share_lookahead:  # the frozen look-ahead policy starts as the same one
-                model.lookahead_encoder.load_state_dict({k[8:]: v for k, v in mf.items() if k.startswith("encoder.")})
-                model.lookahead_policy.load_state_dict({k[7:]: v for k, v in mf.items() if k.startswith("policy.")})
-        except RuntimeError as err:
-            raise E.DataError("%s does not fit this config: %s" % (path, str(err).splitlines()[-1].strip()[:160])) from None
+        if want == ("envmodel",):
+            load_weights(model.env_model, ckpt["model"], path)
+            continue
+        mf = {k: v for k, v in ckpt["model"].items() if k.startswith(("encoder.", "policy."))}
+        load_weights(model, mf, path, strict=False)
+        if phase == "rpa" and not cfg.share_lookahead:  # the frozen look-ahead policy starts as the same one
+            load_weights(model.lookahead_encoder, {k[8:]: v for k, v in mf.items() if k.startswith("encoder.")}, path)
+            load_weights(model.lookahead_policy, {k[7:]: v for k, v in mf.items() if k.startswith("policy.")}, path)
     if phase == "rpa" and not envmodel:
         raise E.DataError("--phase rpa needs --envmodel CKPT (a trained environment model)")
     return model
@@ -690,18 +825,17 @@ def train_policy(cfg, phase, world, train_ep, val_sets, vocab, out, init=None, e
         params = [p for p in model.parameters() if p.requires_grad]
         return model, torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
 
-    model, opt, gen, start, state = setup_run(cfg, out, resume, make, env)
-    run = Run(out, cfg.iters, phase, start, quiet)
+    model, opt, gen, state, run = setup_run(cfg, phase, out, resume, make, env, cfg.iters, quiet)
     mode = cfg.feedback if phase == "xe" else "sample"
-    for it in range(start, cfg.iters):
+    for it in range(run.start, cfg.iters):
         model.train()
         roll = rollout(model, env, env.reset(), mode, device)
         loss, terms = losses(cfg, roll, it, rl=phase != "xe")
-        check_finite(it + 1, terms)
         opt.zero_grad()
         loss.backward()
         nn.utils.clip_grad_norm_([p for p in model.parameters() if p.requires_grad], cfg.clip)
         opt.step()
+        check_finite(it + 1, {**terms, "loss": loss.item()}, model)
         row = {"iteration": it + 1, **terms}
         if (it + 1) % cfg.val_every == 0 or it + 1 == cfg.iters:
             row["val"] = {name: evaluate(model, world, ep, cfg.batch_size, device, cfg.val_max)[0]
@@ -732,10 +866,9 @@ def load_splits(cfg, splits, vocab=None, log=None):
     return world, {s: E.Episodes(world, ts, vocab) for s, ts in tasks.items()}, vocab
 
 
-def agent_from_checkpoint(ckpt):
-    cfg = config_from(ckpt)
-    model = Agent(len(ckpt["vocab"]), ckpt["feature_dim"], cfg, rpa=ckpt["phase"] == "rpa")
-    model.load_state_dict(ckpt["model"])
+def agent_from_checkpoint(ckpt, path="checkpoint"):
+    model = Agent(len(ckpt["vocab"]), ckpt["feature_dim"], config_from(ckpt, path), rpa=ckpt["phase"] == "rpa")
+    load_weights(model, ckpt["model"], path)
     return model
 
 
@@ -806,11 +939,22 @@ def parse_bool(s):
 
 
 def add_config_flags(p):
-    docs = field_docs()
+    docs, types = field_docs(), field_types()
     for f in dataclasses.fields(Config):
-        kind = {bool: parse_bool, int: int, float: float, str: str}[f.type if isinstance(f.type, type) else eval(f.type)]
+        kind = parse_bool if types[f.name] is bool else types[f.name]
         p.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=kind, default=None,
                        help="%s (paper: %s)" % (docs.get(f.name, ""), f.default))
+
+
+def eval_outputs(args, path, split):
+    """The (results, metrics) files that `rpa.py eval` writes for one checkpoint and split (None: not written)."""
+    if args.out:
+        return args.out, None
+    if not args.out_dir:
+        return None, None
+    run, name = os.path.basename(os.path.dirname(os.path.abspath(path))), os.path.splitext(os.path.basename(path))[0]
+    stem = os.path.join(args.out_dir, "%s_%s_%s%s" % (run, name, split, ".shuffled" if args.shuffle_instructions else ""))
+    return stem + ".results.json", stem + ".metrics.json"
 
 
 def main(argv=None):
@@ -829,10 +973,12 @@ def main(argv=None):
     e = sub.add_parser("eval", help="greedy evaluation of checkpoints; last line: the metrics JSON")
     e.add_argument("ckpt", nargs="+", help="one or more xe / rl / rpa checkpoints")
     e.add_argument("--split", default="val_unseen", help="one split, or several: val_seen,val_unseen")
-    e.add_argument("--out", help="one checkpoint and split: write the results JSON (official format) here")
-    e.add_argument("--out-dir", help="write <run>_<ckpt>_<split>.results.json and .metrics.json here")
-    e.add_argument("--batch", type=int, default=100)
-    e.add_argument("--limit", type=int, default=0, help="only the first N instructions of each split (0: all)")
+    where = e.add_mutually_exclusive_group()
+    where.add_argument("--out", help="one checkpoint and split: write the results JSON (official format) here")
+    where.add_argument("--out-dir", help="write <run>_<ckpt>_<split>.results.json and .metrics.json here")
+    e.add_argument("--batch", type=E.bounded(int, 1), default=100)
+    e.add_argument("--limit", type=E.bounded(int, 0), default=0,
+                   help="only the first N instructions of each split (0: all)")
     e.add_argument("--shuffle-instructions", action="store_true",
                    help="permute the instructions across episodes (seed 0): SR falls to random if the agent reads them;"
                         " --out-dir files end in .shuffled.metrics.json")
@@ -841,19 +987,20 @@ def main(argv=None):
     e.add_argument("--device", default="auto")
     b = sub.add_parser("bench", help="seconds per xe / rl / rpa iteration side by side, and val_unseen eval time")
     b.add_argument("--preset", default="cpu")
-    b.add_argument("--iters", type=int, default=5, help="timed iterations per phase (after one warm-up)")
+    b.add_argument("--iters", type=E.bounded(int, 1), default=5, help="timed iterations per phase (after one warm-up)")
     b.add_argument("--device", default="auto")
     b.add_argument("--data-dir", default="")
     x = sub.add_parser("export", help="write a checkpoint's weights as .npz for infer_numpy.py")
     x.add_argument("ckpt")
     x.add_argument("out")
     args = p.parse_args(argv)
-    log = lambda msg: print(msg, end="", file=sys.stderr, flush=True)  # noqa: E731
     try:
         if args.cmd == "train":
             over = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config) if getattr(args, f.name) is not None}
             cfg = make_config(args.preset, **over)
-            world, eps, vocab = load_splits(cfg, ["train", "val_seen", "val_unseen"], log=log)
+            for name in ("log.jsonl", "last.pt", "best.pt"):
+                E.check_output(os.path.join(args.out, name), [args.init, args.envmodel])
+            world, eps, vocab = load_splits(cfg, ["train", "val_seen", "val_unseen"], log=E.progress)
             val = {k: eps[k] for k in ("val_seen", "val_unseen")}
             if args.phase == "envmodel":
                 res = train_envmodel(cfg, world, eps["train"], val, vocab, args.out, args.resume, args.quiet)
@@ -865,15 +1012,22 @@ def main(argv=None):
             splits = args.split.split(",")
             if args.out and (len(args.ckpt) > 1 or len(splits) > 1):
                 raise E.DataError("--out takes one checkpoint and one split; use --out-dir for several")
+            seen = set()
+            for out in (o for c in args.ckpt for s in splits for o in eval_outputs(args, c, s) if o):
+                if os.path.abspath(out) in seen:
+                    raise E.DataError("two of the checkpoints would write %s (same run folder and name); evaluate them "
+                                      "into separate --out-dir" % out)
+                seen.add(os.path.abspath(out))
+                E.check_output(out, args.ckpt)
             ckpts = [load_checkpoint(c, ("xe", "rl", "rpa")) for c in args.ckpt]
             worlds, table, last = {}, {}, {}
             for path, ckpt in zip(args.ckpt, ckpts):
-                model = agent_from_checkpoint(ckpt)
+                model = agent_from_checkpoint(ckpt, path)
                 cfg = model.cfg
                 cfg.data_dir, cfg.device, cfg.features = args.data_dir, args.device, args.features or cfg.features
                 key = (cfg.features, tuple(ckpt["vocab"]))
                 if key not in worlds:  # one world per feature source and vocabulary
-                    worlds[key] = load_splits(cfg, splits, ckpt["vocab"], log=log)
+                    worlds[key] = load_splits(cfg, splits, ckpt["vocab"], log=E.progress)
                 world, eps, _ = worlds[key]
                 if world.feature_dim != ckpt["feature_dim"]:
                     raise E.DataError("%s has feature dimension %d; %s gives %d"
@@ -886,22 +1040,18 @@ def main(argv=None):
                     name = "%s %s" % (path, split)
                     print("%s: %d episodes in %.1f s (%.0f episodes/s)" % (name, len(results), time.time() - t0,
                                                                           len(results) / (time.time() - t0)))
-                    if args.out:
-                        E.write_json(args.out, results)
-                    if args.out_dir:
-                        stem = os.path.join(args.out_dir, "%s_%s_%s" % (
-                            os.path.basename(os.path.dirname(os.path.abspath(path))),
-                            os.path.splitext(os.path.basename(path))[0], split)) + (
-                            ".shuffled" if args.shuffle_instructions else "")
-                        E.write_json(stem + ".results.json", results)
-                        E.write_json(stem + ".metrics.json", m)
+                    results_path, metrics_path = eval_outputs(args, path, split)
+                    if results_path:
+                        E.write_json(results_path, results)
+                    if metrics_path:
+                        E.write_json(metrics_path, m)
                     table[name], last.setdefault(path, {})[split] = m, m
             print(E.metrics_table(table))
             only = len(args.ckpt) == 1 and len(splits) == 1
             print(json.dumps(table[name] if only else last))
         elif args.cmd == "bench":
             cfg = make_config(args.preset, device=args.device, data_dir=args.data_dir)
-            res = bench(cfg, args.iters, log=log)
+            res = bench(cfg, args.iters, log=E.progress)
             print("%s preset on %s (%d torch threads): s/iteration xe %.3f, rl %.3f, rpa %.3f; rpa / rl = %.2fx; "
                   "val_unseen eval %.1f s (rl), %.1f s (rpa)" % (
                       args.preset, pick_device(cfg), torch.get_num_threads(), res["s_per_iter_xe"],
@@ -909,12 +1059,13 @@ def main(argv=None):
                       res["eval_val_unseen_s_rpa"]))
             print(json.dumps(res))
         elif args.cmd == "export":
+            E.check_output(args.out, [args.ckpt])
             ckpt = load_checkpoint(args.ckpt, ("xe", "rl", "rpa"))
             n = export(ckpt, args.out)
             print(json.dumps({"out": args.out, "arrays": n, "phase": ckpt["phase"]}))
-    except E.DataError as err:
-        print("\nerror: %s" % err, file=sys.stderr)
-        return 2
+        sys.stdout.flush()  # here, not at exit: a reader that has gone (| head) is answered by cli_exit
+    except (E.DataError, KeyboardInterrupt, BrokenPipeError) as err:
+        return E.cli_exit(err)
     return 0
 
 

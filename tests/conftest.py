@@ -1,4 +1,5 @@
-"""Fixtures: a small synthetic R2R data directory, and the real data of $R2R_DATA (tests skip without it).
+"""Fixtures: a small synthetic R2R data directory, and the real data of $R2R_DATA (tests skip without it,
+or fail with one line when CI is set or R2R_DATA is not a data folder).
 
 The synthetic scan "synthA" is laid out so that headings, navigable sets and teacher actions can be
 checked by hand (heading clockwise from +y, as the simulator; positions in metres, z up):
@@ -124,10 +125,45 @@ def synth_dir(tmp_path):
     return write_synthetic(tmp_path / "r2r")
 
 
+def real_data_problem():
+    """Why $R2R_DATA cannot serve the real-data tests (None when it can), and whether that must fail them:
+    it must when CI is set or R2R_DATA is set to something that is not an R2R data folder; a developer
+    without the data (R2R_DATA unset, no CI) gets skips, as `bash train.sh test` without data always did."""
+    d = os.environ.get("R2R_DATA", "")
+    ci = os.environ.get("CI", "").strip().lower() not in ("", "0", "false", "no")
+    if d and os.path.isfile(os.path.join(d, "connectivity", "scans.txt")):
+        return None, False
+    if d:
+        return "R2R_DATA=%s is not an R2R data folder (no connectivity/scans.txt)" % d, True
+    if ci:
+        return "CI is set and R2R_DATA is not: the real-data tests need the R2R data", True
+    return "R2R_DATA is not set to the R2R data", False
+
+
 @pytest.fixture(scope="session")
 def real_dir():
-    """The real R2R data of $R2R_DATA; the real-data tests skip when it is not set or incomplete."""
-    d = os.environ.get("R2R_DATA")
-    if not d or not os.path.isfile(os.path.join(d, "connectivity", "scans.txt")):
-        pytest.skip("R2R_DATA is not set to the R2R data")
-    return d
+    """The real R2R data of $R2R_DATA. Without it the real-data tests skip, or fail with one line where
+    real_data_problem() says they must."""
+    why, fail = real_data_problem()
+    if why and fail:
+        pytest.fail(why, pytrace=False)
+    if why:
+        pytest.skip(why)
+    return os.environ["R2R_DATA"]
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "slow: takes a minute or more (train.sh end to end); "
+                                       "leave out with -m 'not slow'")
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    """A test skipped by its own marker for want of $R2R_DATA (reason naming R2R_DATA) fails instead, with
+    real_dir's one line, where real_data_problem() says it must."""
+    outcome = yield
+    rep = outcome.get_result()
+    if rep.skipped and isinstance(rep.longrepr, tuple) and "R2R_DATA" in str(rep.longrepr[2]):
+        why, fail = real_data_problem()
+        if why and fail:
+            rep.outcome, rep.longrepr = "failed", "Failed: %s" % why

@@ -24,7 +24,7 @@ import conftest
 import env_r2r as E
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-README = os.path.join(ROOT, "README.md")
+SIMULATOR_DOC = os.path.join(ROOT, "docs", "simulator.md")  # its tables are checked against the code
 
 
 def synth_world(d, splits="val_seen", **kw):
@@ -73,7 +73,7 @@ def test_graph_keeps_included_viewpoints_and_their_edges(synth_dir):
         sum(math.dist(p, q) for p, q in zip(path[:-1], path[1:])))
     # the features went to the session's cache ($R2R_CACHE), not into the data directory
     assert not os.path.exists(os.path.join(synth_dir, "features"))
-    assert os.path.isfile(os.path.join(os.environ["R2R_CACHE"], "geometry-v%d" % E.GEOMETRY_VERSION, "synthA.npy"))
+    assert os.path.isfile(E.geometry_cache_path(os.environ["R2R_CACHE"], "synthA", w.graph["synthA"]))
 
 
 def _weights(pos, adj):
@@ -352,7 +352,7 @@ def test_geometry_features_shape_range_determinism_and_cache(synth_dir, tmp_path
     # 80-82: the elevation one-hot of each view; 24: the forward target exists
     np.testing.assert_array_equal(w.feats[:, :, 80:83], np.broadcast_to(np.eye(3)[np.arange(36) // 12], (11, 36, 3)))
     np.testing.assert_array_equal(w.feats[:, :, 24], w.fwd >= 0)
-    path = os.path.join(cache, "geometry-v%d" % E.GEOMETRY_VERSION, conftest.SCAN_A + ".npy")
+    path = E.geometry_cache_path(cache, conftest.SCAN_A, w.graph[conftest.SCAN_A])
     assert os.path.isfile(path)
     w2, _, _ = synth_world(synth_dir, cache_dir=cache)
     np.testing.assert_array_equal(w2.feats, w.feats)
@@ -694,16 +694,15 @@ def test_real_data_counts(real_dir, real_world, real_episodes):
     assert len(real_world.scans) == 72
 
 
-def readme_section():
-    with open(README) as f:
-        text = f.read()
-    return text.split("## The simulator (env_r2r.py)", 1)[1].split("\n## ", 1)[0]
+def simulator_doc():
+    with open(SIMULATOR_DOC) as f:
+        return f.read()
 
 
-def readme_table(first):
-    """Rows of the README section's table whose header's first cell is `first`: {first cells: cells}."""
+def doc_table(first):
+    """Rows of the docs/simulator.md table whose header's first cell is `first`: {first cells: cells}."""
     rows, on = {}, False
-    for line in readme_section().splitlines():
+    for line in simulator_doc().splitlines():
         cells = [c.strip() for c in line.strip().strip("|").split("|")]
         if line.startswith("|") and cells[0] == first:
             on = True
@@ -719,8 +718,8 @@ def pct(cell):
     return float(cell.replace("%", "").strip())
 
 
-def test_teacher_statistics_match_readme(real_world, real_episodes):
-    rows = readme_table("teacher on")
+def test_teacher_statistics_match_the_simulator_doc(real_world, real_episodes):
+    rows = doc_table("teacher on")
     assert set(rows) == {"train", "val_seen", "val_unseen"}
     for split, cells in rows.items():
         st = E.teacher_stats(real_world, real_episodes(split))
@@ -730,8 +729,8 @@ def test_teacher_statistics_match_readme(real_world, real_episodes):
         assert got == want, split
 
 
-def test_baselines_match_readme(real_world, real_episodes):
-    rows = readme_table("agent")
+def test_baselines_match_the_simulator_doc(real_world, real_episodes):
+    rows = doc_table("agent")
     assert set(rows) == {"%s %s" % (a, s) for a in ("shortest", "random", "stop") for s in ("val_seen", "val_unseen")}
     for key, cells in rows.items():
         agent, split = key.split()
@@ -914,4 +913,5 @@ def test_cli_teacher_and_features(synth_dir, tmp_path):
     assert r.returncode == 0 and json.loads(r.stdout.splitlines()[-1])["reach_20"] == 1.0
     r = cli("--data-dir", synth_dir, "--cache-dir", tmp_path / "c", "features")
     assert r.returncode == 0 and json.loads(r.stdout.splitlines()[-1])["scans"] == 2
-    assert sorted(os.listdir(tmp_path / "c" / ("geometry-v%d" % E.GEOMETRY_VERSION))) == ["synthA.npy", "synthB.npy"]
+    names = sorted(os.listdir(tmp_path / "c" / ("geometry-v%d" % E.GEOMETRY_VERSION)))  # <scan>-<graph digest>.npy
+    assert [n.split("-")[0] for n in names] == ["synthA", "synthB"] and all(n.endswith(".npy") for n in names)

@@ -64,7 +64,7 @@ def real(real_dir):
     vocab = E.build_vocab(E.load_tasks(real_dir, "train"))
     scans = {t["scan"] for t in E.load_tasks(real_dir, "val_unseen")}
     cache = os.path.join(real_dir, "features")
-    kw = {"cache_dir": cache} if all(os.path.isfile(os.path.join(cache, "geometry-v%d" % E.GEOMETRY_VERSION, s + ".npy"))
+    kw = {"cache_dir": cache} if all(os.path.isfile(E.geometry_cache_path(cache, s, E.read_connectivity(real_dir, s)[1:]))
                                      for s in scans) else {}
     world, episodes, _ = E.load(real_dir, "val_unseen", vocab=vocab, **kw)
     return world, episodes, vocab

@@ -22,7 +22,7 @@ import rpa
 
 ROOT = conftest.ROOT
 PNG = b"\x89PNG\r\n\x1a\n"
-STAGES = ("xe_teacher", "xe_sample", "rl", "envmodel", "rpa")
+STAGES = ("xe_teacher", "xe_sample", "rl", "rl_cont", "envmodel", "rpa")
 
 
 def read(path):
@@ -120,7 +120,7 @@ def make_run(root, ablation=False, numpy=True):
         for s in report.SPLITS:
             seed += 1
             write(os.path.join(run, "baseline_%s_%s.json" % (agent, s)), metrics(seed))
-    names = ["xe_teacher", "xe_sample", "rl", "rpa"] + (list(report.ABLATION_RUNS) if ablation else [])
+    names = ["xe_teacher", "xe_sample", "rl", "rl_cont", "rpa"] + (list(report.ABLATION_RUNS) if ablation else [])
     for k, name in enumerate(names + ["envmodel"]):
         d = os.path.join(run, name)
         os.makedirs(d)
@@ -165,7 +165,7 @@ def test_complete_run_fills_every_cell_from_its_file(tmp_path, synth_dir, capsys
     res = read(os.path.join(run, "results.json"))
     assert res["missing"] == [] and report.missing_cells(res) == []
     cells = list(our_cells(res))
-    assert len(cells) == (3 * 1 + 4 * 2) * 2 and res["table2"] is None  # 3 baselines, 4 runs x best/last
+    assert len(cells) == (3 * 1 + 5 * 2) * 2 and res["table2"] is None  # 3 baselines, 5 runs x best/last
     for _, _, _, _, cell in cells:
         assert cell["metrics"] == read(os.path.join(run, cell["source"]))
     rpa_row = res["table1"][-1]
@@ -179,7 +179,7 @@ def test_complete_run_fills_every_cell_from_its_file(tmp_path, synth_dir, capsys
     assert "77 s" in md and "optimistic" in md
     assert md_rows(md, "Table 1")[("Random", "paper")][report.COLUMNS.index("NE") + len(report.COLUMNS)] == "9.23"
     assert md_rows(md, "Table 1")[("Random", "paper")][report.COLUMNS.index("SR") + len(report.COLUMNS)] == "16.3"
-    assert md_rows(md, "Table 1")[("RPA", "paper")] == ["–"] * 12  # nothing invented
+    assert md_rows(md, "Table 1")[("RPA", "paper")] == ["8.46", "5.56", "42.9", "52.6", "–", "–", "7.22", "7.65", "24.6", "31.8", "–", "–"]  # Table 1 of the paper; SPL, nDTW not reported
     for name in ("envmodel_loss.png", "val_sr.png", "episode.png"):
         assert res["plots"][name] == "ok"
         assert_png(os.path.join(run, name))
@@ -237,7 +237,7 @@ def test_empty_run_directory_does_not_crash(tmp_path, synth_dir):
     os.makedirs(run)
     assert run_report(run, data_dir=synth_dir) == 0
     res = read(os.path.join(run, "results.json"))
-    assert len(res["missing"]) == (3 * 1 + 4 * 2) * 2 * len(report.COLUMNS) + 1  # every cell, and the NumPy check
+    assert len(res["missing"]) == (3 * 1 + 5 * 2) * 2 * len(report.COLUMNS) + 1  # every cell, and the NumPy check
     assert res["preset"].startswith("unknown") and "unknown" in res["feature_note"]
     assert run_report(str(tmp_path / "nowhere")) == 2
 
@@ -293,7 +293,7 @@ def pipeline(real_dir, tmp_path_factory):
         pytest.skip("this Python lacks a package train.sh needs; it would set up a .venv")
     runs = str(tmp_path_factory.mktemp("runs"))
     out, seconds = train_sh(runs, real_dir)
-    return {"runs": runs, "run": os.path.join(runs, "smoke"), "data": real_dir, "out": out, "seconds": seconds}
+    return {"runs": runs, "run": os.path.join(runs, "smoke-geometry-s0"), "data": real_dir, "out": out, "seconds": seconds}
 
 
 def test_train_sh_report_has_every_cell_measured(pipeline):
@@ -301,7 +301,7 @@ def test_train_sh_report_has_every_cell_measured(pipeline):
     res = read(os.path.join(run, "results.json"))
     assert res["missing"] == [], res["missing"]
     assert res["table2"] is None and res["preset"] == "smoke" and res["features"] == "geometry"
-    assert len(list(our_cells(res))) == (3 + 4 * 2) * 2
+    assert len(list(our_cells(res))) == (3 + 5 * 2) * 2
     assert set(res["wall"]["stages"]) == set(STAGES) and all(st["done"] for st in res["wall"]["stages"].values())
     assert res["wall"]["train_sh_seconds"] > 0
     out = subprocess.run([sys.executable, os.path.join(ROOT, "report.py"), run, "--strict"], cwd=ROOT,
@@ -317,8 +317,8 @@ def test_train_sh_results_equal_the_metrics_files(pipeline):
         assert cell["metrics"] == read(os.path.join(run, cell["source"])), cell["source"]
         sources.add(cell["source"])
     evals = {"eval/" + p for p in os.listdir(os.path.join(run, "eval"))
-             if p.endswith(".metrics.json") and not p.startswith("numpy_")}
-    assert evals == {s for s in sources if s.startswith("eval/")} and len(evals) == 4 * 2 * 2
+             if p.endswith(".metrics.json") and not p.startswith("numpy_") and ".shuffled." not in p}
+    assert evals == {s for s in sources if s.startswith("eval/")} and len(evals) == 5 * 2 * 2
     check_md_matches_files(run, res, open(os.path.join(run, "results.md")).read())
 
 

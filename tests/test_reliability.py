@@ -1,14 +1,21 @@
-"""Reliability (issue 7): bit-identical reruns, resume after SIGKILL, refusing bad input and untrusted files.
+"""Reliability: bit-identical reruns, resume after SIGKILL, nothing a user has overwritten or mixed up, and
+every mistake one line and exit 2 (docs/reliability.md lists what each test covers).
 
-The runs train on the synthetic data directory of conftest.py, so that every phase takes seconds.
+The runs train on the synthetic data directory of conftest.py, so that every phase takes seconds. A check
+that is about a process (a lock, a signal, a closed pipe, what reaches stderr) runs a real one; the others
+call the CLI's main() in this process, which answers the same way without paying for torch's import.
 """
+import base64
 import dataclasses
+import io
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import time
+import zipfile
 
 import numpy as np
 import pytest
@@ -16,14 +23,16 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+import conftest
 import env_r2r as E
+import infer_numpy as N
 import rpa
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def cli(*args, check=None, **kw):
-    p = subprocess.run([sys.executable, os.path.join(ROOT, "rpa.py"), *args], capture_output=True, text=True,
+def cli(*args, check=None, script="rpa.py", **kw):
+    p = subprocess.run([sys.executable, os.path.join(ROOT, script), *map(str, args)], capture_output=True, text=True,
                        cwd=ROOT, **kw)
     if check is not None:
         assert p.returncode == check, p.stderr[-2000:]
@@ -35,6 +44,30 @@ def assert_one_line_error(p):
     lines = [x for x in p.stderr.strip().splitlines() if x.strip() and not x.startswith("\r")]
     assert lines[-1].startswith("error: "), p.stderr
     assert "Traceback" not in p.stderr, p.stderr
+
+
+def main_error(main, argv, capsys):
+    """Run a CLI's main() in this process: it must answer one line "error: ..." on stderr and exit 2."""
+    capsys.readouterr()
+    try:
+        rc = main([str(a) for a in argv])
+    except SystemExit as e:  # argparse's usage errors
+        rc = e.code
+    err = capsys.readouterr().err
+    lines = [x for x in err.splitlines() if x.strip() and not x.startswith("\r")]
+    assert rc == 2 and len(lines) == 1 and lines[0].startswith("error: "), (rc, err)
+    return lines[0]
+
+
+def files_of(folder):
+    """{name: bytes} of every file under folder: what a refused command must leave as it found it (but for the
+    run folder's .lock, which names the process that last owned the folder)."""
+    out = {}
+    for root, _, names in os.walk(folder):
+        for n in (n for n in names if n != ".lock"):
+            with open(os.path.join(root, n), "rb") as f:
+                out[os.path.relpath(os.path.join(root, n), folder)] = f.read()
+    return out
 
 
 def smoke(synth_dir, **kw):
@@ -139,7 +172,7 @@ def test_a_failed_write_keeps_the_previous_checkpoint(tmp_path):
 
     with pytest.raises(KeyboardInterrupt):
         E.atomic_save(path, boom)
-    assert torch.equal(rpa.load_checkpoint(path)["model"]["w"], torch.ones(2))
+    assert torch.equal(torch.load(path, weights_only=True)["model"]["w"], torch.ones(2))
     assert os.listdir(tmp_path) == ["last.pt"]  # no temp file left behind
 
 
@@ -196,18 +229,24 @@ def test_checkpoints_of_another_phase_vocabulary_or_feature_dimension_are_refuse
     (["--reward", "money"], "--reward"),
     (["--share-lookahead", "maybe"], "share-lookahead"),
 ])
-def test_bad_config_values_get_one_line_and_exit_2(flags, says, synth_dir, tmp_path):
+def test_bad_config_values_get_one_line_and_exit_2(flags, says, synth_dir, tmp_path, capsys):
     out = tmp_path / "run"
-    p = cli("train", "--phase", "xe", "--out", str(out), "--data-dir", synth_dir, *(["--preset", "smoke"] + flags))
-    assert_one_line_error(p)
-    assert says in p.stderr
+    line = main_error(rpa.main, ["train", "--phase", "xe", "--out", out, "--data-dir", synth_dir, "--preset", "smoke",
+                                 *flags], capsys)
+    assert says in line
     assert not out.exists()
 
 
-def test_train_sh_refuses_an_unknown_preset():
-    p = subprocess.run(["bash", os.path.join(ROOT, "train.sh")], env={**os.environ, "PRESET": "huge"},
+@pytest.mark.parametrize("setting, says", [
+    ({"PRESET": "huge"}, "PRESET=huge"), ({"FEATURES": "pixels"}, "FEATURES=pixels"), ({"SEED": "-1"}, "seed -1"),
+    ({"SEEDS": "0 x"}, "seed x"), ({"SEEDS": " "}, "SEEDS is empty"), ({"DEVICE": "tpu"}, "DEVICE=tpu"),
+])
+def test_train_sh_refuses_bad_settings_before_any_work(setting, says, tmp_path):
+    env = {k: v for k, v in os.environ.items() if k not in ("PRESET", "FEATURES", "SEED", "SEEDS", "DEVICE")}
+    p = subprocess.run(["bash", os.path.join(ROOT, "train.sh")], env={**env, "RUNS": str(tmp_path / "runs"), **setting},
                        capture_output=True, text=True, cwd=ROOT)
-    assert p.returncode == 2 and "PRESET=huge" in p.stderr
+    assert p.returncode == 2 and says in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr
+    assert not (tmp_path / "runs").exists()
 
 
 def test_an_empty_split_is_refused(synth_dir, tmp_path):
@@ -286,3 +325,404 @@ def test_any_action_sequence_stays_on_the_graph_and_metrics_stay_in_range(g, tmp
     assert 0 <= m["SPL"] <= m["SR"] <= m["OSR"] <= 1
     assert 0 <= m["nDTW"] <= 1 and 0 <= m["SDTW"] <= m["nDTW"] and 0 <= m["CLS"] <= 1
     assert m["TL"] >= 0 and m["NE"] >= 0
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Nothing a user has is overwritten or mixed up: each data-loss case with real processes
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """A synthetic data directory, a finished xe run and an envmodel run trained by rpa.main (the CLI's flags),
+    and an export of the xe model. Tests copy what they would change."""
+    root = tmp_path_factory.mktemp("runs")
+    data = conftest.write_synthetic(root / "r2r")
+    flags = ["--preset", "smoke", "--data-dir", data, "--batch-size", "4", "--iters", "4", "--env-iters", "4",
+             "--ckpt-every", "2", "--val-every", "2", "--quiet"]
+    for phase in ("xe", "envmodel"):
+        assert rpa.main(["train", "--phase", phase, "--out", str(root / phase), *flags]) == 0
+    assert rpa.main(["export", str(root / "xe" / "last.pt"), str(root / "xe.npz")]) == 0
+    return {"data": data, "flags": flags, "xe": str(root / "xe"), "envmodel": str(root / "envmodel"),
+            "npz": str(root / "xe.npz")}
+
+
+def test_an_output_that_is_one_of_the_inputs_is_refused(runs, tmp_path, capsys):
+    ckpt, npz = str(tmp_path / "x.pt"), str(tmp_path / "x.npz")
+    shutil.copy(os.path.join(runs["xe"], "last.pt"), ckpt)
+    shutil.copy(runs["npz"], npz)
+    os.symlink(ckpt, str(tmp_path / "link.pt"))
+    before = files_of(tmp_path)
+    assert_one_line_error(cli("export", ckpt, ckpt))
+    assert_one_line_error(cli("eval", ckpt, "--out", ckpt, "--data-dir", runs["data"]))
+    assert "is an input" in main_error(rpa.main, ["export", ckpt, tmp_path / "link.pt"], capsys)  # the same file
+    p = cli(npz, "--out", npz, "--data-dir", runs["data"], script="infer_numpy.py")
+    assert_one_line_error(p)
+    assert "is an input" in p.stderr
+    assert files_of(tmp_path) == before
+    data = files_of(runs["data"])
+    task = os.path.join(runs["data"], "R2R_val_seen.json")
+    assert_one_line_error(cli("--data-dir", runs["data"], "eval", "--split", "val_seen", "--out", task,
+                              script="env_r2r.py"))
+    assert files_of(runs["data"]) == data
+
+
+def test_resume_without_last_pt_is_refused_and_keeps_the_log(runs, tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "log.jsonl").write_text('{"iteration": 1, "xe": 2.0}\n')
+    before = files_of(out)
+    p = cli("train", "--phase", "xe", "--out", out, "--resume", *runs["flags"])
+    assert_one_line_error(p)
+    assert "no %s" % (out / "last.pt") in p.stderr
+    assert files_of(out) == before
+
+
+def log_iterations(out):
+    """The iterations of out/log.jsonl, in order (a run may be writing its last line as we read)."""
+    with open(os.path.join(out, "log.jsonl")) as f:
+        lines = f.read().split("\n")
+    return [json.loads(x)["iteration"] for x in lines[:-1]]  # the text after the last newline: not a row yet
+
+
+def wait_for_rows(proc, out, n, deadline=90):
+    end = time.time() + deadline
+    while time.time() < end and proc.poll() is None:
+        if os.path.isfile(os.path.join(out, "log.jsonl")) and len(log_iterations(out)) >= n:
+            return
+        time.sleep(0.05)
+    raise AssertionError("the run wrote no %d log rows (exit %s)" % (n, proc.poll()))
+
+
+def test_a_second_training_into_a_busy_folder_is_refused_and_ctrl_c_leaves_it_resumable(runs, tmp_path):
+    out = str(tmp_path / "run")
+    flags = ["train", "--phase", "xe", "--out", out, *runs["flags"], "--iters", "100000", "--val-every", "100000",
+             "--ckpt-every", "20"]
+
+    def start(*extra):
+        return subprocess.Popen([sys.executable, os.path.join(ROOT, "rpa.py"), *flags, *extra], cwd=ROOT,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+    first = start()
+    try:
+        wait_for_rows(first, out, 5)  # the first run owns the folder; no checkpoint yet needed
+        second = cli(*flags)
+        assert_one_line_error(second)
+        assert "in use by another run (process %d)" % first.pid in second.stderr
+        wait_for_rows(first, out, 45)  # past a checkpoint
+        first.send_signal(signal.SIGINT)
+        assert first.wait(60) == 130
+    finally:
+        first.kill()
+    err = first.stderr.read()
+    assert err.startswith("error: interrupted") and len(err.splitlines()) == 1, err
+    rows = log_iterations(out)
+    assert rows == list(range(1, len(rows) + 1))  # one run's rows, in order
+    last = rpa.load_checkpoint(os.path.join(out, "last.pt"))["iteration"]
+    assert last >= 40 and last % 20 == 0
+    again = start("--resume")  # the lock went with the interrupted process; the run continues from last.pt
+    try:
+        wait_for_rows(again, out, len(rows) + 10)
+        again.send_signal(signal.SIGINT)
+        assert again.wait(60) == 130
+    finally:
+        again.kill()
+    rows = log_iterations(out)
+    assert rows == list(range(1, len(rows) + 1)) and len(rows) > last + 10
+
+
+def test_resuming_with_another_phase_is_refused(runs, tmp_path):
+    out = str(tmp_path / "xe")
+    shutil.copytree(runs["xe"], out)
+    before = files_of(out)
+    p = cli("train", "--phase", "rl", "--out", out, "--resume", *runs["flags"])
+    assert_one_line_error(p)
+    assert "--phase xe run" in p.stderr
+    assert files_of(out) == before
+
+
+def test_non_finite_numbers_are_refused_and_never_saved(runs, tmp_path, capsys):
+    run = str(tmp_path / "xe")
+    shutil.copytree(runs["xe"], run)
+    before = files_of(run)
+    p = cli("train", "--phase", "xe", "--out", run, "--resume", *runs["flags"], "--lr", "inf")
+    assert_one_line_error(p)
+    assert "--lr inf: not a finite number" in p.stderr and files_of(run) == before
+    out = tmp_path / "inf"
+    for flags, says in ((["--lr", "1e39"], "--lr 1e+39: not a finite number"),
+                        (["--lr", "2"], "--lr 2.0 is out of range"),
+                        (["--reward-loss-weight", "nan"], "--reward-loss-weight nan: not a finite number")):
+        assert says in main_error(rpa.main, ["train", "--phase", "rl", "--out", out, *runs["flags"], *flags], capsys)
+        assert not out.exists()
+    # A loss weight that overflows the environment model's loss in float32: stopped before anything is saved.
+    out = tmp_path / "envmodel"
+    p = cli("train", "--phase", "envmodel", "--out", out, *runs["flags"], "--reward-loss-weight", "3.4e38")
+    assert_one_line_error(p)
+    assert "iteration 1: non-finite loss" in p.stderr and "loss=inf" in p.stderr
+    assert sorted(os.listdir(out)) == [".lock", "log.jsonl"] and (out / "log.jsonl").read_text() == ""
+
+
+def test_non_finite_weights_after_a_step_are_never_saved(synth_dir, tmp_path, monkeypatch):
+    real_step, steps = torch.optim.Adam.step, []
+
+    def step(self, *args, **kw):
+        out = real_step(self, *args, **kw)
+        steps.append(1)
+        if len(steps) == 5:  # the fifth iteration's step leaves one weight infinite
+            self.param_groups[0]["params"][0].data[0].fill_(float("inf"))
+        return out
+
+    monkeypatch.setattr(torch.optim.Adam, "step", step)
+    with pytest.raises(E.DataError, match="iteration 5: the optimizer step left 1 weight tensor"):
+        run_phase(smoke(synth_dir), "xe", str(tmp_path / "xe"))
+    assert rpa.load_checkpoint(str(tmp_path / "xe" / "last.pt"))["iteration"] == 4  # loads: every weight finite
+
+
+def test_a_torn_last_log_line_is_dropped_on_resume_and_a_damaged_one_refused(runs, tmp_path, capsys):
+    out = str(tmp_path / "xe")
+    shutil.copytree(runs["xe"], out)
+    log = os.path.join(out, "log.jsonl")
+    with open(log) as f:
+        good = f.read()
+    with open(log, "a") as f:
+        f.write('{"iteration": 5, "xe": 1.2')  # a kill in the middle of a row
+    assert rpa.main(["train", "--phase", "xe", "--out", out, "--resume", *runs["flags"]]) == 0
+    with open(log) as f:
+        assert f.read() == good
+    with open(log, "w") as f:
+        f.write(good.replace("\n", "\nnot a row\n", 1))
+    before = files_of(out)
+    assert "line 2, is not a row" in main_error(rpa.main, ["train", "--phase", "xe", "--out", out, "--resume",
+                                                           *runs["flags"]], capsys)
+    assert files_of(out) == before
+
+
+def test_two_checkpoints_that_would_write_the_same_file_are_refused(runs, tmp_path, capsys):
+    other = tmp_path / "elsewhere" / "xe"
+    shutil.copytree(runs["xe"], str(other))
+    line = main_error(rpa.main, ["eval", os.path.join(runs["xe"], "last.pt"), str(other / "last.pt"), "--data-dir",
+                                 runs["data"], "--out-dir", tmp_path / "eval"], capsys)
+    assert "would write" in line and not (tmp_path / "eval").exists()
+    main_error(rpa.main, ["eval", os.path.join(runs["xe"], "last.pt"), "--out", tmp_path / "a.json", "--out-dir",
+                          tmp_path / "eval"], capsys)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# One line and exit 2, never a traceback
+
+
+def edited_checkpoint(runs, tmp_path, edit):
+    ckpt = torch.load(os.path.join(runs["xe"], "last.pt"), weights_only=True)
+    edit(ckpt)
+    path = str(tmp_path / "edited.pt")
+    torch.save(ckpt, path)
+    return path
+
+
+@pytest.mark.parametrize("edit, says", [
+    (lambda c: c.pop("config"), "its config is missing"),
+    (lambda c: c["config"].update(hidden="16"), "config field hidden is '16', not an int"),
+    (lambda c: c["config"].update(share_lookahead=1), "config field share_lookahead is 1, not a bool"),
+    (lambda c: c["config"].update(colour="red"), "unknown field 'colour'"),
+    (lambda c: c["config"].update(lr=float("nan")), "config is invalid: --lr nan"),
+    (lambda c: c["config"].update(hidden=32), "does not fit this config: size mismatch"),
+    (lambda c: c.update(vocab="walk the hall"), "its vocab is missing"),
+    (lambda c: c.update(phase="dance"), "no phase"),
+    (lambda c: c["model"]["policy.head.2.weight"].fill_(float("nan")), "hold NaN or infinite values"),
+    (lambda c: c["model"].update(extra=torch.ones(1)), "does not fit this config: Unexpected key"),
+])
+def test_a_checkpoint_that_is_not_what_it_claims_is_refused(edit, says, runs, tmp_path, capsys):
+    path = edited_checkpoint(runs, tmp_path, edit)
+    assert says in main_error(rpa.main, ["eval", path, "--data-dir", runs["data"]], capsys)
+
+
+def test_an_empty_or_huge_checkpoint_is_refused(runs, tmp_path, capsys):
+    empty = tmp_path / "empty.pt"
+    empty.write_bytes(b"")
+    assert "it is empty, truncated" in main_error(rpa.main, ["eval", empty, "--data-dir", runs["data"]], capsys)
+    huge = tmp_path / "huge.pt"
+    with open(huge, "wb") as f:
+        f.truncate(E.MAX_MODEL_BYTES + 1)  # sparse: no disk used, nothing read
+    assert "far larger" in main_error(rpa.main, ["export", huge, tmp_path / "x.npz"], capsys)
+    assert not (tmp_path / "x.npz").exists()
+
+
+def test_a_pickled_checkpoint_gets_one_clean_line_and_no_blank_line(tmp_path, monkeypatch):
+    monkeypatch.setenv("EVIL_MARK", str(tmp_path / "executed"))
+    path = str(tmp_path / "evil.pt")
+    torch.save({"phase": "xe", "model": {}, "payload": Evil()}, path)
+    p = cli("eval", path)
+    assert p.returncode == 2 and not (tmp_path / "executed").exists()
+    assert p.stderr == "error: checkpoint %s cannot be loaded safely: it is damaged or holds pickled Python objects " \
+                       "(refused, none of it run)\n" % path
+
+
+@pytest.mark.parametrize("cmd, says", [
+    (["eval", "CKPT", "--batch", "0"], "--batch: 0 is out of range"),
+    (["eval", "CKPT", "--limit", "-1"], "--limit: -1 is out of range"),
+    (["bench", "--iters", "0"], "--iters: 0 is out of range"),
+    (["train", "--phase", "xe", "--out", "OUT", "--seed", "-1"], "--seed -1 is out of range"),
+    (["train", "--phase", "xe", "--out", "OUT", "--seed", str(2 ** 40)], "--seed %d is out of range" % 2 ** 40),
+    (["train", "--phase", "xe", "--out", "OUT", "--env-dropout", "1"], "--env-dropout 1.0 is out of range"),
+    (["train", "--phase", "xe", "--out", "OUT", "--gamma", "inf"], "--gamma inf: not a finite number"),
+])
+def test_numeric_options_out_of_range_rpa(cmd, says, runs, tmp_path, capsys):
+    cmd = [os.path.join(runs["xe"], "last.pt") if a == "CKPT" else tmp_path / "run" if a == "OUT" else a for a in cmd]
+    assert says in main_error(rpa.main, [*cmd, "--data-dir", runs["data"]], capsys)
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("cmd, says", [
+    (["eval", "--seed", "-1"], "--seed: -1 is out of range"),
+    (["eval", "--seed", str(2 ** 40)], "is out of range"),
+    (["eval", "--max-steps", "0"], "--max-steps: 0 is out of range"),
+    (["teacher", "--cap", "-5"], "--cap: -5 is out of range"),
+    (["bench", "--seconds", "-1"], "--seconds: -1 is out of range"),
+    (["bench", "--seconds", "nan"], "--seconds: nan is out of range"),
+])
+def test_numeric_options_out_of_range_env_r2r(cmd, says, runs, capsys):
+    assert says in main_error(E.main, ["--data-dir", runs["data"], *cmd], capsys)
+
+
+def test_numeric_options_out_of_range_infer_numpy(runs, capsys):
+    assert "--limit: -1 is out of range" in main_error(N.main, [runs["npz"], "--limit", "-1"], capsys)
+    assert "--batch: 0 is out of range" in main_error(N.main, [runs["npz"], "--batch", "0"], capsys)
+
+
+UNWRITABLE = {"a directory": lambda t: t, "under a file": lambda t: t / "file.txt" / "x.json",
+              "a read-only place": lambda t: "/proc/rpa-test/x.json"}
+
+
+@pytest.mark.parametrize("where", list(UNWRITABLE))
+def test_an_output_that_cannot_be_written_is_refused_before_any_work(where, runs, tmp_path, capsys):
+    (tmp_path / "file.txt").write_text("a file")
+    bad = UNWRITABLE[where](tmp_path)
+    folder = tmp_path / "file.txt" if where == "a directory" else os.path.dirname(str(bad))  # for folder outputs
+    ckpt = os.path.join(runs["xe"], "last.pt")
+    data = ["--data-dir", runs["data"]]
+    for main, argv in ((rpa.main, ["export", ckpt, bad]), (rpa.main, ["eval", ckpt, "--out", bad, *data]),
+                       (rpa.main, ["eval", ckpt, "--out-dir", folder, *data]),
+                       (rpa.main, ["train", "--phase", "xe", "--out", folder, *runs["flags"]]),
+                       (N.main, [runs["npz"], "--out", bad, *data]), (E.main, [*data, "eval", "--out", bad]),
+                       (E.main, ["download", "--dest", folder, "--r2r-base", "http://127.0.0.1:9"])):
+        assert "cannot write" in main_error(main, argv, capsys), argv
+    assert (tmp_path / "file.txt").read_text() == "a file"
+
+
+def test_writes_that_fail_are_one_line_too(tmp_path, capsys):
+    """The writers' own answer, for what the check before the work cannot foresee (such as a full disk)."""
+    with pytest.raises(E.DataError, match="cannot write /proc/rpa-test/x.json"):
+        E.write_json("/proc/rpa-test/x.json", [])
+
+    def full(f):
+        raise OSError(28, "No space left on device")
+
+    with pytest.raises(E.DataError, match="No space left on device"):
+        E.atomic_save(str(tmp_path / "x.json"), full)
+    assert os.listdir(tmp_path) == []
+
+
+@pytest.mark.parametrize("edit, says", [
+    (lambda t: t[0].update(heading="north"), "item 0 is not an R2R task"),
+    (lambda t: t[1].update(instructions="walk"), "item 1 is not an R2R task"),
+    (lambda t: t[0].update(path="a0 a5"), "item 0 is not an R2R task"),
+    (lambda t: t[0].update(heading=float("nan")), "item 0 is not an R2R task"),
+])
+def test_task_files_with_fields_of_the_wrong_type_are_refused(edit, says, synth_dir, capsys):
+    path = os.path.join(synth_dir, "R2R_val_seen.json")
+    with open(path) as f:
+        tasks = json.load(f)
+    edit(tasks)
+    with open(path, "w") as f:
+        json.dump(tasks, f)
+    assert says in main_error(E.main, ["--data-dir", synth_dir, "eval", "--split", "val_seen"], capsys)
+
+
+@pytest.mark.parametrize("edit", [
+    lambda g: g[0]["pose"].__setitem__(3, "1.5"),
+    lambda g: g[0].update(pose=[0.0] * 15),
+    lambda g: g[1].update(visible=[1] * len(g)),
+    lambda g: g[2].update(included="yes"),
+])
+def test_graph_files_with_fields_of_the_wrong_type_are_refused(edit, synth_dir):
+    path = os.path.join(synth_dir, "connectivity", "synthA_connectivity.json")
+    with open(path) as f:
+        graph = json.load(f)
+    edit(graph)
+    with open(path, "w") as f:
+        json.dump(graph, f)
+    with pytest.raises(E.DataError, match="is not a connectivity graph"):
+        E.load(synth_dir, "val_seen")
+
+
+def test_absurd_files_are_refused_unread(runs, tmp_path, capsys):
+    deep = tmp_path / "deep.json"
+    deep.write_text("[" * 100000 + "]" * 100000)
+    assert "nested too deeply" in main_error(E.main, ["--data-dir", runs["data"], "score", deep, "--split", "val_seen"],
+                                             capsys)
+    big = tmp_path / "big.json"
+    with open(big, "wb") as f:
+        f.truncate(E.MAX_JSON_BYTES + 1)
+    assert "far larger" in main_error(E.main, ["--data-dir", runs["data"], "score", big, "--split", "val_seen"], capsys)
+    # An .npz whose array header claims terabytes that the file does not hold: refused before NumPy allocates it.
+    header = io.BytesIO()
+    np.lib.format.write_array_header_1_0(header, {"descr": "<f4", "fortran_order": False, "shape": (10 ** 12,)})
+    claim, name = tmp_path / "claims.npz", "encoder.embedding.weight.npy"
+    with zipfile.ZipFile(claim, "w") as z, zipfile.ZipFile(runs["npz"]) as export:
+        for n in export.namelist():
+            z.writestr(n, header.getvalue() + b"\0" * 64 if n == name else export.read(n))
+    assert "more than the file holds" in main_error(N.main, [claim, "--data-dir", runs["data"]], capsys)
+
+
+def test_resnet_features_that_are_not_finite_are_refused(synth_dir, tmp_path):
+    w, _, _ = E.load(synth_dir, "val_seen", features="none")
+    x = np.ones((E.N_VIEWS, 4), np.float32)
+    lines = []
+    for g, vp in enumerate(w.vp_ids):
+        f = x.copy()
+        f[0, 0] = np.nan if g == 3 else 1
+        lines.append("\t".join([w.scans[w.scan_of[g]], vp, "640", "480", "60",
+                                base64.b64encode(f.tobytes()).decode()]))
+    (tmp_path / "r.tsv").write_text("\n".join(lines) + "\n")
+    with pytest.raises(E.DataError, match="r.tsv:4: features that are not finite"):
+        E.load(synth_dir, "val_seen", features="resnet:%s" % (tmp_path / "r.tsv"))
+
+
+def test_output_piped_into_a_reader_that_has_gone_ends_quietly(runs):
+    for script, args in (("rpa.py", ["eval", os.path.join(runs["xe"], "last.pt"), "--data-dir", runs["data"]]),
+                         ("env_r2r.py", ["--data-dir", runs["data"], "eval", "--split", "val_seen"])):
+        p = subprocess.Popen([sys.executable, os.path.join(ROOT, script), *args], cwd=ROOT, stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
+        p.stdout.close()  # as `| head -0` does
+        err = p.stderr.read()
+        assert p.wait(60) == 141 and err == "", (script, err)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The feature cache and the permissions of written files
+
+
+def test_an_edited_graph_never_reuses_stale_features(synth_dir, tmp_path):
+    cache = str(tmp_path / "cache")
+    before = E.World(synth_dir, [conftest.SCAN_A], cache_dir=cache).feats
+    path = os.path.join(synth_dir, "connectivity", "synthA_connectivity.json")
+    with open(path) as f:
+        graph = json.load(f)
+    graph[2]["pose"][3] += 0.7  # a2 moves, the number of viewpoints stays
+    with open(path, "w") as f:
+        json.dump(graph, f)
+    world = E.World(synth_dir, [conftest.SCAN_A], cache_dir=cache)
+    np.testing.assert_array_equal(world.feats, E.geometry_features(*world.graph[conftest.SCAN_A]))
+    assert not np.array_equal(world.feats, before)
+    assert len(os.listdir(os.path.join(cache, "geometry-v%d" % E.GEOMETRY_VERSION))) == 2
+
+
+def test_written_files_follow_the_umask(runs, tmp_path):
+    old = os.umask(0o027)
+    try:
+        E.write_json(str(tmp_path / "r.json"), [])
+        rpa.save_checkpoint(str(tmp_path / "c.pt"), phase="xe", model={})
+        assert rpa.main(["export", os.path.join(runs["xe"], "last.pt"), str(tmp_path / "m.npz")]) == 0
+    finally:
+        os.umask(old)
+    for name in ("r.json", "c.pt", "m.npz"):
+        assert os.stat(tmp_path / name).st_mode & 0o777 == 0o640, name
