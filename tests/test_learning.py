@@ -3,7 +3,8 @@ the environment model and its losses, an RPA training step, the geometric featur
 README that need the data or train.sh (shortest paths on all 90 scans, the cpu preset's weight decay, a
 killed train.sh stage that resumes, ABLATION=1).
 
-Each test names, in its docstring, the planted bug it was seen to catch. The hand values are written out as the arithmetic they come from.
+Each test names, in its docstring, the planted bug it was seen to catch (docs/mutation.md lists them, with
+the mutation score). The hand values are written out as the arithmetic they come from.
 """
 import copy
 import dataclasses
@@ -84,7 +85,8 @@ R_DS = [[2 + G * (1 + G * (3 + G * 2)), 1.0, -0.5 + G * (1 + G * 0.5)],
 
 def test_the_four_returns_of_an_episode_that_ends_early():
     """Planted bugs caught: the success bonus on the last step of the batch instead of each episode's last
-    action; an ended episode's steps not masked; the global reward from the wrong end of the path."""
+    action; the global reward from the wrong end of the path; success at exactly 3 m; the mask divided by
+    instead of multiplied (mutants)."""
     roll = tiny_batch()
     cfg = rpa.make_config("smoke")
     got = lambda reward: rpa.returns(dataclasses.replace(cfg, reward=reward), roll["dist"], roll["active"])  # noqa: E731
@@ -139,6 +141,8 @@ def test_reinforce_with_its_baseline_and_the_w_sl_mix_by_hand():
                               - (1 - w) * adv * (torch.eye(6)[roll["actions"][t, i]] - p)) / n_t
     torch.testing.assert_close(roll["logits"].grad, want, rtol=1e-5, atol=1e-6)
 
+    one = {k: v[:, :1] if k != "dist" else v[:, :1] for k, v in tiny_batch().items()}  # episode 0 alone
+    assert rpa.losses(cfg, one, 1, rl=True)[1]["reward"] == pytest.approx(R_DS[0][0], rel=1e-6)
     xe_only, terms = rpa.losses(cfg, tiny_batch(), 1, rl=False)  # the xe phase: the supervised term alone
     assert xe_only.item() == pytest.approx(xe, rel=1e-6) and set(terms) == {"xe"}
     assert rpa.losses(cfg, tiny_batch(), 0, rl=True)[0].item() == pytest.approx(xe, rel=1e-6)  # w_SL(0) = 1
@@ -287,6 +291,27 @@ def test_rollout_ends_at_max_steps_and_greedy_takes_the_argmax(synth):
     assert len(roll["dist"]) == 4 and len(set(roll["actions"].flatten().tolist())) > 1
 
 
+def test_sample_mode_samples_and_greedy_does_not(synth):
+    """With the last layer at zero every allowed action is equally likely: sampling (the rl and rpa phases)
+    takes several different actions, greedy always the first. Planted bug caught: the sample mode falling
+    through to the argmax."""
+    d, world, eps, vocab = synth
+    cfg = smoke(d, max_steps=8)
+    model = agent(vocab, cfg).eval()
+    with torch.no_grad():
+        model.policy.head[2].weight.zero_()
+        model.policy.head[2].bias.zero_()
+    acts = {}
+    for mode in ("sample", "greedy"):
+        env = E.R2RBatch(world, eps["val_seen"], 9, max_steps=cfg.max_steps)
+        torch.manual_seed(0)
+        with torch.no_grad():
+            roll = rpa.rollout(model, env, env.reset(np.arange(9)), mode, CPU)
+        acts[mode] = roll["actions"][roll["active"] > 0]
+    assert len(set(acts["sample"].tolist())) >= 4
+    assert set(acts["greedy"].tolist()) == {E.LEFT}
+
+
 @pytest.mark.parametrize("kind", ["model_free", "rpa"])
 def test_the_policy_feature_drops_out_in_training_only(kind, synth):
     """Dropout on [h_t; c_t] (cfg.dropout) before the head or the action predictor, on in train(), off in
@@ -409,7 +434,8 @@ def test_environment_model_forward_and_losses_by_hand(residual):
 def test_randomized_teacher_transitions(synth):
     """(s_t, a_t, s_{t+1}, r_t) of the running episodes, r_t = D(s_t) - D(s_{t+1}); p_human = 1 is the
     teacher, p_human = 0 uniform random actions. Planted bugs caught: ended episodes' steps kept; the
-    reward's sign; s_{t+1} taken before the step; random actions that leave out one of the six."""
+    reward's sign; s_{t+1} taken before the step; random actions that leave out one of the six; one coin
+    for the whole batch instead of one per episode."""
     d, world, eps, vocab = synth
     cfg = smoke(d, p_human=1.0, max_steps=20)
     env = E.R2RBatch(world, eps["val_seen"], 9, max_steps=cfg.max_steps)
@@ -431,6 +457,11 @@ def test_randomized_teacher_transitions(synth):
     _, A0, _, _ = rpa.transitions(dataclasses.replace(cfg, p_human=0.0, max_steps=5), big, big.reset(),
                                   np.random.default_rng(1))
     assert set(A0.tolist()) == set(range(E.N_ACTIONS))  # uniform over the six (A0 holds ~150 actions)
+    # p_human = 0.5: a coin per episode, not one per step (then a whole step follows the teacher, or none of it)
+    obs = big.reset()
+    first = obs["teacher"].copy()
+    _, A5, _, _ = rpa.transitions(dataclasses.replace(cfg, p_human=0.5, max_steps=3), big, obs, np.random.default_rng(2))
+    assert 0.35 < (A5[:64] == first).mean() < 0.9  # about 0.5 + 0.5 / 6 of the 64 first actions
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -574,6 +605,69 @@ def test_geometric_feature_blocks_by_hand():
     assert f[0, 18, 24] == 1 and f[0, 18, 25] == pytest.approx(min(d[3] / 5, 1))
     assert f[0, 18, 26] == pytest.approx((20 / 40 + 1) / 2)
     assert f[4].sum() > 0 and (f[4, :, 0:32] == 0).all()  # v4 has no neighbour: no navigable, no forward target
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The teacher's thresholds and the metrics, by hand
+
+
+class OneHop:
+    """A stand-in World for teacher_action: viewpoint 0 at the origin, each goal adjacent to it."""
+
+    def __init__(self, *targets):
+        self.pos = np.array([[0.0, 0.0, 0.0]] + [list(t) for t in targets])
+
+    def next_hop(self, vp, goal):
+        return goal
+
+
+def test_teacher_thresholds_by_hand():
+    """Turn while the next hop is more than 30 degrees off, tilt while it is more than 30 degrees up or down
+    (unless the camera is already at the top or the bottom), elevations from the horizontal distance.
+    Planted bugs caught: thresholds of 25.7 degrees (pi / 7); tilting up at the top or down at the bottom;
+    the elevation from the wrong coordinates; actions not int64."""
+    def at(h, dxy, elev):
+        r = math.radians(h)
+        return (dxy * math.sin(r), dxy * math.cos(r), dxy * math.tan(math.radians(elev)))
+    w = OneHop(at(28, 2, 0), at(-28, 2, 0), at(0, 2, 28), at(0, 2, -28), at(0, 2, 65), at(0, 2, -65), at(0, 2, 35),
+               (1.97, 0.35, 0.9), (0.35, 1.97, 1.0))
+    level, up, down = 12, 24, 0  # heading 0 at the three camera elevations; view 15 looks at heading 90
+    cases = [(1, level, E.FORWARD), (2, level, E.FORWARD), (3, level, E.FORWARD), (4, level, E.FORWARD),
+             (5, up, E.FORWARD), (6, down, E.FORWARD), (7, level, E.UP), (7, up, E.FORWARD), (6, level, E.DOWN),
+             (8, 15, E.FORWARD),  # 10 degrees right of heading 90, 24 degrees up (0.9 m over 2 m)
+             (9, level, E.FORWARD)]  # 10 degrees right of heading 0, 26.6 degrees up (1 m over 2 m)
+    got = E.teacher_action(w, np.zeros(len(cases), np.int64), np.array([v for _, v, _ in cases]),
+                           np.array([g for g, _, _ in cases]))
+    assert got.dtype == np.int64 and got.tolist() == [a for _, _, a in cases]
+
+
+def test_dtw_by_hand():
+    """Planted bugs caught: the horizontal move left out or taken from two columns back; the recursion
+    starting at row or column 0; the start cell moved."""
+    assert E.dtw(np.array([[1.0, 2.0, 3.0]])) == 6.0  # one predicted point against three: every cell
+    assert E.dtw(np.array([[1.0, 2.0, 3.0], [4.0, 1.0, 1.0]])) == 3.0  # (0,0) (1,1) (1,2): 1 + 1 + 1
+    assert E.dtw(np.array([[9.0, 0.0], [0.0, 9.0]])) == 18.0  # both corners are forced
+
+
+def test_score_and_path_metrics_by_hand(synth):
+    """Planted bugs caught: the oracle error measured to another viewpoint than the goal; turns in place
+    not removed for nDTW; SPL and CLS wrong on paths of at most 1 m; the per-episode list without
+    instr_id; a two-viewpoint path refused."""
+    d, world, eps, vocab = synth
+    g = {v: world.vp(conftest.SCAN_A, v) for v in ("a0", "a1", "a2", "a3", "a7")}
+    m = E.path_metrics([g["a7"], g["a3"], g["a7"]], [g["a7"], g["a3"], g["a0"], g["a1"]], world.distance)
+    assert m["OSR"] == 0.0 and m["NE"] == pytest.approx(7.0)  # a3 is on the path, but 5 m from the goal a1
+    turned = E.path_metrics([g["a0"], g["a1"], g["a1"], g["a2"]], [g["a0"], g["a2"]], world.distance)
+    assert turned == E.path_metrics([g["a0"], g["a1"], g["a2"]], [g["a0"], g["a2"]], world.distance)
+    line = lambda a, b: np.abs(np.asarray(a) - np.asarray(b)) * 0.5  # noqa: E731  (points 0.5 m apart)
+    m = E.path_metrics([0, 1, 2], [0, 1], line)  # TL 1 m, shortest 0.5 m, success
+    assert m["SR"] == 1.0 and m["SPL"] == pytest.approx(0.5) and m["CLS"] == pytest.approx(0.5 * 1.0)
+    env = E.R2RBatch(world, eps["train"], len(eps["train"]))
+    results = E.run_agent(env, "stop", np.arange(len(eps["train"])))
+    assert min(len(p) for p in eps["train"].paths) == 2  # train holds a path of two viewpoints
+    means, per = E.score(world, eps["train"], results)
+    assert [x["instr_id"] for x in per] == [r["instr_id"] for r in results]
+    assert means["SR"] == pytest.approx(3 / 12)  # stopping at once succeeds on a0 -> a2 (2 m) only
 
 
 # ----------------------------------------------------------------------------------------------------------
