@@ -167,3 +167,13 @@ def pytest_runtest_makereport(item, call):
         why, fail = real_data_problem()
         if why and fail:
             rep.outcome, rep.longrepr = "failed", "Failed: %s" % why
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """Small batches on a shared 2-core machine: one torch thread is several times faster than two that spin."""
+    import torch
+    saved = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(saved)

@@ -32,13 +32,7 @@ NO_TORCH = ("import sys, runpy; sys.modules['torch'] = None; sys.argv = sys.argv
             "runpy.run_path(sys.argv[0], run_name='__main__')")
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    """Small batches on a shared 2-core machine: one torch thread is several times faster than two that spin."""
-    saved = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(saved)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def make(variant, vocab, feature_dim, path):

@@ -31,12 +31,7 @@ G = 0.95  # gamma of every preset
 L4, L2, L1 = math.log(0.4), math.log(0.2), math.log(0.1)  # log-probabilities of the tiny batch
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    saved = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(saved)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
