@@ -5,7 +5,6 @@
     OMP_NUM_THREADS=1 python bench_infer.py   # the same with one thread each (torch and OpenBLAS read it)
     python bench_infer.py --parity   # every episode of val_seen and val_unseen, one smoke RPA model with
                                      # random weights: same actions, identical metrics, max logit difference
-    python bench_infer.py --parity --separate   # the same with separate look-ahead weights
 
 The last line printed is one JSON object. Needs torch (this file, not infer_numpy.py) and $R2R_DATA.
 Shape legend as rpa.py: B batch, T steps, A actions.
@@ -45,15 +44,14 @@ sys.exit(code)
 """
 
 
-def random_agent(vocab, feature_dim, preset="smoke", phase="rpa", share=True, seed=0, spread=1.0, stop_bias=0.0,
-                 **overrides):
+def random_agent(vocab, feature_dim, preset="smoke", phase="rpa", seed=0, spread=1.0, stop_bias=0.0, **overrides):
     """An agent with torch's default initialisation under seed, and its checkpoint dict for rpa.export.
 
     spread scales every weight matrix and stop_bias is added to the final layer's stop logit, so that a
     random agent's logits differ between episodes and some episodes stop early (default init acts nearly
     the same everywhere, which would make a weak parity test). overrides: other Config fields.
     """
-    cfg = rpa.make_config(preset, share_lookahead=share, **overrides)
+    cfg = rpa.make_config(preset, **overrides)
     torch.manual_seed(seed)
     model = rpa.Agent(len(vocab), feature_dim, cfg, rpa=phase == "rpa").eval()
     with torch.no_grad():
@@ -108,10 +106,10 @@ def compare(model, params, meta, world, episodes, batch_size=100, idx=None):
     return pairs, summary
 
 
-def parity(data_dir, seed=2, share=True):
+def parity(data_dir, seed=2):
     """The full-split check: one smoke RPA model, random weights, every episode of val_seen and val_unseen."""
     world, eps, vocab = rpa.load_splits(rpa.make_config("smoke", data_dir=data_dir or ""), ["val_seen", "val_unseen"])
-    model, ckpt = random_agent(vocab, world.feature_dim, "smoke", "rpa", share, seed, spread=3.0, stop_bias=1.0)
+    model, ckpt = random_agent(vocab, world.feature_dim, "smoke", "rpa", seed, spread=3.0, stop_bias=1.0)
     with tempfile.TemporaryDirectory() as d:
         params, meta = exported(ckpt, os.path.join(d, "model.npz"))
     out = {}
@@ -137,13 +135,13 @@ def speed(data_dir, split="val_unseen", batch=100, seed=0):
     cfg = rpa.make_config("cpu", data_dir=data_dir or "")
     world, eps, vocab = rpa.load_splits(cfg, [split])
     ep = eps[split]
-    model, ckpt = random_agent(vocab, world.feature_dim, "cpu", "rpa", True, seed)
+    model, ckpt = random_agent(vocab, world.feature_dim, "cpu", "rpa", seed)
     tmp = tempfile.mkdtemp()
     path = os.path.join(tmp, "rpa_cpu.npz")
     params, meta = exported(ckpt, path)
     env = E.R2RBatch(world, ep, batch, max_steps=cfg.max_steps)
     times, per_batch = {"torch": 0.0, "numpy": 0.0}, []  # per_batch: torch seconds / numpy seconds of each batch
-    results = {"torch": [], "numpy": []}
+    results, running = {"torch": [], "numpy": []}, []
 
     def run(side, b):
         t0 = time.perf_counter()
@@ -155,6 +153,7 @@ def speed(data_dir, split="val_unseen", batch=100, seed=0):
             N.rollout(params, meta["config"], env, obs)
         results[side] += env.trajectories()
         times[side] += time.perf_counter() - t0
+        running.append((np.sum(env.active), np.size(env.active)))  # rows of episodes still running, rows computed
 
     for k, s in enumerate(range(0, len(ep), batch)):
         b = np.arange(s, min(s + batch, len(ep)))
@@ -183,13 +182,15 @@ def speed(data_dir, split="val_unseen", batch=100, seed=0):
            "torch_eps": round(eps_s["torch"], 2), "numpy_eps": round(eps_s["numpy"], 2),
            "ratio": round(eps_s["numpy"] / eps_s["torch"], 3),
            "batch_ratio_min_median_max": [round(float(f(per_batch)), 2) for f in (np.min, np.median, np.max)],
-           "same_results": results["torch"] == results["numpy"],
+           "same_results": results["torch"] == results["numpy"], "running_rows": round(float(np.divide(*np.sum(running, 0))), 3),
            "cli_seconds": round(cli_s, 1), "cli_same_metrics": json.loads(cli.stdout.splitlines()[-1]) == m_torch,
            "numpy_peak_rss_mb": round(peak_mb, 1)}
     print("%s, %d episodes, batch %d, RPA model of the cpu preset (random weights):" % (split, len(ep), batch))
     print("  PyTorch (CPU, %d threads)  %.2f episodes/s" % (out["torch_threads"], out["torch_eps"]))
     print("  NumPy (BLAS threads: %s)   %.2f episodes/s  (%.2fx PyTorch; per batch min / median / max %s)"
           % (blas, out["numpy_eps"], out["ratio"], " / ".join(map(str, out["batch_ratio_min_median_max"]))))
+    print("  same trajectories: %s; episodes still running in %.0f %% of the rows a step computes"
+          % (out["same_results"], 100 * out["running_rows"]))
     print("  NumPy CLI alone: %.1f s, peak resident memory %.0f MB; metrics identical to PyTorch's: %s"
           % (cli_s, peak_mb, out["cli_same_metrics"]))
     os.unlink(path)
@@ -200,15 +201,14 @@ def speed(data_dir, split="val_unseen", batch=100, seed=0):
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--parity", action="store_true", help="full-split parity instead of speed")
-    p.add_argument("--separate", action="store_true", help="parity: separate look-ahead weights (share_lookahead false)")
     p.add_argument("--split", default="val_unseen", help="speed: the split")
     p.add_argument("--batch", type=int, default=100)
-    p.add_argument("--seed", type=int, default=None, help="the random weights' seed (parity 2, with --separate 0; speed 0)")
+    p.add_argument("--seed", type=int, default=None, help="the random weights' seed (parity 2, speed 0)")
     p.add_argument("--data-dir", default="")
     args = p.parse_args(argv)
     try:
         if args.parity:
-            out = parity(args.data_dir, (0 if args.separate else 2) if args.seed is None else args.seed, not args.separate)
+            out = parity(args.data_dir, 2 if args.seed is None else args.seed)
         else:
             out = speed(args.data_dir, args.split, args.batch, 0 if args.seed is None else args.seed)
     except E.DataError as err:

@@ -1,17 +1,24 @@
-"""A compact Room-to-Room simulator on the Matterport3D connectivity graphs (NumPy only; SciPy optional).
+"""A compact Room-to-Room graph simulator on the Matterport3D connectivity graphs (NumPy only; SciPy optional).
 
 It reproduces the Matterport3D simulator's discretized-view mode, the one the RPA paper and the original
 R2R baseline use: 12 headings x 3 elevations per viewpoint, six low-level actions, and "forward" moving to
 navigable location 1 (the adjacent viewpoint nearest the centre of the view).
 
+The simulator comes first: the graph and the World that holds every loaded scan, the state (a viewpoint and
+one of its views), navigable locations, actions, the teacher, episodes, the batched environment R2RBatch
+and the metrics. Everything that does not change is tabulated once per World, so that a step of the whole
+batch is a few gathers. The tooling follows: files, the feature cache, the ResNet TSV reader, baseline
+agents and teacher statistics, download, bench and the command line.
+
 Legend for shape comments (shared with rpa.py and infer_numpy.py):
-  B batch, L instruction tokens, F state features, G viewpoints of all loaded scans, N viewpoints of one
-  scan, V = 36 discrete views of a viewpoint, T steps.
+  B batch, L instruction tokens, F state features, A = 6 actions, G viewpoints of all loaded scans, N
+  viewpoints of one scan, V = 36 discrete views of a viewpoint, K directed edges of all loaded scans,
+  E episodes, T steps.
 
     python env_r2r.py eval --agent shortest --split val_unseen
     python env_r2r.py score results.json --split val_unseen
     python env_r2r.py teacher --split train
-    python env_r2r.py bench
+    python env_r2r.py bench [--against DIR]
     python env_r2r.py features
     python env_r2r.py download --dest data/r2r
 """
@@ -63,137 +70,35 @@ class DataError(Exception):
     """A user's mistake (missing data, bad file, bad argument): the CLIs print it on one line, exit 2."""
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Data directory, tasks, tokenizer
-
-
-def resolve_data_dir(data_dir=None):
-    """--data-dir, else $R2R_DATA, else ./data/r2r; the first that holds the connectivity graphs."""
-    tried = [d for d in (data_dir, os.environ.get("R2R_DATA"), os.path.join("data", "r2r")) if d]
-    for d in tried:
-        if os.path.isfile(os.path.join(d, "connectivity", "scans.txt")):
-            return d
-        if d == data_dir:
-            break  # an explicit --data-dir that is wrong is an error, not a hint to look elsewhere
-    raise DataError("no R2R data in %s; fetch it with: python env_r2r.py download --dest data/r2r"
-                    % " or ".join(tried))
-
-
-def load_tasks(data_dir, splits):
-    """The task items of one or more splits ("train" or "train,val_seen"), one per path."""
-    items = []
-    for split in splits.split(",") if isinstance(splits, str) else splits:
-        if split not in SPLITS:
-            raise DataError("unknown split %r; choose from %s" % (split, ", ".join(SPLITS)))
-        path = os.path.join(data_dir, "R2R_%s.json" % split)
-        if not os.path.isfile(path):
-            raise DataError("missing %s; fetch it with: python env_r2r.py download" % path)
-        split_items = read_task_file(path)
-        if not split_items:
-            raise DataError("%s holds no tasks: the split %s is empty" % (path, split))
-        items += split_items
-    return items
-
-
-TASK_KEYS = ("scan", "path_id", "path", "heading", "instructions")
-
-
-def check_size(path, limit):
-    """Refuse a file far larger than any real one before reading it whole."""
-    size = os.path.getsize(path)
-    if size > limit:
-        raise DataError("%s is %.1f GB, far larger than any file of this kind (at most %.2f GB); refused unread"
-                        % (path, size / 1e9, limit / 1e9))
-
-
-def read_json(path):
-    """A JSON file's content; a file that is too large, unreadable or not JSON is a DataError naming it."""
-    try:
-        check_size(path, MAX_JSON_BYTES)
-        with open(path) as f:
-            return json.load(f)
-    except OSError as e:
-        raise DataError("cannot read %s: %s" % (path, e.strerror or e)) from None
-    except ValueError as e:
-        raise DataError("%s is not valid JSON: %s" % (path, e)) from None
-    except RecursionError:
-        raise DataError("%s is nested too deeply to be a file of this project; refused" % path) from None
-
-
-def read_task_file(path):
-    items = read_json(path)
-    check_tasks(items, path)
-    return items
-
-
-def is_number(x):
-    """A finite JSON number (not a boolean)."""
-    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
-
-
-def is_list_of(x, kind):
-    return isinstance(x, list) and all(isinstance(v, kind) for v in x)
-
-
-def is_task(t):
-    return (isinstance(t, dict) and all(key in t for key in TASK_KEYS) and isinstance(t["scan"], str)
-            and isinstance(t["path_id"], (int, str)) and not isinstance(t["path_id"], bool)
-            and is_list_of(t["path"], str) and len(t["path"]) > 0 and is_number(t["heading"])
-            and is_list_of(t["instructions"], str))
-
-
-def check_tasks(items, where):
-    """Raise DataError unless items is a list of R2R task items: scan (string), path_id, path (viewpoint ids),
-    heading (a number), instructions (strings)."""
-    bad = next((k for k, t in enumerate(items) if not is_task(t)), None) if isinstance(items, list) else 0
-    if bad is not None:
-        raise DataError("%s: item %d is not an R2R task (needs scan, path_id, path: a list of viewpoint ids, "
-                        "heading: a number, instructions: a list of strings)" % (where, bad))
-
-
-_SPLIT_RE = re.compile(r"(\W+)")
-
-
-def tokenize(sentence):
-    """The original R2R tokenizer: split on non-alphanumerics, lowercase, punctuation as tokens.
-
-    As the original: a run of punctuation is split into characters ("!?" -> "!", "?") unless it is only
-    full stops ("..." stays one token) or holds other characters, such as the space in ". ,".
-    """
-    toks = []
-    for word in [s.strip().lower() for s in _SPLIT_RE.split(sentence.strip()) if len(s.strip()) > 0]:
-        if all(c in string.punctuation for c in word) and not all(c == "." for c in word):
-            toks += list(word)
-        else:
-            toks.append(word)
-    return toks
-
-
-BASE_VOCAB = ("<PAD>", "<UNK>", "<EOS>")
-PAD, UNK, EOS = range(3)
-
-
-def build_vocab(tasks, min_count=5):
-    """Vocabulary of the train instructions: words seen at least min_count times, most frequent first."""
-    count = collections.Counter(w for t in tasks for s in t["instructions"] for w in tokenize(s))
-    return list(BASE_VOCAB) + [w for w, n in count.most_common() if n >= min_count]
-
-
-def encode(sentence, word_to_index, max_len=MAX_INSTR_LEN):
-    """Token ids of the reversed sentence, cut to max_len - 1, then <EOS>: at most max_len ids.
-
-    The sentence is reversed as in the original R2R baseline (the seq2seq trick of feeding the source
-    backwards, so the encoder's last state is near the instruction's first words). Our attention decoder
-    does not need it, but the paper builds on that code, so we keep it; the cut keeps the instruction's end.
-    The original appends <EOS> before cutting, so its longest instructions (80 or more tokens, 0.6 % of
-    train) lose the <EOS>; here every instruction ends with one.
-    """
-    ids = [word_to_index.get(w, UNK) for w in tokenize(sentence)[::-1]][: max_len - 1]
-    return ids + [EOS]
+# ==========================================================================================================
+# The simulator
+# ==========================================================================================================
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Graphs: shortest paths per scan
+# Graph: the included viewpoints of a scan, undirected edges, shortest paths
+
+
+def all_scans(data_dir):
+    """The scan ids that connectivity/scans.txt lists (90 for the full data): World(d, all_scans(d))."""
+    with open(os.path.join(data_dir, "connectivity", "scans.txt")) as f:
+        return f.read().split()
+
+
+def read_connectivity(data_dir, scan):
+    path = os.path.join(data_dir, "connectivity", "%s_connectivity.json" % scan)
+    if not os.path.isfile(path):
+        raise DataError("unknown scan %r: no %s" % (scan, path))
+    data = read_json(path)
+    check_connectivity(data, path)
+    inc = np.array([x["included"] for x in data], dtype=bool)
+    ids = [x["image_id"] for x, i in zip(data, inc) if i]
+    pos = np.array([[x["pose"][3], x["pose"][7], x["pose"][11]] for x, i in zip(data, inc) if i], dtype=np.float64)
+    adj = np.array([x["unobstructed"] for x in data], dtype=bool)[np.ix_(inc, inc)]
+    vis = np.array([x["visible"] for x in data], dtype=bool)[np.ix_(inc, inc)]
+    adj = adj | adj.T  # undirected, as the R2R code builds its networkx graph
+    np.fill_diagonal(adj, False)
+    return ids, pos, adj, vis
 
 
 def shortest_paths(weights, use_scipy=True):
@@ -225,6 +130,102 @@ def shortest_paths(weights, use_scipy=True):
     return dist, nxt.astype(np.int64)
 
 
+# ----------------------------------------------------------------------------------------------------------
+# World: every loaded scan in one global index space, so that step() is a lookup over the batch
+
+
+class World:
+    """The graphs, shortest paths, forward targets, state features and step tables of a set of scans.
+
+    Viewpoints of all scans share one global index g, and a state (viewpoint, view) one index
+    s = g * V + view. Per-scan (N, N) matrices are stored flat, so that a distance or next hop of a batch
+    is one gather: flat[pair_off[scan] + i * n + j]. The teacher's action depends only on the edge to the
+    next hop and the view, so it is tabulated once per directed edge and view.
+    """
+
+    def __init__(self, data_dir, scans, features="geometry", use_scipy=True, cache_dir=None, log=None):
+        self.data_dir, self.features = data_dir, features
+        self.scans = sorted(set(scans))
+        self.scan_index = {s: k for k, s in enumerate(self.scans)}
+        ids, pos, scan_of, local, dist, nxt, hop, fwd, adj_flat, src, dst = [], [], [], [], [], [], [], [], [], [], []
+        n_of, off, poff = [], [], []
+        self.graph = {}  # scan -> (pos (N, 3), adj (N, N), vis (N, N)) for features and plots
+        g = p = e = 0
+        for k, scan in enumerate(self.scans):
+            vids, xyz, adj, vis = read_connectivity(data_dir, scan)
+            n = len(vids)
+            w = np.where(adj, np.linalg.norm(xyz[:, None] - xyz[None], axis=-1), np.inf)
+            d, x = shortest_paths(w, use_scipy)
+            f, _ = forward_targets(xyz, adj)
+            self.graph[scan] = (xyz, adj, vis)
+            ids += vids
+            pos.append(xyz)
+            scan_of.append(np.full(n, k))
+            local.append(np.arange(n))
+            dist.append(d.ravel())
+            nxt.append(np.where(x >= 0, x + g, -1).ravel())
+            i, j = np.nonzero(adj)  # the directed edges, numbered from 1: hop 0 is "no move"
+            edge_id = np.zeros((n, n), np.int64)
+            edge_id[i, j] = e + 1 + np.arange(len(i))
+            hop.append(np.where(x >= 0, edge_id[np.arange(n)[:, None], x], 0).ravel())
+            src.append(i + g)
+            dst.append(j + g)
+            fwd.append(np.where(f >= 0, f + g, -1))
+            adj_flat.append(adj.ravel())
+            n_of.append(n)
+            off.append(g)
+            poff.append(p)
+            g += n
+            p += n * n
+            e += len(i)
+        self.vp_ids = ids
+        self.index = {(self.scans[s], v): i for i, (s, v) in enumerate(zip(np.concatenate(scan_of), ids))}
+        self.pos = np.concatenate(pos)  # (G, 3)
+        self.scan_of = np.concatenate(scan_of)  # (G,)
+        self.local = np.concatenate(local)  # (G,)
+        self.n_of, self.off, self.pair_off = np.array(n_of), np.array(off), np.array(poff)
+        self.row_start = self.pair_off[self.scan_of] + self.local * self.n_of[self.scan_of]  # (G,) flat row of g
+        self.dist_flat = np.concatenate(dist)  # each scan's (N, N), flat, one after the other
+        self.next_flat = np.concatenate(nxt)  # the same layout
+        self.adj_flat = np.concatenate(adj_flat)
+        self.fwd = np.concatenate(fwd)  # (G, V) global index of navigable location 1, or -1
+        # The tables that make a step and the teacher one gather each:
+        self.transition = transitions(self.fwd)  # (G * V, A) the state after each action
+        self.hop_flat = np.concatenate(hop)  # the same layout: the edge of the first move, 0 at the goal or no path
+        src, dst = np.concatenate(src), np.concatenate(dst)  # (K,), (K,)
+        toward = teacher_toward(self.pos[dst] - self.pos[src], np.arange(N_VIEWS)[:, None])  # (V, K)
+        self.teacher_by_hop = np.concatenate([np.full((1, N_VIEWS), STOP), toward.T])  # (1 + K, V)
+        self.feats = load_features(self, features, cache_dir, log)  # (G, V, F)
+        self.feature_dim = self.feats.shape[-1]
+
+    def pair(self, a, b):
+        """Flat index of the (a, b) pair of global viewpoints of one scan."""
+        return self.row_start[a] + self.local[b]
+
+    def distance(self, a, b):
+        return self.dist_flat[self.pair(a, b)]
+
+    def next_hop(self, a, b):
+        return self.next_flat[self.pair(a, b)]
+
+    def is_edge(self, a, b):
+        return self.adj_flat[self.pair(a, b)]
+
+    def teacher(self, vp, view, goal):
+        """teacher_action of a batch, looked up by the edge to the next hop and the view: (B,)."""
+        return self.teacher_by_hop[self.hop_flat[self.pair(vp, goal)], view]
+
+    def vp(self, scan, viewpoint, where="results"):
+        try:
+            return self.index[(scan, viewpoint)]
+        except (KeyError, TypeError):
+            raise DataError("%s: viewpoint %r is not in scan %r" % (where, viewpoint, scan)) from None
+
+
+# ----------------------------------------------------------------------------------------------------------
+# State: a viewpoint and one of its V = 36 views; the geometric state features of a view
+
+
 def wrap(a):
     """Angle to [-pi, pi)."""
     return (a + np.pi) % (2 * np.pi) - np.pi
@@ -234,10 +235,6 @@ def view_angles():
     """Heading and elevation of the 36 discrete views: (V,), (V,)."""
     k = np.arange(N_VIEWS)
     return (k % 12) * HEADING_STEP, (k // 12 - 1) * HEADING_STEP
-
-
-# ----------------------------------------------------------------------------------------------------------
-# Geometric state features: what the graph says the current view covers
 
 
 def geometry_features(pos, adj, vis):
@@ -326,6 +323,10 @@ def geometry_features(pos, adj, vis):
     return np.clip(out, 0, 1)
 
 
+# ----------------------------------------------------------------------------------------------------------
+# Navigable locations: what forward moves to
+
+
 def forward_targets(pos, adj):
     """Navigable location 1 of every view, as the simulator sorts them, and which neighbours are in view.
 
@@ -351,248 +352,103 @@ def forward_targets(pos, adj):
 
 
 # ----------------------------------------------------------------------------------------------------------
-# The world: every loaded scan in one global index space, so that step() is a lookup over the batch
+# Actions: the state after each action, as one table
 
 
-def all_scans(data_dir):
-    """The scan ids that connectivity/scans.txt lists (90 for the full data): World(d, all_scans(d))."""
-    with open(os.path.join(data_dir, "connectivity", "scans.txt")) as f:
-        return f.read().split()
+def transitions(fwd):
+    """The state after each action from every state s = g * V + view: (G * V, A).
 
-
-def check_connectivity(data, where):
-    """Raise DataError unless data is a connectivity graph: a list of viewpoints with a 4x4 pose (16 numbers)
-    and included / visible / unobstructed flags (booleans) over all viewpoints of the scan."""
-    ok = isinstance(data, list) and len(data) > 0 and all(
-        isinstance(x, dict) and isinstance(x.get("image_id"), str) and isinstance(x.get("included"), bool)
-        and isinstance(x.get("pose"), list) and len(x["pose"]) == 16 and all(map(is_number, x["pose"]))
-        and all(is_list_of(x.get(k), bool) and len(x[k]) == len(data) for k in ("visible", "unobstructed"))
-        for x in data)
-    if not ok:
-        raise DataError("%s is not a connectivity graph (a list of viewpoints with image_id, pose: 16 numbers, "
-                        "included, visible, unobstructed: booleans)" % where)
-
-
-def read_connectivity(data_dir, scan):
-    path = os.path.join(data_dir, "connectivity", "%s_connectivity.json" % scan)
-    if not os.path.isfile(path):
-        raise DataError("unknown scan %r: no %s" % (scan, path))
-    data = read_json(path)
-    check_connectivity(data, path)
-    inc = np.array([x["included"] for x in data], dtype=bool)
-    ids = [x["image_id"] for x, i in zip(data, inc) if i]
-    pos = np.array([[x["pose"][3], x["pose"][7], x["pose"][11]] for x, i in zip(data, inc) if i], dtype=np.float64)
-    adj = np.array([x["unobstructed"] for x in data], dtype=bool)[np.ix_(inc, inc)]
-    vis = np.array([x["visible"] for x in data], dtype=bool)[np.ix_(inc, inc)]
-    adj = adj | adj.T  # undirected, as the R2R code builds its networkx graph
-    np.fill_diagonal(adj, False)
-    return ids, pos, adj, vis
-
-
-class World:
-    """The graphs, shortest paths, forward targets and state features of a set of scans.
-
-    Viewpoints of all scans share one global index g; per-scan matrices are stored flat, so that a
-    distance or next hop of a batch is one gather: flat[pair_off[scan] + i * n + j].
+    Left and right turn by 30 degrees, up and down tilt by 30 within [-30, +30] (a no-op at the limit),
+    forward moves to navigable location 1 keeping the view (a no-op without one), stop stays.
     """
-
-    def __init__(self, data_dir, scans, features="geometry", use_scipy=True, cache_dir=None, log=None):
-        self.data_dir, self.features = data_dir, features
-        self.scans = sorted(set(scans))
-        self.scan_index = {s: k for k, s in enumerate(self.scans)}
-        ids, pos, scan_of, local, dist, nxt, fwd, adj_flat, n_of, off, poff = [], [], [], [], [], [], [], [], [], [], []
-        self.graph = {}  # scan -> (pos (N, 3), adj (N, N), vis (N, N)) for features and plots
-        g = p = 0
-        for k, scan in enumerate(self.scans):
-            vids, P, A, Vis = read_connectivity(data_dir, scan)
-            n = len(vids)
-            w = np.where(A, np.linalg.norm(P[:, None] - P[None], axis=-1), np.inf)
-            D, X = shortest_paths(w, use_scipy)
-            F, _ = forward_targets(P, A)
-            self.graph[scan] = (P, A, Vis)
-            ids += vids
-            pos.append(P)
-            scan_of.append(np.full(n, k))
-            local.append(np.arange(n))
-            dist.append(D.ravel())
-            nxt.append(np.where(X >= 0, X + g, -1).ravel())
-            fwd.append(np.where(F >= 0, F + g, -1))
-            adj_flat.append(A.ravel())
-            n_of.append(n)
-            off.append(g)
-            poff.append(p)
-            g += n
-            p += n * n
-        self.vp_ids = ids
-        self.index = {(self.scans[s], v): i for i, (s, v) in enumerate(zip(np.concatenate(scan_of), ids))}
-        self.pos = np.concatenate(pos)  # (G, 3)
-        self.scan_of = np.concatenate(scan_of)  # (G,)
-        self.local = np.concatenate(local)  # (G,)
-        self.n_of, self.off, self.pair_off = np.array(n_of), np.array(off), np.array(poff)
-        self.dist_flat = np.concatenate(dist)
-        self.next_flat = np.concatenate(nxt)
-        self.adj_flat = np.concatenate(adj_flat)
-        self.fwd = np.concatenate(fwd)  # (G, V) global index of navigable location 1, or -1
-        self.feats = load_features(self, features, cache_dir, log)  # (G, V, F)
-        self.feature_dim = self.feats.shape[-1]
-
-    def pair(self, a, b):
-        """Flat index of the (a, b) pair of global viewpoints of one scan."""
-        s = self.scan_of[a]
-        return self.pair_off[s] + self.local[a] * self.n_of[s] + self.local[b]
-
-    def distance(self, a, b):
-        return self.dist_flat[self.pair(a, b)]
-
-    def next_hop(self, a, b):
-        return self.next_flat[self.pair(a, b)]
-
-    def is_edge(self, a, b):
-        return self.adj_flat[self.pair(a, b)]
-
-    def vp(self, scan, viewpoint, where="results"):
-        try:
-            return self.index[(scan, viewpoint)]
-        except (KeyError, TypeError):
-            raise DataError("%s: viewpoint %r is not in scan %r" % (where, viewpoint, scan)) from None
-
-
-def _cache_dir(data_dir):
-    """$R2R_CACHE, else <data_dir>/features when writable, else $XDG_CACHE_HOME (~/.cache)/rpa_r2r/features."""
-    if os.environ.get("R2R_CACHE"):
-        return os.environ["R2R_CACHE"]
-    # The permission bits, not os.access: root may write anywhere, but a data folder laid read-only
-    # (such as a shared copy of the dataset) must stay untouched.
-    if os.stat(data_dir).st_mode & stat.S_IWUSR:
-        return os.path.join(data_dir, "features")
-    return os.path.join(os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "rpa_r2r", "features")
-
-
-def atomic_save(path, write):
-    """Write a file through a temp file in the same folder, fsync and rename: never a half file. The file gets
-    the permissions of any new file (0666 less the umask; a temp file alone would be 0600); a write that
-    fails is a DataError naming the file."""
-    folder = os.path.dirname(os.path.abspath(path))
-    tmp = None
-    try:
-        os.makedirs(folder, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-")
-        umask = os.umask(0)  # read the umask: setting it is the only way
-        os.umask(umask)
-        os.fchmod(fd, 0o666 & ~umask)
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException as err:
-        if tmp and os.path.exists(tmp):
-            os.unlink(tmp)
-        if isinstance(err, OSError):
-            raise DataError("cannot write %s: %s" % (path, err.strerror or err)) from None
-        raise
-
-
-def check_output(path, inputs=()):
-    """Refuse, before any work, an output path that cannot be written (a directory, under a file, a read-only
-    place) or that is one of the command's input files."""
-    for inp in inputs:
-        if inp and os.path.exists(path) and os.path.exists(inp) and os.path.samefile(path, inp):
-            raise DataError("%s is an input of this command; refusing to overwrite it (choose another output)" % path)
-    if os.path.isdir(path):
-        raise DataError("cannot write %s: it is a directory" % path)
-    folder = os.path.dirname(os.path.abspath(path))
-    while not os.path.exists(folder):  # the nearest folder that exists: the rest will be created in it
-        folder = os.path.dirname(folder)
-    if not os.path.isdir(folder):
-        raise DataError("cannot write %s: %s is a file" % (path, folder))
-    try:  # a nameless file, gone when closed: the only test of writing that holds for root too
-        tempfile.TemporaryFile(dir=folder).close()
-    except OSError as err:
-        raise DataError("cannot write %s: %s" % (path, err.strerror or err)) from None
-
-
-def geometry_cache_path(cache_dir, scan, graph):
-    """The cache file of a scan's geometric features, named by a digest of its graph (positions, navigable and
-    visible viewpoints), so that an edited graph never reuses the features of the old one."""
-    digest = hashlib.sha256(b"".join(np.ascontiguousarray(a).tobytes() for a in graph)).hexdigest()[:16]
-    return os.path.join(cache_dir, "geometry-v%d" % GEOMETRY_VERSION, "%s-%s.npy" % (scan, digest))
-
-
-def load_features(world, features, cache_dir=None, log=None):
-    """State features of every view: (G, V, F). features: geometry | none | resnet:PATH."""
-    G = len(world.vp_ids)
-    if features == "none":
-        return np.broadcast_to(np.zeros(GEOMETRY_DIM, np.float32), (G, N_VIEWS, GEOMETRY_DIM))
-    if features.startswith("resnet:"):
-        return read_resnet_tsv(features[len("resnet:"):], world)
-    if features != "geometry":
-        raise DataError("unknown features %r; use geometry, none or resnet:PATH" % features)
-    cache_dir = cache_dir or _cache_dir(world.data_dir)
-    out, computed = [], 0
-    t0 = time.time()
-    for k, scan in enumerate(world.scans):
-        path = geometry_cache_path(cache_dir, scan, world.graph[scan])
-        f = None
-        if os.path.isfile(path):
-            try:
-                f = np.load(path, allow_pickle=False)
-            except (ValueError, OSError, EOFError, MemoryError):
-                f = None  # a damaged cache file is recomputed, never trusted
-        if f is None or f.shape != (world.n_of[k], N_VIEWS, GEOMETRY_DIM) or f.dtype != np.float32:
-            f = geometry_features(*world.graph[scan])
-            try:
-                atomic_save(path, lambda fh: np.save(fh, f))
-            except DataError:
-                pass  # a read-only cache costs time, not correctness
-            computed += 1
-            if log:
-                log("\rgeometry features: %d/%d scans, %.0f s" % (k + 1, len(world.scans), time.time() - t0))
-        out.append(f)
-    if computed and log:
-        log("\n")
-    return np.concatenate(out)
-
-
-def read_resnet_tsv(path, world):
-    """The standard R2R ResNet-152 TSV: scanId, viewpointId, image_w, image_h, vfov, features (base64 f32 36x2048)."""
-    if not os.path.isfile(path):
-        raise DataError("no ResNet feature file at %s" % path)
-    feats = None
-    seen = np.zeros(len(world.vp_ids), dtype=bool)
-    with open(path) as f:
-        for lineno, line in enumerate(f, 1):
-            cols = line.rstrip("\n").split("\t")
-            if len(cols) != 6:
-                raise DataError("%s:%d: expected 6 tab-separated fields, got %d" % (path, lineno, len(cols)))
-            g = world.index.get((cols[0], cols[1]))
-            if g is None:
-                continue  # a viewpoint of a scan we did not load
-            try:
-                x = np.frombuffer(base64.b64decode(cols[5], validate=True), dtype=np.float32)
-            except (ValueError, TypeError):
-                raise DataError("%s:%d: features are not base64 float32" % (path, lineno)) from None
-            if x.size == 0 or x.size % N_VIEWS:
-                raise DataError("%s:%d: %d floats is not 36 views" % (path, lineno, x.size))
-            if not np.isfinite(x).all():
-                raise DataError("%s:%d: features that are not finite (NaN or infinite)" % (path, lineno))
-            x = x.reshape(N_VIEWS, -1)
-            if feats is None:
-                feats = np.zeros((len(world.vp_ids), N_VIEWS, x.shape[1]), np.float32)
-            elif x.shape[1] != feats.shape[2]:
-                raise DataError("%s:%d: feature dimension %d, earlier lines %d"
-                                % (path, lineno, x.shape[1], feats.shape[2]))
-            feats[g] = x
-            seen[g] = True
-    if not seen.all():
-        g = int(np.flatnonzero(~seen)[0])
-        raise DataError("%s has no features for viewpoint %s of scan %s (%d missing)"
-                        % (path, world.vp_ids[g], world.scans[world.scan_of[g]], (~seen).sum()))
-    return feats
+    s = np.arange(fwd.size)  # (G * V,)
+    g, view = np.divmod(s, N_VIEWS)
+    heading, level = view % 12, view // 12
+    out = np.empty((fwd.size, N_ACTIONS), np.int64)
+    out[:, LEFT] = g * N_VIEWS + (heading - 1) % 12 + 12 * level
+    out[:, RIGHT] = g * N_VIEWS + (heading + 1) % 12 + 12 * level
+    out[:, UP] = g * N_VIEWS + heading + 12 * np.minimum(level + 1, 2)
+    out[:, DOWN] = g * N_VIEWS + heading + 12 * np.maximum(level - 1, 0)
+    f = fwd.ravel()
+    out[:, FORWARD] = np.where(f >= 0, f * N_VIEWS + view, s)
+    out[:, STOP] = s
+    return out
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Episodes and the batched environment
+# Teacher: the original baseline's shortest-path teacher
+
+
+def teacher_toward(d, view):
+    """The shortest-path teacher of the original R2R baseline: the action toward a next hop that lies at d
+    (..., 3) from the agent, seen from view (...). World tabulates it for every edge and view."""
+    heading = (view % 12) * HEADING_STEP
+    level = view // 12  # 0 looks down, 1 level, 2 up
+    target = np.arctan2(d[..., 0], d[..., 1])  # heading of the next hop, clockwise from +y
+    rh = wrap(target - heading)
+    re_ = np.arctan2(d[..., 2], np.hypot(d[..., 0], d[..., 1])) - (level - 1) * HEADING_STEP
+    in_view = np.abs(rh) <= HALF_HFOV
+    seen = np.select(
+        [rh > np.pi / 6, rh < -np.pi / 6, (re_ > np.pi / 6) & (level < 2), (re_ < -np.pi / 6) & (level > 0)],
+        [RIGHT, LEFT, UP, DOWN], FORWARD)
+    # Not in view: level the camera first, then turn by the shorter side (the original's two tests).
+    dh = target % (2 * np.pi) - heading
+    turn = np.where(((dh < 0) & (dh > -np.pi)) | (dh > np.pi), LEFT, RIGHT)
+    unseen = np.select([level == 0, level == 2], [UP, DOWN], turn)
+    return np.where(in_view, seen, unseen).astype(np.int64)
+
+
+def teacher_action(world, vp, view, goal):
+    """The teacher's action of a batch: (B,). Stop at the goal, and where no path leads to it. Any world with
+    pos and next_hop will do; World.teacher looks the same actions up in a table built with teacher_toward."""
+    hop = world.next_hop(vp, goal)  # (B,)
+    toward = teacher_toward(world.pos[hop] - world.pos[vp], view)  # (B,)
+    return np.where((vp == goal) | (hop < 0), STOP, toward)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Instructions and episodes
+
+
+_SPLIT_RE = re.compile(r"(\W+)")
+
+
+def tokenize(sentence):
+    """The original R2R tokenizer: split on non-alphanumerics, lowercase, punctuation as tokens.
+
+    As the original: a run of punctuation is split into characters ("!?" -> "!", "?") unless it is only
+    full stops ("..." stays one token) or holds other characters, such as the space in ". ,".
+    """
+    toks = []
+    for word in [s.strip().lower() for s in _SPLIT_RE.split(sentence.strip()) if len(s.strip()) > 0]:
+        if all(c in string.punctuation for c in word) and not all(c == "." for c in word):
+            toks += list(word)
+        else:
+            toks.append(word)
+    return toks
+
+
+BASE_VOCAB = ("<PAD>", "<UNK>", "<EOS>")
+PAD, UNK, EOS = range(3)
+
+
+def build_vocab(tasks, min_count=5):
+    """Vocabulary of the train instructions: words seen at least min_count times, most frequent first."""
+    count = collections.Counter(w for t in tasks for s in t["instructions"] for w in tokenize(s))
+    return list(BASE_VOCAB) + [w for w, n in count.most_common() if n >= min_count]
+
+
+def encode(sentence, word_to_index, max_len=MAX_INSTR_LEN):
+    """Token ids of the reversed sentence, cut to max_len - 1, then <EOS>: at most max_len ids.
+
+    The sentence is reversed as in the original R2R baseline (the seq2seq trick of feeding the source
+    backwards, so the encoder's last state is near the instruction's first words). Our attention decoder
+    does not need it, but the paper builds on that code, so we keep it; the cut keeps the instruction's end.
+    The original appends <EOS> before cutting, so its longest instructions (80 or more tokens, 0.6 % of
+    train) lose the <EOS>; here every instruction ends with one.
+    """
+    ids = [word_to_index.get(w, UNK) for w in tokenize(sentence)[::-1]][: max_len - 1]
+    return ids + [EOS]
 
 
 class Episodes:
@@ -643,24 +499,8 @@ class Episodes:
         return sub
 
 
-def teacher_action(world, vp, view, goal):
-    """The shortest-path teacher of the original R2R baseline, vectorised over the batch: (B,) actions."""
-    heading = (view % 12) * HEADING_STEP
-    level = view // 12  # 0 looks down, 1 level, 2 up
-    nh = world.next_hop(vp, goal)  # (B,)
-    d = world.pos[nh] - world.pos[vp]  # (B, 3)
-    target = np.arctan2(d[:, 0], d[:, 1])  # heading of the next hop, clockwise from +y
-    rh = wrap(target - heading)
-    re_ = np.arctan2(d[:, 2], np.hypot(d[:, 0], d[:, 1])) - (level - 1) * HEADING_STEP
-    in_view = np.abs(rh) <= HALF_HFOV
-    seen = np.select(
-        [rh > np.pi / 6, rh < -np.pi / 6, (re_ > np.pi / 6) & (level < 2), (re_ < -np.pi / 6) & (level > 0)],
-        [RIGHT, LEFT, UP, DOWN], FORWARD)
-    # Not in view: level the camera first, then turn by the shorter side (the original's two tests).
-    dh = target % (2 * np.pi) - heading
-    turn = np.where(((dh < 0) & (dh > -np.pi)) | (dh > np.pi), LEFT, RIGHT)
-    unseen = np.select([level == 0, level == 2], [UP, DOWN], turn)
-    return np.where(vp == goal, STOP, np.where(in_view, seen, unseen)).astype(np.int64)
+# ----------------------------------------------------------------------------------------------------------
+# R2RBatch: the batched environment
 
 
 class R2RBatch:
@@ -668,6 +508,7 @@ class R2RBatch:
 
     obs keys: feature (B, F) the current view's state s_t, teacher (B,), can_forward (B,), ended (B,),
     distance (B,) metres to the goal, instr (B, L) token ids, instr_len (B,), view (B,), vp (B,).
+    A step is one gather in World.transition; an episode that has ended stays where it is.
     Training batches come from a seeded permutation of the episodes (state_dict() records the position);
     reset(idx) runs given episodes, as evaluation does.
     """
@@ -701,6 +542,8 @@ class R2RBatch:
         self.vp = ep.start[self.idx].copy()
         self.view = np.round(ep.heading[self.idx] / HEADING_STEP).astype(np.int64) % 12 + 12  # elevation 0
         self.goal = ep.goal[self.idx]
+        self.instr_len = ep.instr_len[self.idx]  # (B,)
+        self.instr = ep.instr[self.idx][:, : self.instr_len.max()]  # (B, L)
         self.ended = np.zeros(len(self.idx), dtype=bool)
         self.t = 0
         self.history = [(self.vp, self.view)]  # trajectories, as arrays: one (vp, view) pair per step
@@ -708,28 +551,25 @@ class R2RBatch:
         return self.observe()
 
     def observe(self):
-        ep, i = self.episodes, self.idx
-        fwd = self.world.fwd[self.vp, self.view]
+        w = self.world
+        pair = w.pair(self.vp, self.goal)  # (B,)
         return {
-            "feature": self.world.feats[self.vp, self.view],  # (B, F)
-            "teacher": np.where(self.ended, STOP, teacher_action(self.world, self.vp, self.view, self.goal)),
-            "can_forward": fwd >= 0,  # (B,)
+            "feature": w.feats[self.vp, self.view],  # (B, F)
+            "teacher": np.where(self.ended, STOP, w.teacher(self.vp, self.view, self.goal)),  # (B,)
+            "can_forward": w.fwd[self.vp, self.view] >= 0,  # (B,)
             "ended": self.ended.copy(),  # (B,)
-            "distance": self.world.distance(self.vp, self.goal),  # (B,)
-            "instr": ep.instr[i][:, : ep.instr_len[i].max()],  # (B, L)
-            "instr_len": ep.instr_len[i],  # (B,)
+            "distance": w.dist_flat[pair],  # (B,)
+            "instr": self.instr.copy(),  # (B, L)
+            "instr_len": self.instr_len.copy(),  # (B,)
             "view": self.view.copy(), "vp": self.vp.copy(),
         }
 
     def step(self, actions):
         a = np.asarray(actions)
         live = ~self.ended
-        heading, level = self.view % 12, self.view // 12
-        heading = np.where(live & (a == LEFT), (heading - 1) % 12, np.where(live & (a == RIGHT), (heading + 1) % 12, heading))
-        level = np.where(live & (a == UP), np.minimum(level + 1, 2), np.where(live & (a == DOWN), np.maximum(level - 1, 0), level))
-        fwd = self.world.fwd[self.vp, self.view]
-        self.vp = np.where(live & (a == FORWARD) & (fwd >= 0), fwd, self.vp)
-        self.view = heading + 12 * level
+        s = self.vp * N_VIEWS + self.view  # (B,) state index
+        s = np.where(live, self.world.transition[s, a], s)
+        self.vp, self.view = np.divmod(s, N_VIEWS)
         self.t += 1
         self.ended = self.ended | (a == STOP) | (self.t >= self.max_steps)
         self.history.append((self.vp, self.view))
@@ -830,7 +670,273 @@ def score(world, episodes, results):
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Baseline agents (the original R2R code's), which double as sanity checks
+# Loading in one call
+
+
+def load(data_dir=None, splits="val_unseen", features="geometry", vocab=None, log=None, **world_kw):
+    """(world, episodes, vocab) of the given splits; the vocabulary is built from train unless given."""
+    data_dir = resolve_data_dir(data_dir)
+    tasks = load_tasks(data_dir, splits)
+    if vocab is None:
+        vocab = build_vocab(load_tasks(data_dir, "train"))
+    world = World(data_dir, {t["scan"] for t in tasks}, features, log=log, **world_kw)
+    return world, Episodes(world, tasks, vocab), vocab
+
+
+# ==========================================================================================================
+# Tooling: files, feature cache, ResNet features, baselines and teacher statistics, download, bench, CLI
+# ==========================================================================================================
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Files: the data directory, task and graph files, safe writes
+
+
+def resolve_data_dir(data_dir=None):
+    """--data-dir, else $R2R_DATA, else ./data/r2r; the first that holds the connectivity graphs."""
+    tried = [d for d in (data_dir, os.environ.get("R2R_DATA"), os.path.join("data", "r2r")) if d]
+    for d in tried:
+        if os.path.isfile(os.path.join(d, "connectivity", "scans.txt")):
+            return d
+        if d == data_dir:
+            break  # an explicit --data-dir that is wrong is an error, not a hint to look elsewhere
+    raise DataError("no R2R data in %s; fetch it with: python env_r2r.py download --dest data/r2r"
+                    % " or ".join(tried))
+
+
+def load_tasks(data_dir, splits):
+    """The task items of one or more splits ("train" or "train,val_seen"), one per path."""
+    items = []
+    for split in splits.split(",") if isinstance(splits, str) else splits:
+        if split not in SPLITS:
+            raise DataError("unknown split %r; choose from %s" % (split, ", ".join(SPLITS)))
+        path = os.path.join(data_dir, "R2R_%s.json" % split)
+        if not os.path.isfile(path):
+            raise DataError("missing %s; fetch it with: python env_r2r.py download" % path)
+        split_items = read_task_file(path)
+        if not split_items:
+            raise DataError("%s holds no tasks: the split %s is empty" % (path, split))
+        items += split_items
+    return items
+
+
+TASK_KEYS = ("scan", "path_id", "path", "heading", "instructions")
+
+
+def check_size(path, limit):
+    """Refuse a file far larger than any real one before reading it whole."""
+    size = os.path.getsize(path)
+    if size > limit:
+        raise DataError("%s is %.1f GB, far larger than any file of this kind (at most %.2f GB); refused unread"
+                        % (path, size / 1e9, limit / 1e9))
+
+
+def read_json(path):
+    """A JSON file's content; a file that is too large, unreadable or not JSON is a DataError naming it."""
+    try:
+        check_size(path, MAX_JSON_BYTES)
+        with open(path) as f:
+            return json.load(f)
+    except OSError as e:
+        raise DataError("cannot read %s: %s" % (path, e.strerror or e)) from None
+    except ValueError as e:
+        raise DataError("%s is not valid JSON: %s" % (path, e)) from None
+    except RecursionError:
+        raise DataError("%s is nested too deeply to be a file of this project; refused" % path) from None
+
+
+def read_task_file(path):
+    items = read_json(path)
+    check_tasks(items, path)
+    return items
+
+
+def is_number(x):
+    """A finite JSON number (not a boolean)."""
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def is_list_of(x, kind):
+    return isinstance(x, list) and all(isinstance(v, kind) for v in x)
+
+
+def is_task(t):
+    return (isinstance(t, dict) and all(key in t for key in TASK_KEYS) and isinstance(t["scan"], str)
+            and isinstance(t["path_id"], (int, str)) and not isinstance(t["path_id"], bool)
+            and is_list_of(t["path"], str) and len(t["path"]) > 0 and is_number(t["heading"])
+            and is_list_of(t["instructions"], str))
+
+
+def check_tasks(items, where):
+    """Raise DataError unless items is a list of R2R task items: scan (string), path_id, path (viewpoint ids),
+    heading (a number), instructions (strings)."""
+    bad = next((k for k, t in enumerate(items) if not is_task(t)), None) if isinstance(items, list) else 0
+    if bad is not None:
+        raise DataError("%s: item %d is not an R2R task (needs scan, path_id, path: a list of viewpoint ids, "
+                        "heading: a number, instructions: a list of strings)" % (where, bad))
+
+
+def check_connectivity(data, where):
+    """Raise DataError unless data is a connectivity graph: a list of viewpoints with a 4x4 pose (16 numbers)
+    and included / visible / unobstructed flags (booleans) over all viewpoints of the scan."""
+    ok = isinstance(data, list) and len(data) > 0 and all(
+        isinstance(x, dict) and isinstance(x.get("image_id"), str) and isinstance(x.get("included"), bool)
+        and isinstance(x.get("pose"), list) and len(x["pose"]) == 16 and all(map(is_number, x["pose"]))
+        and all(is_list_of(x.get(k), bool) and len(x[k]) == len(data) for k in ("visible", "unobstructed"))
+        for x in data)
+    if not ok:
+        raise DataError("%s is not a connectivity graph (a list of viewpoints with image_id, pose: 16 numbers, "
+                        "included, visible, unobstructed: booleans)" % where)
+
+
+def atomic_save(path, write):
+    """Write a file through a temp file in the same folder, fsync and rename: never a half file. The file gets
+    the permissions of any new file (0666 less the umask; a temp file alone would be 0600); a write that
+    fails is a DataError naming the file."""
+    folder = os.path.dirname(os.path.abspath(path))
+    tmp = None
+    try:
+        os.makedirs(folder, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-")
+        umask = os.umask(0)  # read the umask: setting it is the only way
+        os.umask(umask)
+        os.fchmod(fd, 0o666 & ~umask)
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException as err:
+        if tmp and os.path.exists(tmp):
+            os.unlink(tmp)
+        if isinstance(err, OSError):
+            raise DataError("cannot write %s: %s" % (path, err.strerror or err)) from None
+        raise
+
+
+def check_output(path, inputs=()):
+    """Refuse, before any work, an output path that cannot be written (a directory, under a file, a read-only
+    place) or that is one of the command's input files."""
+    for inp in inputs:
+        if inp and os.path.exists(path) and os.path.exists(inp) and os.path.samefile(path, inp):
+            raise DataError("%s is an input of this command; refusing to overwrite it (choose another output)" % path)
+    if os.path.isdir(path):
+        raise DataError("cannot write %s: it is a directory" % path)
+    folder = os.path.dirname(os.path.abspath(path))
+    while not os.path.exists(folder):  # the nearest folder that exists: the rest will be created in it
+        folder = os.path.dirname(folder)
+    if not os.path.isdir(folder):
+        raise DataError("cannot write %s: %s is a file" % (path, folder))
+    try:  # a nameless file, gone when closed: the only test of writing that holds for root too
+        tempfile.TemporaryFile(dir=folder).close()
+    except OSError as err:
+        raise DataError("cannot write %s: %s" % (path, err.strerror or err)) from None
+
+
+def write_json(path, obj):
+    atomic_save(path, lambda f: f.write(json.dumps(obj).encode()))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Feature cache
+
+
+def _cache_dir(data_dir):
+    """$R2R_CACHE, else <data_dir>/features when writable, else $XDG_CACHE_HOME (~/.cache)/rpa_r2r/features."""
+    if os.environ.get("R2R_CACHE"):
+        return os.environ["R2R_CACHE"]
+    # The permission bits, not os.access: root may write anywhere, but a data folder laid read-only
+    # (such as a shared copy of the dataset) must stay untouched.
+    if os.stat(data_dir).st_mode & stat.S_IWUSR:
+        return os.path.join(data_dir, "features")
+    return os.path.join(os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "rpa_r2r", "features")
+
+
+def geometry_cache_path(cache_dir, scan, graph):
+    """The cache file of a scan's geometric features, named by a digest of its graph (positions, navigable and
+    visible viewpoints), so that an edited graph never reuses the features of the old one."""
+    digest = hashlib.sha256(b"".join(np.ascontiguousarray(a).tobytes() for a in graph)).hexdigest()[:16]
+    return os.path.join(cache_dir, "geometry-v%d" % GEOMETRY_VERSION, "%s-%s.npy" % (scan, digest))
+
+
+def load_features(world, features, cache_dir=None, log=None):
+    """State features of every view: (G, V, F). features: geometry | none | resnet:PATH."""
+    G = len(world.vp_ids)
+    if features == "none":
+        return np.broadcast_to(np.zeros(GEOMETRY_DIM, np.float32), (G, N_VIEWS, GEOMETRY_DIM))
+    if features.startswith("resnet:"):
+        return read_resnet_tsv(features[len("resnet:"):], world)
+    if features != "geometry":
+        raise DataError("unknown features %r; use geometry, none or resnet:PATH" % features)
+    cache_dir = cache_dir or _cache_dir(world.data_dir)
+    out, computed = [], 0
+    t0 = time.time()
+    for k, scan in enumerate(world.scans):
+        path = geometry_cache_path(cache_dir, scan, world.graph[scan])
+        f = None
+        if os.path.isfile(path):
+            try:
+                f = np.load(path, allow_pickle=False)
+            except (ValueError, OSError, EOFError, MemoryError):
+                f = None  # a damaged cache file is recomputed, never trusted
+        if f is None or f.shape != (world.n_of[k], N_VIEWS, GEOMETRY_DIM) or f.dtype != np.float32:
+            f = geometry_features(*world.graph[scan])
+            try:
+                atomic_save(path, lambda fh: np.save(fh, f))
+            except DataError:
+                pass  # a read-only cache costs time, not correctness
+            computed += 1
+            if log:
+                log("\rgeometry features: %d/%d scans, %.0f s" % (k + 1, len(world.scans), time.time() - t0))
+        out.append(f)
+    if computed and log:
+        log("\n")
+    return np.concatenate(out)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# ResNet features: the standard R2R TSV
+
+
+def read_resnet_tsv(path, world):
+    """The standard R2R ResNet-152 TSV: scanId, viewpointId, image_w, image_h, vfov, features (base64 f32 36x2048)."""
+    if not os.path.isfile(path):
+        raise DataError("no ResNet feature file at %s" % path)
+    feats = None
+    seen = np.zeros(len(world.vp_ids), dtype=bool)
+    with open(path) as f:
+        for lineno, line in enumerate(f, 1):
+            cols = line.rstrip("\n").split("\t")
+            if len(cols) != 6:
+                raise DataError("%s:%d: expected 6 tab-separated fields, got %d" % (path, lineno, len(cols)))
+            g = world.index.get((cols[0], cols[1]))
+            if g is None:
+                continue  # a viewpoint of a scan we did not load
+            try:
+                x = np.frombuffer(base64.b64decode(cols[5], validate=True), dtype=np.float32)
+            except (ValueError, TypeError):
+                raise DataError("%s:%d: features are not base64 float32" % (path, lineno)) from None
+            if x.size == 0 or x.size % N_VIEWS:
+                raise DataError("%s:%d: %d floats is not 36 views" % (path, lineno, x.size))
+            if not np.isfinite(x).all():
+                raise DataError("%s:%d: features that are not finite (NaN or infinite)" % (path, lineno))
+            x = x.reshape(N_VIEWS, -1)
+            if feats is None:
+                feats = np.zeros((len(world.vp_ids), N_VIEWS, x.shape[1]), np.float32)
+            elif x.shape[1] != feats.shape[2]:
+                raise DataError("%s:%d: feature dimension %d, earlier lines %d"
+                                % (path, lineno, x.shape[1], feats.shape[2]))
+            feats[g] = x
+            seen[g] = True
+    if not seen.all():
+        g = int(np.flatnonzero(~seen)[0])
+        raise DataError("%s has no features for viewpoint %s of scan %s (%d missing)"
+                        % (path, world.vp_ids[g], world.scans[world.scan_of[g]], (~seen).sum()))
+    return feats
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Baseline agents (the original R2R code's), which double as sanity checks; teacher statistics
 
 
 def run_agent(env, agent, idx, seed=0):
@@ -908,37 +1014,10 @@ def teacher_stats(world, episodes, max_steps=20, cap=300):
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Loading in one call
-
-
-def load(data_dir=None, splits="val_unseen", features="geometry", vocab=None, log=None, **world_kw):
-    """(world, episodes, vocab) of the given splits; the vocabulary is built from train unless given."""
-    data_dir = resolve_data_dir(data_dir)
-    tasks = load_tasks(data_dir, splits)
-    if vocab is None:
-        vocab = build_vocab(load_tasks(data_dir, "train"))
-    world = World(data_dir, {t["scan"] for t in tasks}, features, log=log, **world_kw)
-    return world, Episodes(world, tasks, vocab), vocab
-
-
-def metrics_table(rows):
-    """A small human-readable table of {name: metrics}."""
-    lines = ["%-22s" % "" + "".join("%8s" % k for k in METRIC_KEYS)]
-    for name, m in rows.items():
-        lines.append("%-22s" % name + "".join(
-            "%8.2f" % m[k] if k in ("TL", "NE") else "%8.3f" % m[k] for k in METRIC_KEYS))
-    return "\n".join(lines)
-
-
-def write_json(path, obj):
-    atomic_save(path, lambda f: f.write(json.dumps(obj).encode()))
-
-
-# ----------------------------------------------------------------------------------------------------------
 # Download
 
 
-def download(dest, r2r_base=R2R_BASE, connectivity_base=CONNECTIVITY_BASE, log=print):
+def download(dest, r2r_base=R2R_BASE, connectivity_base=CONNECTIVITY_BASE, log=None):
     """Fetch the four R2R task files and the connectivity graphs into dest, checked, each written atomically.
 
     Every file is checked before it is written (sha256 where known, else its JSON structure), so a
@@ -948,6 +1027,7 @@ def download(dest, r2r_base=R2R_BASE, connectivity_base=CONNECTIVITY_BASE, log=p
     import http.client
     import urllib.request
 
+    log = log or progress
     root = os.path.abspath(dest)
 
     def fetch(url, rel, check):
@@ -973,7 +1053,7 @@ def download(dest, r2r_base=R2R_BASE, connectivity_base=CONNECTIVITY_BASE, log=p
 
     for split in SPLITS:
         name = "R2R_%s.json" % split
-        log(name)
+        log(name + "\n")
         save(*fetch("%s/%s" % (r2r_base, name), name, lambda b: check_tasks(json.loads(b), name)))
 
     def check_scans(b):
@@ -985,29 +1065,78 @@ def download(dest, r2r_base=R2R_BASE, connectivity_base=CONNECTIVITY_BASE, log=p
     scans_txt = fetch(connectivity_base + "/scans.txt", "connectivity/scans.txt", check_scans)
     scans = scans_txt[1].decode().split()
     for k, scan in enumerate(scans):
-        log("\rconnectivity %d/%d" % (k + 1, len(scans)), end="")
+        log("\rconnectivity %d/%d" % (k + 1, len(scans)))
         rel = "connectivity/%s_connectivity.json" % scan
         save(*fetch("%s/%s_connectivity.json" % (connectivity_base, scan), rel,
                     lambda b: check_connectivity(json.loads(b), rel)))
-    log("")
+    log("\n")
     save(*scans_txt)
 
 
 # ----------------------------------------------------------------------------------------------------------
-# CLI
+# Bench
 
 
-def bench(data_dir, batch=100, seconds=3.0, cache_dir=None):
-    world, ep, _ = load(data_dir, "train", cache_dir=cache_dir)
-    env = R2RBatch(world, ep, batch, seed=0)
+def import_simulator(folder):
+    """The env_r2r.py of another checkout (an older commit, say), as a module of its own name."""
+    import importlib.util
+
+    path = os.path.join(folder, "env_r2r.py")
+    if not os.path.isfile(path):
+        raise DataError("--against %s: no env_r2r.py there" % folder)
+    spec = importlib.util.spec_from_file_location("env_r2r_against", path)
+    module = importlib.util.module_from_spec(spec)
+    try:
+        spec.loader.exec_module(module)
+    except Exception as err:  # any failure of a foreign file is its fault, not ours: one line
+        raise DataError("--against %s: cannot import it (%s: %s)" % (path, type(err).__name__, err)) from None
+    if not all(hasattr(module, name) for name in ("load", "R2RBatch")):
+        raise DataError("--against %s: not a simulator (no load and R2RBatch)" % path)
+    return module
+
+
+def teacher_steps(env, seconds):
+    """Whole batches under teacher actions for about `seconds`: (agent steps, seconds taken)."""
     steps, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
         obs = env.reset()
         while not obs["ended"].all():
             steps += int((~obs["ended"]).sum())  # one agent step per episode still running
             obs = env.step(obs["teacher"])
-    dt = time.perf_counter() - t0
-    return steps / dt
+    return steps, time.perf_counter() - t0
+
+
+def bench(data_dir, batch=100, seconds=3.0, cache_dir=None, against=None, log=None):
+    """Agent steps per second of R2RBatch on the train episodes (teacher actions, geometry features). With
+    against (a folder holding another env_r2r.py), that simulator too, timed in the same process in
+    alternating rounds of about half a second, so that both see the same load of a shared machine:
+    returns [ours] or [ours, theirs]."""
+    modules = [sys.modules[__name__]] + ([import_simulator(against)] if against else [])
+    envs = []
+    for module in modules:
+        world, ep, _ = module.load(data_dir, "train", cache_dir=cache_dir, log=log)
+        envs.append(module.R2RBatch(world, ep, batch, seed=0))
+    rounds = max(1, round(seconds / 0.5)) if against else 1
+    steps, secs = np.zeros(len(envs)), np.zeros(len(envs))
+    for _ in range(rounds):
+        for k, env in enumerate(envs):
+            n, dt = teacher_steps(env, seconds / rounds)
+            steps[k] += n
+            secs[k] += dt
+    return list(steps / secs)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# CLI
+
+
+def metrics_table(rows):
+    """A small human-readable table of {name: metrics}."""
+    lines = ["%-22s" % "" + "".join("%8s" % k for k in METRIC_KEYS)]
+    for name, m in rows.items():
+        lines.append("%-22s" % name + "".join(
+            "%8.2f" % m[k] if k in ("TL", "NE") else "%8.3f" % m[k] for k in METRIC_KEYS))
+    return "\n".join(lines)
 
 
 class ArgParser(argparse.ArgumentParser):
@@ -1084,6 +1213,8 @@ def main(argv=None):
     sub.add_parser("features", help="load all scans of connectivity/scans.txt, computing missing features")
     b = sub.add_parser("bench", help="batched simulator steps per second (batch 100, teacher actions)")
     b.add_argument("--seconds", type=bounded(float, 0.1), default=3.0)
+    b.add_argument("--against", metavar="DIR", help="also time DIR/env_r2r.py (another checkout) in the same "
+                   "run, interleaved, and print the ratio")
     d = sub.add_parser("download", help="fetch the R2R task files and connectivity graphs")
     d.add_argument("--dest", default=os.path.join("data", "r2r"))
     d.add_argument("--r2r-base", default=R2R_BASE)
@@ -1093,19 +1224,25 @@ def main(argv=None):
     try:
         if args.cmd == "download":
             check_output(os.path.join(args.dest, "connectivity", "scans.txt"))
-            download(args.dest, args.r2r_base, args.connectivity_base, log=lambda m, end="\n": progress(m + end))
+            download(args.dest, args.r2r_base, args.connectivity_base, log=progress)
             print(json.dumps({"dest": args.dest}))
         elif args.cmd == "bench":
-            sps = bench(args.data_dir, seconds=args.seconds, cache_dir=args.cache_dir)
-            print("%.0f agent steps per second (batch 100, teacher actions, geometry features)" % sps)
-            print(json.dumps({"steps_per_s": round(sps)}))
+            sps = bench(args.data_dir, seconds=args.seconds, against=args.against, **kw)
+            print("%.0f agent steps per second (batch 100, teacher actions, geometry features)" % sps[0])
+            if args.against:
+                print("%.0f agent steps per second of %s in the same run: this one is %.2fx as fast"
+                      % (sps[1], os.path.join(args.against, "env_r2r.py"), sps[0] / sps[1]))
+                print(json.dumps({"steps_per_s": round(sps[0]), "baseline_steps_per_s": round(sps[1]),
+                                  "ratio": round(sps[0] / sps[1], 2)}))
+            else:
+                print(json.dumps({"steps_per_s": round(sps[0])}))
         elif args.cmd == "features":
             t0 = time.perf_counter()
             data_dir = resolve_data_dir(args.data_dir)
             world = World(data_dir, all_scans(data_dir), **kw)
             dt = time.perf_counter() - t0
-            print("%d scans, %d viewpoints, features (G, V, F) = %s in %.1f s"
-                  % (len(world.scans), len(world.vp_ids), world.feats.shape, dt), file=sys.stderr)
+            progress("%d scans, %d viewpoints, features (G, V, F) = %s in %.1f s\n"
+                     % (len(world.scans), len(world.vp_ids), world.feats.shape, dt))
             print(json.dumps({"scans": len(world.scans), "viewpoints": len(world.vp_ids), "seconds": round(dt, 2)}))
         elif args.cmd == "teacher":
             world, ep, _ = load(args.data_dir, args.split, features="none")

@@ -6,13 +6,12 @@ or for several seeds of one preset and feature source.
     python report.py runs/cpu-geometry-s0 runs/cpu-geometry-s1 runs/cpu-geometry-s2 [--out runs/cpu-geometry]
 
 Several run directories must share the preset and the feature source and differ in the seed; they are
-written into --out (default: the directories' common name without -sN). Every cell of ours is then the
-mean +- the sample standard deviation (ddof=1) over the seeds; results.json and the "Per seed" tables
-of results.md hold each seed's value.
+written into --out (default: their common name without -sN). Every cell of ours is then the mean +- the
+sample standard deviation (ddof=1) over the seeds; results.json and the "Per seed" tables hold each seed's.
 
 Reads only what the pipeline measured: baseline_<agent>_<split>.json, eval/<run>_<best|last>_<split>
 .metrics.json, .results.json and .shuffled.metrics.json, <run>/done.json and log.jsonl,
-eval/numpy_rpa_best_<split>.metrics.json, and the checkpoints' config. Writes:
+eval/numpy_rpa_best_<split>.metrics.json, and the checkpoints' config and iteration. Writes:
 
     results.md          Table 1 (and Table 2 after ABLATION=1) laid out like the paper's, our rows beside
                         the paper's; diagnostics of the trained policies; the environment model against
@@ -24,7 +23,8 @@ eval/numpy_rpa_best_<split>.metrics.json, and the checkpoints' config. Writes:
 
 A missing input makes its cell or plot "not run", never a crash. Exit status: 0; 1 when the NumPy
 inference of the RPA model does not reproduce the PyTorch metrics; 2 with --strict when a cell of ours
-is empty, or on a usage error (runs of different presets or features, a repeated seed).
+is empty, or on bad input, said in one line (a malformed file, runs of different presets or features, a
+repeated seed, a usage error).
 """
 import argparse
 import glob
@@ -52,8 +52,10 @@ POLICY_RUNS = TRAINED_RUNS + ABLATION_RUNS
 STAGES = ("xe_teacher", "xe_sample", "rl", "rl_cont", "envmodel", "rpa", "rpa_plain") + ABLATION_RUNS
 NUMPY_TOL = 1e-9
 ENVMODEL_TARGET = 0.5  # the environment model's next-state MSE over the better trivial predictor's
+ENVMODEL_COLUMNS = ("model", "mean_state", "copy_state", "ratio", "n")
 RUN_NAME = re.compile(r"^(?P<preset>[^-]+)-(?P<features>.+)-s(?P<seed>\d+)$")  # train.sh: <preset>-<features>-s<seed>
-RUN_FIELDS = {"features", "data_dir", "seed", "device", "feedback", "reward", "iters", "predictor_residual"}  # set per run by train.sh
+# config fields that train.sh sets per run, so that runs of one preset may differ in them
+RUN_FIELDS = {"features", "data_dir", "seed", "device", "feedback", "reward", "iters", "predictor_residual"}
 STD_NOTE = "sample standard deviation over seeds (ddof=1); none with one seed"
 
 # (label, kind, name, paper row): a baseline agent of env_r2r.py, a training run evaluated from its
@@ -71,56 +73,46 @@ TABLE2 = [("Global Distance", "run", "rl_global", "Global Distance"), ("Success"
           ("Discounted & Success", "run", "rl", "Discounted & Success")]
 
 # The paper's numbers exactly as printed (TL and NE in metres, SR and OSR in percent), keyed by its row.
-# Table 1 of Wang et al. (ECCV 2018): Val Seen, Val Unseen and Test (unseen); the paper prints "-" for
-# Teacher-forcing on test, left out here.
-PAPER_TABLE1 = {
-    "Shortest": {"val_seen": dict(TL=10.19, NE=0.00, SR=100, OSR=100),
-                 "val_unseen": dict(TL=9.48, NE=0.00, SR=100, OSR=100),
-                 "test": dict(TL=9.93, NE=0.00, SR=100, OSR=100)},
-    "Random": {"val_seen": dict(TL=9.58, NE=9.45, SR=15.9, OSR=21.4),
-               "val_unseen": dict(TL=9.77, NE=9.23, SR=16.3, OSR=22.0),
-               "test": dict(TL=9.93, NE=9.77, SR=13.2, OSR=18.3)},
-    "Teacher-forcing": {"val_seen": dict(TL=10.95, NE=8.01, SR=27.1, OSR=36.7),
-                        "val_unseen": dict(TL=10.67, NE=8.61, SR=19.6, OSR=29.1)},
-    "Student-forcing": {"val_seen": dict(TL=11.33, NE=6.01, SR=38.6, OSR=52.9),
-                        "val_unseen": dict(TL=8.39, NE=7.81, SR=21.8, OSR=28.4),
-                        "test": dict(TL=8.13, NE=7.85, SR=20.4, OSR=26.6)},
-    "XE": {"val_seen": dict(TL=11.51, NE=5.79, SR=40.2, OSR=54.1),
-           "val_unseen": dict(TL=8.94, NE=7.97, SR=21.3, OSR=28.7),
-           "test": dict(TL=9.37, NE=7.82, SR=22.1, OSR=30.1)},
-    "Model-free RL": {"val_seen": dict(TL=10.88, NE=5.82, SR=41.9, OSR=53.5),
-                      "val_unseen": dict(TL=8.75, NE=7.88, SR=21.5, OSR=28.9),
-                      "test": dict(TL=8.83, NE=7.76, SR=23.1, OSR=30.2)},
-    "RPA": {"val_seen": dict(TL=8.46, NE=5.56, SR=42.9, OSR=52.6),
-            "val_unseen": dict(TL=7.22, NE=7.65, SR=24.6, OSR=31.8),
-            "test": dict(TL=9.15, NE=7.53, SR=25.3, OSR=32.5)},
+# Table 1 of Wang et al. (ECCV 2018); it prints "-" for Teacher-forcing on test (None, left out).
+TABLE1_PRINTED = {  # row: (Val Seen, Val Unseen, Test), each (TL, NE, SR, OSR)
+    "Shortest": ((10.19, 0.00, 100, 100), (9.48, 0.00, 100, 100), (9.93, 0.00, 100, 100)),
+    "Random": ((9.58, 9.45, 15.9, 21.4), (9.77, 9.23, 16.3, 22.0), (9.93, 9.77, 13.2, 18.3)),
+    "Teacher-forcing": ((10.95, 8.01, 27.1, 36.7), (10.67, 8.61, 19.6, 29.1), None),
+    "Student-forcing": ((11.33, 6.01, 38.6, 52.9), (8.39, 7.81, 21.8, 28.4), (8.13, 7.85, 20.4, 26.6)),
+    "XE": ((11.51, 5.79, 40.2, 54.1), (8.94, 7.97, 21.3, 28.7), (9.37, 7.82, 22.1, 30.1)),
+    "Model-free RL": ((10.88, 5.82, 41.9, 53.5), (8.75, 7.88, 21.5, 28.9), (8.83, 7.76, 23.1, 30.2)),
+    "RPA": ((8.46, 5.56, 42.9, 52.6), (7.22, 7.65, 24.6, 31.8), (9.15, 7.53, 25.3, 32.5)),
 }
 # Table 2 of the paper: model-free RL with each reward; it prints NE, SR and OSR (no TL).
-PAPER_TABLE2 = {
-    "Global Distance": {"val_seen": dict(NE=6.17, SR=35.5, OSR=45.1), "val_unseen": dict(NE=8.20, SR=19.0, OSR=25.6)},
-    "Success": {"val_seen": dict(NE=6.21, SR=37.8, OSR=43.2), "val_unseen": dict(NE=8.17, SR=21.3, OSR=26.7)},
-    "Discounted": {"val_seen": dict(NE=5.79, SR=40.5, OSR=52.8), "val_unseen": dict(NE=7.74, SR=20.4, OSR=28.5)},
-    "Discounted & Success": {"val_seen": dict(NE=5.82, SR=41.9, OSR=53.5),
-                             "val_unseen": dict(NE=7.88, SR=21.5, OSR=28.9)},
+TABLE2_PRINTED = {  # row: (Val Seen, Val Unseen), each (NE, SR, OSR)
+    "Global Distance": ((6.17, 35.5, 45.1), (8.20, 19.0, 25.6)),
+    "Success": ((6.21, 37.8, 43.2), (8.17, 21.3, 26.7)),
+    "Discounted": ((5.79, 40.5, 52.8), (7.74, 20.4, 28.5)),
+    "Discounted & Success": ((5.82, 41.9, 53.5), (7.88, 21.5, 28.9)),
 }
+PAPER_TABLE1 = {row: {s: dict(zip(PAPER_COLUMNS, v)) for s, v in zip(PAPER_SPLITS, printed) if v}
+                for row, printed in TABLE1_PRINTED.items()}
+PAPER_TABLE2 = {row: {s: dict(zip(("NE", "SR", "OSR"), v)) for s, v in zip(SPLITS, printed)}
+                for row, printed in TABLE2_PRINTED.items()}
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Reading a run directory
+# Reading run directories: where bad input is refused. A malformed file, or runs that are not the seeds of one
+# experiment, is an E.DataError, which main prints on one line before it exits 2.
 
 
 def read_json(path):
-    """E.read_json, or None when the file is missing (a malformed file is an error)."""
+    """E.read_json, or None when the file is missing."""
     return E.read_json(path) if os.path.isfile(path) else None
 
 
 def read_log(path):
-    """The rows of a log.jsonl, [] when there is none. A last line cut short (a run killed while it wrote)
-    is left out; a bad line before it is an error."""
-    if not os.path.isfile(path):
-        return []
-    with open(path) as f:
-        lines = [line for line in f if line.strip()]
+    """The rows of a log.jsonl ([] when there is none); a last line cut short (a run killed while it wrote) is
+    left out, a bad line before it is an error."""
+    lines = []
+    if os.path.isfile(path):
+        with open(path) as f:
+            lines = [line for line in f if line.strip()]
     rows = []
     for k, line in enumerate(lines):
         try:
@@ -132,13 +124,12 @@ def read_log(path):
 
 
 def measurement(run, rel):
-    """One measured metrics file: {"source": rel, "metrics": {...} or None}."""
     m = read_json(os.path.join(run, rel))
     return {"source": rel, "metrics": m if isinstance(m, dict) else None}
 
 
 def row_measurements(run, kind, name):
-    """Our measurements of one table row: {variant: {split: measurement}}; baselines have one variant, a
+    """Our measurements of one table row, {variant: {split: measurement}}: a baseline has one variant, a
     training run its last and best checkpoints, a row of the paper's only none."""
     if kind == "baseline":
         return {"measured": {s: measurement(run, "baseline_%s_%s.json" % (name, s)) for s in SPLITS}}
@@ -148,9 +139,9 @@ def row_measurements(run, kind, name):
     return {}
 
 
-def checkpoint_info(run):
-    """Config, phase and iteration of every checkpoint there is: {"rpa/best.pt": {...}}. torch is imported
-    here only, so that the rest of the report runs where it is missing."""
+def checkpoints(run):
+    """{"rpa/best.pt": {"config", "iteration"}, ...} of every checkpoint that loads, as training saved them:
+    best.pt holds the iteration rpa.train_policy chose. torch is imported only where there are checkpoints."""
     paths = sorted(glob.glob(os.path.join(run, "*", "best.pt")) + glob.glob(os.path.join(run, "*", "last.pt")))
     if not paths:
         return {}
@@ -160,10 +151,9 @@ def checkpoint_info(run):
     for p in paths:
         try:
             ckpt = torch.load(p, map_location="cpu", weights_only=True)
-            info[os.path.relpath(p, run)] = {"config": ckpt["config"], "phase": ckpt["phase"],
-                                             "iteration": ckpt["iteration"], "state": ckpt.get("state", {})}
-        except Exception as err:  # a half-written checkpoint of a killed run: say so, report the rest
-            info[os.path.relpath(p, run)] = {"error": str(err).splitlines()[0][:160]}
+            info[os.path.relpath(p, run)] = {"config": ckpt["config"], "iteration": ckpt["iteration"]}
+        except Exception:  # a half-written checkpoint of a killed run: report the rest
+            pass
     return info
 
 
@@ -180,58 +170,15 @@ def preset_of(config):
     return "custom (no preset of rpa.py matches the checkpoints' config)"
 
 
-def feature_note(features):
-    if features == "geometry":
-        return ("geometry: the state features are geometric features computed from the navigation (connectivity) "
-                "graphs by env_r2r.py, NOT the paper's ResNet-152 image features; the numbers are not comparable "
-                "with the paper's")
-    if features == "none":
-        return "none: all-zero state features (a language-only ablation, not the paper's setting)"
-    if features and features.startswith("resnet"):
-        return "%s: ResNet-152 image features, the paper's setting" % features
-    return "unknown (no checkpoint to read it from)"
-
-
-def git_commit(root):
-    try:
-        head = subprocess.run(["git", "-C", root, "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", root, "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, check=True).stdout.strip()
-        return head + (" (with uncommitted changes)" if dirty else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown (not a git checkout)"
-
-
-def machine():
-    cpu = platform.processor() or platform.machine()
-    if os.path.isfile("/proc/cpuinfo"):
-        with open("/proc/cpuinfo") as f:
-            names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
-        cpu = names[0] if names else cpu
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    gpu = "none"
-    try:
-        import torch
-
-        if torch.cuda.is_available():
-            gpu = torch.cuda.get_device_name(0)
-    except ImportError:
-        pass
-    return {"platform": platform.platform(), "cpu": cpu, "cores": cores, "gpu": gpu,
-            "python": platform.python_version()}
-
-
 def stage_times(run):
     """Wall seconds (done.json, summed over resumes) and iterations (log.jsonl) of each training stage."""
     out = {}
     for name in STAGES:
         done = read_json(os.path.join(run, name, "done.json"))
         log = read_log(os.path.join(run, name, "log.jsonl"))
-        if done is None and not log:
-            continue
-        out[name] = {"seconds": done.get("seconds") if done else None, "iterations": log[-1]["iteration"] if log else 0,
-                     "done": done is not None}
+        if done is not None or log:
+            out[name] = {"seconds": done.get("seconds") if done else None,
+                         "iterations": log[-1]["iteration"] if log else 0, "done": done is not None}
     return out
 
 
@@ -248,37 +195,31 @@ def eval_seconds(run):
 def numpy_check(run):
     """The RPA best checkpoint run by infer_numpy.py against the same by PyTorch: every metric within
     NUMPY_TOL, and the same trajectories where both results files are there."""
-    res = {"status": "not run", "splits": {}}
-    found = False
+    splits = {}
     for s in SPLITS:
         np_m = read_json(os.path.join(run, "eval", "numpy_rpa_best_%s.metrics.json" % s))
         pt_m = read_json(os.path.join(run, "eval", "rpa_best_%s.metrics.json" % s))
-        if np_m is None:
-            res["splits"][s] = "not run"
-            continue
-        found = True
-        if pt_m is None:
-            res["splits"][s] = "no PyTorch metrics to compare with"
+        if np_m is None or pt_m is None:
+            splits[s] = "not run" if np_m is None else "no PyTorch metrics to compare with"
             continue
         diff = {k: (pt_m.get(k), np_m.get(k)) for k in sorted(set(pt_m) | set(np_m))
                 if not (isinstance(pt_m.get(k), (int, float)) and isinstance(np_m.get(k), (int, float))
                         and abs(pt_m[k] - np_m[k]) <= NUMPY_TOL)}
-        traj = compare_trajectories(os.path.join(run, "eval", "rpa_best_%s.results.json" % s),
-                                    os.path.join(run, "eval", "numpy_rpa_best_%s.results.json" % s))
-        res["splits"][s] = {"differ": diff, "trajectories": traj}
-    if found:
-        ok = all(isinstance(v, dict) and not v["differ"] and not v["trajectories"].startswith("differ")
-                 for v in res["splits"].values())
-        res["status"] = "equal" if ok else "differ"
-    return res
+        splits[s] = {"differ": diff, "trajectories": compare_trajectories(
+            os.path.join(run, "eval", "rpa_best_%s.results.json" % s),
+            os.path.join(run, "eval", "numpy_rpa_best_%s.results.json" % s))}
+    if all(v == "not run" for v in splits.values()):
+        return {"status": "not run", "splits": splits}
+    ok = all(isinstance(v, dict) and not v["differ"] and not v["trajectories"].startswith("differ")
+             for v in splits.values())
+    return {"status": "equal" if ok else "differ", "splits": splits}
 
 
 def compare_trajectories(pt_path, np_path):
     pt, nq = read_json(pt_path), read_json(np_path)
     if pt is None or nq is None:
         return "not compared (a results file is missing)"
-    key = lambda r: r["instr_id"]  # noqa: E731
-    pt, nq = sorted(pt, key=key), sorted(nq, key=key)
+    pt, nq = (sorted(x, key=lambda r: r["instr_id"]) for x in (pt, nq))
     if [r["instr_id"] for r in pt] != [r["instr_id"] for r in nq]:
         return "differ: not the same instruction ids"
     for a, b in zip(pt, nq):
@@ -289,14 +230,110 @@ def compare_trajectories(pt_path, np_path):
     return "identical (%d episodes)" % len(pt)
 
 
-def episode_counts(run):
-    """Instructions per split, from the first results file of the split that there is."""
-    counts = {}
-    for s in SPLITS:
-        files = sorted(glob.glob(os.path.join(run, "eval", "*_%s.results.json" % s)))
-        if files:
-            counts[s] = len(read_json(files[0]))
-    return counts
+def diagnostics(run, name, split):
+    """action_stats of the last checkpoint of a run on a split, with its SR, and SR with the instructions
+    shuffled; None when its results file is missing."""
+    rel = "eval/%s_last_%s.results.json" % (name, split)
+    results = read_json(os.path.join(run, rel))
+    if results is None:
+        return None
+    try:
+        d = dict(action_stats([derive_actions(r["trajectory"]) for r in results]), source=rel)
+    except E.DataError as err:
+        raise E.DataError("%s: %s" % (os.path.join(run, rel), err)) from None
+    m = read_json(os.path.join(run, "eval", "%s_last_%s.metrics.json" % (name, split))) or {}
+    sh = read_json(os.path.join(run, "eval", "%s_last_%s.shuffled.metrics.json" % (name, split))) or {}
+    d["values"]["SR"], d["values"]["SR_shuffled"] = m.get("SR"), sh.get("SR")
+    return d
+
+
+def envmodel_check(run):
+    """Next-state MSE on val_unseen at the last validation of envmodel/log.jsonl: the model, the mean
+    next state and a copy of the current state, overall and per action; ratio = model / the better
+    baseline (None where a baseline is missing or exact). None when no validation is logged."""
+    rows = [r for r in read_log(os.path.join(run, "envmodel", "log.jsonl")) if "val_unseen" in r.get("val", {})]
+    if not rows:
+        return None
+    v = rows[-1]["val"]["val_unseen"]
+
+    def entry(model, mean_state, copy_state, n=None):
+        base = [b for b in (mean_state, copy_state) if b is not None]
+        ratio = model / min(base) if model is not None and len(base) == 2 and min(base) > 0 else None
+        return {"model": model, "mean_state": mean_state, "copy_state": copy_state, "ratio": ratio, "n": n}
+
+    out = {"iteration": rows[-1]["iteration"],
+           "overall": entry(v["l_transition"], v.get("mean_state"), v.get("copy_state"))}
+    per_action = v.get("per_action") or {}
+    for a in E.ACTIONS:
+        if a in per_action:
+            p = per_action[a]
+            out[a] = entry(p.get("model"), p.get("mean_state"), p.get("copy_state"), p.get("n"))
+    return out
+
+
+def read_run(run):
+    """What one run directory measured, and who it is: preset, features and seed from its checkpoints,
+    else from its name <preset>-<features>-s<seed>."""
+    ckpts = checkpoints(run)
+    configs = [c["config"] for c in ckpts.values()]
+    main = ckpts.get("rpa/best.pt", {}).get("config") or (configs[0] if configs else {})
+    name = RUN_NAME.match(os.path.basename(os.path.abspath(run)))
+    seeds = sorted({c["seed"] for c in configs})
+    episodes = {s: sorted(glob.glob(os.path.join(run, "eval", "*_%s.results.json" % s))) for s in SPLITS}
+    return {
+        "run_dir": os.path.abspath(run),
+        "preset": preset_of(main) if main else (name and name["preset"]) or "unknown (no checkpoint)",
+        "features": main.get("features") or (name and name["features"]),
+        "seeds_in_checkpoints": seeds,
+        "seed": seeds[0] if len(seeds) == 1 else (int(name["seed"]) if name and not seeds else None),
+        "val_max": main.get("val_max"),
+        "config": main,
+        "ablation": any(os.path.isdir(os.path.join(run, n)) for n in ABLATION_RUNS),
+        "checkpoints": {n: {"best_iteration": ckpts.get(n + "/best.pt", {}).get("iteration"),
+                            "last_iteration": ckpts.get(n + "/last.pt", {}).get("iteration")} for n in POLICY_RUNS},
+        "tables": {t: {label: row_measurements(run, kind, name) for label, kind, name, _ in rows}
+                   for t, rows in (("table1", TABLE1), ("table2", TABLE2))},
+        "stages": stage_times(run),
+        "evaluation_seconds": eval_seconds(run),
+        "episodes": {s: len(read_json(files[0])) for s, files in episodes.items() if files},  # instructions
+        "numpy_check": numpy_check(run),
+        "diagnostics": {n: {s: diagnostics(run, n, s) for s in SPLITS} for n in TRAINED_RUNS},
+        "envmodel": envmodel_check(run),
+    }
+
+
+def read_runs(dirs, out=None):
+    """read_run of each run directory, sorted by seed, and the folder the report goes to (default: the one run
+    directory, or the common name of several without -s<seed>). Several must be the seeds of one experiment."""
+    for d in dirs:
+        if not os.path.isdir(d):
+            raise E.DataError("%s is not a run directory" % d)
+    stems = {re.sub(r"-s\d+$", "", os.path.normpath(d)) for d in dirs}
+    named = len(stems) == 1 and all(re.search(r"-s\d+$", os.path.normpath(d)) for d in dirs)
+    if not out and len(dirs) > 1 and not named:
+        raise E.DataError("several run directories not all named <name>-s<seed>: give --out")
+    out = out or (dirs[0] if len(dirs) == 1 else stems.pop())
+    runs = [read_run(d) for d in dirs]
+    if len(runs) == 1:
+        return runs, out
+    for r in runs:
+        if r["seed"] is None:
+            raise E.DataError("cannot tell the seed of %s (checkpoints: %s; name not <preset>-<features>-s<seed>)"
+                              % (r["run_dir"], r["seeds_in_checkpoints"] or "none"))
+    for key in ("preset", "features"):
+        if len({r[key] for r in runs}) > 1:
+            raise E.DataError("the runs differ in %s: %s" % (key, ", ".join("%s %s" % (r["run_dir"], r[key])
+                                                                             for r in runs)))
+    configs = [r["config"] for r in runs if r["config"]]
+    differ = sorted({k for c in configs for k in set(c) | set(configs[0])
+                     if k not in RUN_FIELDS and c.get(k) != configs[0].get(k)})
+    if differ:
+        raise E.DataError("the runs' checkpoints differ in %s" % ", ".join(differ))
+    seeds = [r["seed"] for r in runs]
+    if len(set(seeds)) < len(seeds):
+        raise E.DataError("seed %s repeats: %s" % (next(s for s in seeds if seeds.count(s) > 1), ", ".join(
+            "%s seed %s" % (r["run_dir"], r["seed"]) for r in runs)))
+    return sorted(runs, key=lambda r: r["seed"]), out
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -305,43 +342,30 @@ def episode_counts(run):
 
 NO_OP = "no-op"  # a pose that does not change in mid-episode: camera up at the top or down at the bottom
 ACTION_KINDS = E.ACTIONS + (NO_OP,)
+MOVES = {(1, 0): "right", (-1, 0): "left", (0, 1): "up", (0, -1): "down"}  # (heading, elevation) in steps
+UNDO = {"left": "right", "right": "left"}
 
 
 def derive_actions(trajectory, tol=1e-6):
-    """The actions of one episode of the official results format, read from its poses.
-
-    trajectory: [[viewpoint_id, heading, elevation], ...], the start pose first, then one pose after every
-    action, turns and the final stop included (E.R2RBatch.trajectories). Between consecutive poses:
-    another viewpoint is forward; heading +30 degrees (mod 360) is right, -30 degrees left; elevation +30
-    degrees up, -30 degrees down; the same pose is stop when it is the last, else NO_OP. Only a camera
-    up at the top or down at the bottom elevation leaves the pose unchanged (forward is masked where no
-    location is ahead), so an unchanged pose in mid-episode cannot be stop, since the episode went on;
-    as the last pose of an episode cut at max_steps it still reads as stop. Any other change is not one
-    action: E.DataError. Returns a list of names of E.ACTIONS (and NO_OP).
-    """
-    step = E.HEADING_STEP
+    """The actions of one episode, read from its poses [[viewpoint_id, heading, elevation], ...] (the start pose,
+    then one after every action: E.R2RBatch.trajectories). Another viewpoint is forward; heading +-30 degrees
+    (mod 360) right or left, elevation +-30 degrees up or down; the same pose is stop when it is the last, else
+    NO_OP: only a camera up at the top or down at the bottom leaves the pose unchanged (forward is masked where
+    no location is ahead), and the episode went on. Any other change is not one action: E.DataError."""
     actions = []
     for k, (p, q) in enumerate(zip(trajectory[:-1], trajectory[1:])):
-        dh = float(E.wrap(q[1] - p[1]))
-        de = q[2] - p[2]
+        dh, de = float(E.wrap(q[1] - p[1])), q[2] - p[2]
+        move = [a for (h, e), a in MOVES.items() if abs(dh - h * E.HEADING_STEP) <= tol
+                and abs(de - e * E.HEADING_STEP) <= tol]
         if q[0] != p[0]:
             actions.append("forward")
-        elif abs(de) <= tol and abs(dh - step) <= tol:
-            actions.append("right")
-        elif abs(de) <= tol and abs(dh + step) <= tol:
-            actions.append("left")
-        elif abs(dh) <= tol and abs(de - step) <= tol:
-            actions.append("up")
-        elif abs(dh) <= tol and abs(de + step) <= tol:
-            actions.append("down")
+        elif move:
+            actions.append(move[0])
         elif abs(dh) <= tol and abs(de) <= tol:
             actions.append("stop" if k + 2 == len(trajectory) else NO_OP)
         else:
             raise E.DataError("poses %d and %d (%r -> %r) are not one action" % (k, k + 1, p, q))
     return actions
-
-
-UNDO = {"left": "right", "right": "left"}
 
 
 def action_stats(episodes):
@@ -360,189 +384,55 @@ def action_stats(episodes):
             "values": values}
 
 
-def diagnostics(run, name, split):
-    """Diagnostics of the last checkpoint of one run on one split, or None when its results file is missing."""
-    rel = "eval/%s_last_%s.results.json" % (name, split)
-    results = read_json(os.path.join(run, rel))
-    if results is None:
-        return None
-    try:
-        episodes = [derive_actions(r["trajectory"]) for r in results]
-    except E.DataError as err:
-        raise E.DataError("%s: %s" % (os.path.join(run, rel), err)) from None
-    d = action_stats(episodes)
-    d["source"] = rel
-    m = read_json(os.path.join(run, "eval", "%s_last_%s.metrics.json" % (name, split))) or {}
-    sh = read_json(os.path.join(run, "eval", "%s_last_%s.shuffled.metrics.json" % (name, split))) or {}
-    d["values"]["SR"], d["values"]["SR_shuffled"] = m.get("SR"), sh.get("SR")
-    return d
-
-
 # ----------------------------------------------------------------------------------------------------------
-# The environment model against two trivial predictors of the next state
-
-
-def envmodel_check(run):
-    """Next-state MSE on val_unseen at the last validation of envmodel/log.jsonl: the model, the mean
-    next state and a copy of the current state, overall and per action; ratio = model / the better
-    baseline (None where a baseline is missing or exact). None when no validation is logged."""
-    rows = [r for r in read_log(os.path.join(run, "envmodel", "log.jsonl")) if "val_unseen" in r.get("val", {})]
-    if not rows:
-        return None
-    v = rows[-1]["val"]["val_unseen"]
-
-    def entry(model, mean_state, copy_state, n=None):
-        base = [b for b in (mean_state, copy_state) if b is not None]
-        ratio = model / min(base) if model is not None and len(base) == 2 and min(base) > 0 else None
-        return {"model": model, "mean_state": mean_state, "copy_state": copy_state, "ratio": ratio, "n": n}
-
-    per_action = v.get("per_action") or {}
-    out = {"iteration": rows[-1]["iteration"], "overall": entry(v["l_transition"], v.get("mean_state"),
-                                                                 v.get("copy_state"))}
-    for a in E.ACTIONS:
-        if a in per_action:
-            p = per_action[a]
-            out[a] = entry(p.get("model"), p.get("mean_state"), p.get("copy_state"), p.get("n"))
-    return out
-
-
-# ----------------------------------------------------------------------------------------------------------
-# One run directory, then several seeds of it
-
-
-def run_name(run):
-    """(preset, features, seed) from a directory named <preset>-<features>-s<seed>, else Nones."""
-    m = RUN_NAME.match(os.path.basename(os.path.abspath(run)))
-    return (m.group("preset"), m.group("features"), int(m.group("seed"))) if m else (None, None, None)
-
-
-def collect_run(run):
-    """What one run directory measured, and who it is: preset, features and seed from its checkpoints,
-    else from its name."""
-    ckpts = checkpoint_info(run)
-    configs = [c["config"] for c in ckpts.values() if "config" in c]
-    main = ckpts.get("rpa/best.pt", {}).get("config") or (configs[0] if configs else {})
-    name_preset, name_features, name_seed = run_name(run)
-    seeds = sorted({c["seed"] for c in configs})
-    tables = {t: {label: row_measurements(run, kind, name) for label, kind, name, _ in rows}
-              for t, rows in (("table1", TABLE1), ("table2", TABLE2))}
-    return {
-        "run_dir": os.path.abspath(run),
-        "preset": preset_of(main) if main else name_preset or "unknown (no checkpoint)",
-        "features": main.get("features") or name_features,
-        "seeds_in_checkpoints": seeds,
-        "seed": seeds[0] if len(seeds) == 1 else (name_seed if not seeds else None),
-        "val_max": main.get("val_max"),
-        "config": main,
-        "ablation": any(os.path.isdir(os.path.join(run, n)) for n in ABLATION_RUNS),
-        "checkpoints": {n: {"best_iteration": ckpts.get(n + "/best.pt", {}).get("iteration"),
-                            "last_iteration": ckpts.get(n + "/last.pt", {}).get("iteration")} for n in POLICY_RUNS},
-        "tables": tables,
-        "stages": stage_times(run),
-        "evaluation_seconds": eval_seconds(run),
-        "episodes": episode_counts(run),
-        "numpy_check": numpy_check(run),
-        "diagnostics": {n: {s: diagnostics(run, n, s) for s in SPLITS} for n in TRAINED_RUNS},
-        "envmodel": envmodel_check(run),
-    }
+# Over the seeds: results.json
 
 
 def summarize(values):
-    """{"mean", "std", "n"} of the numbers among values (None where a seed has none): the sample standard
+    """{"mean", "std", "n"} of the numbers among values (None where a seed has none); std: the sample standard
     deviation (ddof=1), None below two numbers."""
     v = [float(x) for x in values if isinstance(x, (int, float)) and not isinstance(x, bool)]
     return {"mean": float(np.mean(v)) if v else None, "std": float(np.std(v, ddof=1)) if len(v) >= 2 else None,
             "n": len(v)}
 
 
-def combine_cells(per_seed):
-    """One cell of ours over seeds. per_seed: [(seed, measurement)]. metrics: the file's own dict with one
-    seed, else the mean of each metric over the seeds that have it; std and n per metric."""
-    ms = [m["metrics"] for _, m in per_seed]
-    have = [m for m in ms if m is not None]
-    keys = sorted({k for m in have for k in m})
-    stats = {k: summarize([m.get(k) if m else None for m in ms]) for k in keys}
-    if len(ms) == 1:
-        metrics = ms[0]
-    else:
-        metrics = {k: s["mean"] for k, s in stats.items()} if have else None
-    return {"source": per_seed[0][1]["source"], "metrics": metrics, "std": {k: s["std"] for k, s in stats.items()},
-            "n": {k: s["n"] for k, s in stats.items()},
-            "per_seed": [{"seed": seed, "metrics": m["metrics"]} for seed, m in per_seed]}
+def summaries(dicts, keys=None):
+    """summarize of each key over one dict a seed (None where a seed has none); keys: all of theirs, sorted."""
+    keys = keys or sorted({k for d in dicts if d for k in d})
+    return {k: summarize([d.get(k) if d else None for d in dicts]) for k in keys}
 
 
-def paper_cells(row, paper):
-    """The paper's row in our units (fractions for SR-like metrics), so results.json compares like with like."""
-    printed = paper.get(row, {}) if row else {}
-    return {s: {k: (v / 100.0 if k in PERCENT else v) for k, v in printed.get(s, {}).items()}
-            for s in PAPER_SPLITS}, printed
+def with_seeds(runs, values):
+    """Each seed's value with its seed in it; {"seed", "status": "not run"} where it has none."""
+    return [dict(v, seed=r["seed"]) if v else {"seed": r["seed"], "status": "not run"} for r, v in zip(runs, values)]
 
 
-def build_table(runs, rows, paper, key):
+def combine_cell(runs, cells):
+    """One cell of ours over the seeds, from each seed's measurement: metrics, the file's own with one seed,
+    else the mean of each metric over the seeds that have it; std and n of each metric."""
+    ms = [c["metrics"] for c in cells]
+    stats = summaries(ms)
+    mean = {k: s["mean"] for k, s in stats.items()} if any(m is not None for m in ms) else None
+    return {"source": cells[0]["source"], "metrics": ms[0] if len(ms) == 1 else mean,
+            "std": {k: s["std"] for k, s in stats.items()}, "n": {k: s["n"] for k, s in stats.items()},
+            "per_seed": [{"seed": r["seed"], "metrics": m} for r, m in zip(runs, ms)]}
+
+
+def build_table(runs, rows, printed_table, key):
+    """Table 1 or 2: each row with our cells (combine_cell) and the paper's, as printed and in our units
+    (fractions for SR-like metrics), so that results.json compares like with like."""
     table = []
     for label, kind, name, prow in rows:
         if name in OPTIONAL_RUNS and not any(os.path.isdir(os.path.join(r["run_dir"], name)) for r in runs):
             continue
-        variants = runs[0]["tables"][key][label]
-        ours = {w: {s: combine_cells([(r["seed"], r["tables"][key][label][w][s]) for r in runs]) for s in SPLITS}
-                for w in variants}
-        cells, printed = paper_cells(prow, paper)
-        table.append({"row": label, "name": name, "kind": kind, "paper_row": prow, "ours": ours, "paper": cells,
+        ours = {w: {s: combine_cell(runs, [r["tables"][key][label][w][s] for r in runs]) for s in SPLITS}
+                for w in runs[0]["tables"][key][label]}
+        printed = printed_table.get(prow, {}) if prow else {}
+        paper = {s: {k: (v / 100.0 if k in PERCENT else v) for k, v in printed.get(s, {}).items()}
+                 for s in PAPER_SPLITS}
+        table.append({"row": label, "name": name, "kind": kind, "paper_row": prow, "ours": ours, "paper": paper,
                       "paper_printed": printed})
     return table
-
-
-def combine_diagnostics(runs):
-    out = {}
-    for name in TRAINED_RUNS:
-        out[name] = {}
-        for s in SPLITS:
-            per = [r["diagnostics"][name][s] for r in runs]
-            keys = sorted({k for d in per if d for k in d["values"]})
-            out[name][s] = {"source": "eval/%s_last_%s.results.json" % (name, s),
-                            "summary": {k: summarize([d["values"].get(k) if d else None for d in per]) for k in keys},
-                            "per_seed": [dict(d, seed=r["seed"]) if d else {"seed": r["seed"], "status": "not run"}
-                                         for r, d in zip(runs, per)]}
-    return out
-
-
-def combine_envmodel(runs):
-    per = [r["envmodel"] for r in runs]
-    rows = [k for k in ("overall",) + E.ACTIONS if any(p and k in p for p in per)]
-    summary = {k: {c: summarize([p[k][c] if p and k in p else None for p in per])
-                   for c in ("model", "mean_state", "copy_state", "ratio", "n")} for k in rows}
-    return {"split": "val_unseen", "target_ratio": ENVMODEL_TARGET, "summary": summary,
-            "per_seed": [dict(p, seed=r["seed"]) if p else {"seed": r["seed"], "status": "not run"}
-                         for r, p in zip(runs, per)]}
-
-
-def combine_stages(runs):
-    out = {}
-    for name in STAGES:
-        per = [(r["seed"], r["stages"].get(name)) for r in runs]
-        if all(st is None for _, st in per):
-            continue
-        secs = summarize([st["seconds"] if st else None for _, st in per])
-        its = summarize([st["iterations"] if st else None for _, st in per])
-        out[name] = {"seconds": secs["mean"], "seconds_std": secs["std"], "iterations": its["mean"],
-                     "done": all(st and st["done"] for _, st in per),
-                     "per_seed": [dict(st, seed=seed) if st else {"seed": seed, "status": "not run"}
-                                  for seed, st in per]}
-    return out
-
-
-def combine_numpy(runs):
-    per = [dict(r["numpy_check"], seed=r["seed"]) for r in runs]
-    status = [p["status"] for p in per]
-    if "differ" in status:
-        overall = "differ"
-    elif all(s == "equal" for s in status):
-        overall = "equal"
-    elif all(s == "not run" for s in status):
-        overall = "not run"
-    else:
-        overall = "not run for seed %s" % ", ".join(str(p["seed"]) for p in per if p["status"] != "equal")
-    return {"status": overall, "tolerance": NUMPY_TOL, "per_seed": per}
 
 
 def missing_cells(results):
@@ -550,14 +440,13 @@ def missing_cells(results):
     measurement file fills."""
     several = len(results["seeds_of_runs"]) > 1
     missing = []
-    for title, table in (("Table 1", results["table1"]), ("Table 2", results["table2"])):
-        for row in table or []:
+    for title, table in (("Table 1", results["table1"]), ("Table 2", results["table2"] or [])):
+        for row in table:
             for variant, splits in row["ours"].items():
                 for split, cell in splits.items():
                     for one in cell["per_seed"]:
-                        m = one["metrics"]
                         for col in COLUMNS:
-                            if m is None or not isinstance(m.get(col), (int, float)):
+                            if one["metrics"] is None or not isinstance(one["metrics"].get(col), (int, float)):
                                 missing.append("%s | %s | %s | %s | %s" % (title, row["row"], variant, split, col)
                                                + (" | seed %s" % one["seed"] if several else ""))
     if results["numpy_check"]["status"] != "equal":
@@ -565,41 +454,78 @@ def missing_cells(results):
     return missing
 
 
-def check_same_experiment(runs):
-    """Several run directories are the seeds of one experiment: the same preset and features, each its
-    own seed. Returns an error line, or None."""
-    for r in runs:
-        if r["seed"] is None:
-            return "cannot tell the seed of %s (checkpoints: %s; name not <preset>-<features>-s<seed>)" % (
-                r["run_dir"], r["seeds_in_checkpoints"] or "none")
-    for key in ("preset", "features"):
-        if len({r[key] for r in runs}) > 1:
-            return "the runs differ in %s: %s" % (key, ", ".join("%s %s" % (r["run_dir"], r[key]) for r in runs))
-    configs = [r["config"] for r in runs if r["config"]]
-    differ = sorted({k for c in configs for k in set(c) | set(configs[0])
-                     if k not in RUN_FIELDS and c.get(k) != configs[0].get(k)})
-    if differ:
-        return "the runs' checkpoints differ in %s" % ", ".join(differ)
-    seeds = [r["seed"] for r in runs]
-    if len(set(seeds)) < len(seeds):
-        return "seed %s repeats: %s" % (next(s for s in seeds if seeds.count(s) > 1), ", ".join(
-            "%s seed %s" % (r["run_dir"], r["seed"]) for r in runs))
-    return None
+def combine_stages(runs):
+    out = {}
+    for name in STAGES:
+        per = [r["stages"].get(name) for r in runs]
+        if any(per):
+            st = summaries(per, ("seconds", "iterations"))
+            out[name] = {"seconds": st["seconds"]["mean"], "seconds_std": st["seconds"]["std"],
+                         "iterations": st["iterations"]["mean"], "done": all(p and p["done"] for p in per),
+                         "per_seed": with_seeds(runs, per)}
+    return out
 
 
-def default_out(dirs):
-    """The common name of run directories <name>-s<seed> without -s<seed>, or None."""
-    stems = {re.sub(r"-s\d+$", "", os.path.normpath(d)) for d in dirs}
-    return stems.pop() if len(stems) == 1 and all(re.search(r"-s\d+$", os.path.normpath(d)) for d in dirs) else None
+def combine_numpy(runs):
+    status = [r["numpy_check"]["status"] for r in runs]
+    if "differ" in status:
+        overall = "differ"
+    elif len(set(status)) == 1:  # all equal, or none run
+        overall = status[0]
+    else:
+        overall = "not run for seed %s" % ", ".join(str(r["seed"]) for r, s in zip(runs, status) if s != "equal")
+    return {"status": overall, "tolerance": NUMPY_TOL, "per_seed": with_seeds(runs, [r["numpy_check"] for r in runs])}
+
+
+def combine_diagnostics(runs, name, split):
+    per = [r["diagnostics"][name][split] for r in runs]
+    return {"source": "eval/%s_last_%s.results.json" % (name, split),
+            "summary": summaries([d and d["values"] for d in per]), "per_seed": with_seeds(runs, per)}
+
+
+def feature_note(features):
+    if features == "geometry":
+        return ("geometry: the state features are geometric features computed from the navigation (connectivity) "
+                "graphs by env_r2r.py, NOT the paper's ResNet-152 image features; the numbers are not comparable "
+                "with the paper's")
+    if features == "none":
+        return "none: all-zero state features (a language-only ablation, not the paper's setting)"
+    if features and features.startswith("resnet"):
+        return "%s: ResNet-152 image features, the paper's setting" % features
+    return "unknown (no checkpoint to read it from)"
+
+
+def git_commit(root):
+    def git(*args):
+        return subprocess.run(["git", "-C", root, *args], capture_output=True, text=True, check=True).stdout.strip()
+    try:
+        dirty = git("status", "--porcelain", "--untracked-files=no")
+        return git("rev-parse", "--short", "HEAD") + (" (with uncommitted changes)" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown (not a git checkout)"
+
+
+def machine():
+    cpu = platform.processor() or platform.machine()
+    if os.path.isfile("/proc/cpuinfo"):
+        with open("/proc/cpuinfo") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
+    try:
+        import torch
+
+        gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "none"
+    except ImportError:
+        gpu = "none"
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return {"platform": platform.platform(), "cpu": cpu, "cores": cores, "gpu": gpu,
+            "python": platform.python_version()}
 
 
 def collect(runs, wall=None, commit=None, report_command=None):
-    """Everything the report says, as one JSON-able dict (results.json), over the collect_run of one or more
-    run directories (the seeds of one experiment: check_same_experiment)."""
-    runs = sorted(runs, key=lambda r: (r["seed"] is None, r["seed"] or 0))
-    first = runs[0]
+    """Everything the report says, as one JSON-able dict (results.json), over read_runs' runs."""
+    first, seeds = runs[0], [r["seed"] for r in runs]
     ablation = any(r["ablation"] for r in runs)
-    seeds = [r["seed"] for r in runs]
+    env = [r["envmodel"] for r in runs]
     results = {
         "run_dirs": [r["run_dir"] for r in runs],
         "seeds_of_runs": seeds,
@@ -626,8 +552,11 @@ def collect(runs, wall=None, commit=None, report_command=None):
         "episodes": first["episodes"],
         "table1": build_table(runs, TABLE1, PAPER_TABLE1, "table1"),
         "table2": build_table(runs, TABLE2, PAPER_TABLE2, "table2") if ablation else None,
-        "diagnostics": combine_diagnostics(runs),
-        "envmodel": combine_envmodel(runs),
+        "diagnostics": {n: {s: combine_diagnostics(runs, n, s) for s in SPLITS} for n in TRAINED_RUNS},
+        "envmodel": {"split": "val_unseen", "target_ratio": ENVMODEL_TARGET,
+                     "summary": {k: summaries([p and p.get(k) for p in env], ENVMODEL_COLUMNS)
+                                 for k in ("overall",) + E.ACTIONS if any(p and k in p for p in env)},
+                     "per_seed": with_seeds(runs, env)},
         "numpy_check": combine_numpy(runs),
     }
     results["missing"] = missing_cells(results)
@@ -638,7 +567,7 @@ def collect(runs, wall=None, commit=None, report_command=None):
 # Plots (matplotlib, Agg: no display needed)
 
 
-def _plt():
+def pyplot():
     import matplotlib
 
     matplotlib.use("Agg")
@@ -647,14 +576,18 @@ def _plt():
     return plt
 
 
+def save(fig, path, dpi=100):
+    fig.savefig(path, dpi=dpi)
+    pyplot().close(fig)
+    return "ok"
+
+
 def not_run_png(path, title, reason):
     """A placeholder figure, so that results.md never links to a file that is not there."""
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(6, 2.5))
+    fig, ax = pyplot().subplots(figsize=(6, 2.5))
     ax.axis("off")
     ax.text(0.5, 0.5, "%s\nnot run: %s" % (title, reason), ha="center", va="center", wrap=True)
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
+    save(fig, path, dpi=80)  # no tight_layout: nothing to lay out
     return "not run: " + reason
 
 
@@ -662,96 +595,73 @@ def plot_envmodel(runs, path):
     """The paper's Figure 3: l_transition and l_reward over iterations, train per iteration, val points; beside
     the val l_transition, dashed and dotted, the MSE of the mean next state and of a copy of the current
     state on the same transitions (logs that lack them draw without)."""
-    logs = [(r["seed"], read_log(os.path.join(r["run_dir"], "envmodel", "log.jsonl"))) for r in runs]
-    logs = [(seed, rows) for seed, rows in logs if rows]
+    logs = [rows for rows in (read_log(os.path.join(r["run_dir"], "envmodel", "log.jsonl")) for r in runs) if rows]
     if not logs:
         return not_run_png(path, "environment model losses", "no envmodel/log.jsonl")
-    several = len(logs) > 1
-    plt = _plt()
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+    fig, axes = pyplot().subplots(1, 2, figsize=(12, 4.5))
     for ax, key, title in zip(axes, ("l_transition", "l_reward"), ("transition loss (next-state MSE)", "reward loss")):
-        for j, (seed, rows) in enumerate(logs):
+        for j, rows in enumerate(logs):
             alpha = 1.0 if j == 0 else 0.5
+            label = lambda what: what if j == 0 else None  # noqa: E731  one legend entry for all seeds
             ax.plot([r["iteration"] for r in rows], [r[key] for r in rows], color="0.6", lw=0.8, alpha=alpha,
-                    label="train (per iteration)" if j == 0 else None)
+                    label=label("train (per iteration)"))
             for k, (split, style) in enumerate(zip(SPLITS, ("o-", "s-"))):
                 val = [(r["iteration"], r["val"][split]) for r in rows if split in r.get("val", {})]
                 if not val:
                     continue
-                lab = lambda what: what if j == 0 else None  # noqa: E731
                 ax.plot([i for i, _ in val], [v[key] for _, v in val], style, ms=4, color="C%d" % k, alpha=alpha,
-                        label=lab("%s, model" % split if key == "l_transition" else split))
+                        label=label("%s, model" % split if key == "l_transition" else split))
                 if key != "l_transition":
                     continue
                 for base, ls in (("mean_state", "--"), ("copy_state", ":")):
                     pts = [(i, v[base]) for i, v in val if v.get(base) is not None]
                     if pts:
                         ax.plot(*zip(*pts), ls, lw=1.5, color="C%d" % k, alpha=alpha,
-                                label=lab("%s, %s" % (split, base.replace("_", " "))))
-        ax.set_xlabel("iteration")
-        ax.set_ylabel(key)
-        ax.set_title(title)
+                                label=label("%s, %s" % (split, base.replace("_", " "))))
+        ax.set(xlabel="iteration", ylabel=key, title=title)
         ax.legend(fontsize=7)
     fig.suptitle("Environment model learning (MSE on the randomized teacher's transitions; dashed: mean next "
-                 "state, dotted: copy of the current state%s)" % ("; one set of lines per seed" if several else ""),
-                 fontsize=10)
+                 "state, dotted: copy of the current state%s)" % ("; one set of lines per seed" if len(logs) > 1
+                                                                   else ""), fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return "ok"
-
-
-def best_iteration(rows):
-    """The iteration best.pt holds: the first validation with the highest val_unseen SR, as
-    rpa.train_policy keeps it (a strictly higher SR replaces it, so ties keep the earliest)."""
-    best, at = -1.0, None
-    for r in rows:
-        if "val" in r:
-            sr = r["val"].get("val_unseen", next(iter(r["val"].values())))["SR"]
-            if sr > best:
-                best, at = sr, r["iteration"]
-    return at
+    return save(fig, path)
 
 
 def plot_val_sr(runs, path, val_max):
+    """Validation SR of every policy phase over iterations, a star at the iteration its best.pt holds."""
     several = len(runs) > 1
-    logs = [(name, r["seed"], [x for x in read_log(os.path.join(r["run_dir"], name, "log.jsonl")) if "val" in x])
+    logs = [(name, r["checkpoints"][name]["best_iteration"],
+             [x for x in read_log(os.path.join(r["run_dir"], name, "log.jsonl")) if "val" in x])
             for name in POLICY_RUNS for r in runs]
     logs = [x for x in logs if x[2]]
     if not logs:
         return not_run_png(path, "validation SR", "no policy phase has logged a validation")
-    plt = _plt()
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+    fig, axes = pyplot().subplots(1, 2, figsize=(11, 4), sharey=True)
     color = {name: "C%d" % k for k, name in enumerate(dict.fromkeys(n for n, _, _ in logs))}
     for ax, split in zip(axes, SPLITS):
         seen = set()
-        for name, seed, rows in logs:
+        for name, best, rows in logs:
             pts = [(r["iteration"], 100 * r["val"][split]["SR"]) for r in rows if split in r["val"]]
             if not pts:
                 continue
             ax.plot(*zip(*pts), "o-", ms=3, lw=1 if several else 1.5, color=color[name],
                     label=None if name in seen else name)
             seen.add(name)
-            b = best_iteration(rows)
-            if b in dict(pts):
-                ax.plot([b], [dict(pts)[b]], "*", ms=12, color=color[name])
-        ax.set_title(split)
-        ax.set_xlabel("iteration")
+            if best in dict(pts):
+                ax.plot([best], [dict(pts)[best]], "*", ms=12, color=color[name])
+        ax.set(title=split, xlabel="iteration")
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("SR (%)")
     axes[1].legend(title="phase (star: best.pt)", fontsize=8)
     sub = "the first %d instructions of each split" % val_max if val_max else "all instructions"
-    fig.suptitle("Validation success rate during training (%s%s)" % (
-        sub, "; one line per seed" if several else ""))
+    fig.suptitle("Validation success rate during training (%s%s)" % (sub, "; one line per seed" if several else ""))
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return "ok"
+    return save(fig, path)
 
 
 def pick_episode(results, tasks, data_dir):
-    """The first episode of the results file that succeeds (NE < 3 m), else the first: (result, task, k,
-    metrics, graph) where graph = (ids, pos, adj)."""
+    """The first episode of the results file that succeeds (NE < 3 m), else the first: ((result, task, k,
+    metrics, (ids, pos, adj)), why); (None, why) when no episode is in the tasks."""
     by_path = {str(t["path_id"]): t for t in tasks}
     graphs, first = {}, None
     for r in results:
@@ -765,8 +675,7 @@ def pick_episode(results, tasks, data_dir):
             graphs[t["scan"]] = (ids, pos, adj, E.shortest_paths(w)[0], {v: i for i, v in enumerate(ids)})
         ids, pos, adj, dist, index = graphs[t["scan"]]
         try:
-            pred = [index[p[0]] for p in r["trajectory"]]
-            ref = [index[v] for v in t["path"]]
+            pred, ref = [index[p[0]] for p in r["trajectory"]], [index[v] for v in t["path"]]
         except KeyError:
             continue
         m = E.path_metrics(pred, ref, lambda a, b: dist[a, b])
@@ -785,7 +694,7 @@ def plot_episode(run, path, data_dir):
     try:
         data_dir = E.resolve_data_dir(data_dir)
         tasks = E.load_tasks(data_dir, "val_unseen")
-    except E.DataError as err:
+    except E.DataError as err:  # no R2R data here: this plot is not run, the report still is
         return not_run_png(path, "RPA episode", str(err)), None
     picked, why = pick_episode(results, tasks, data_dir)
     if picked is None:
@@ -795,12 +704,11 @@ def plot_episode(run, path, data_dir):
     agent = [index[p[0]] for p in r["trajectory"]]
     agent = [a for j, a in enumerate(agent) if j == 0 or a != agent[j - 1]]  # turns in place drawn once
     ref = [index[v] for v in t["path"]]
-    plt = _plt()
-    from matplotlib.collections import LineCollection
-
     xy = pos[:, :2]  # top-down: pose[3], pose[7]
     w, h = np.ptp(xy, 0) + 1.0
-    fig, ax = plt.subplots(figsize=(9, float(np.clip(9 * h / w, 4, 11)) + 1.2))
+    fig, ax = pyplot().subplots(figsize=(9, float(np.clip(9 * h / w, 4, 11)) + 1.2))
+    from matplotlib.collections import LineCollection
+
     i, j = np.nonzero(np.triu(adj))
     ax.add_collection(LineCollection(np.stack([xy[i], xy[j]], 1), colors="0.85", linewidths=0.8, zorder=1))
     ax.scatter(xy[:, 0], xy[:, 1], s=8, color="0.75", zorder=2, label="viewpoints")
@@ -809,22 +717,18 @@ def plot_episode(run, path, data_dir):
     ax.plot(*xy[ref[0]], "s", color="green", ms=13, zorder=5, label="start")
     ax.plot(*xy[ref[-1]], "*", color="red", ms=18, zorder=5, label="goal")
     ax.plot(*xy[agent[-1]], "X", color="C1", ms=12, zorder=6, label="agent stops")
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
+    ax.set(aspect="equal", xlabel="x (m)", ylabel="y (m)")
     ax.legend(loc="best", fontsize=8)
     instr = t["instructions"][k]
     ax.set_title("%s\n%s, scan %s: NE %.2f m, %s" % (textwrap.fill(instr, 90), r["instr_id"], t["scan"], m["NE"],
                                                      "success" if m["SR"] else "failure"), fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return "ok", {"instr_id": r["instr_id"], "scan": t["scan"], "instruction": instr, "why": why,
-                  "NE": m["NE"], "SR": m["SR"]}
+    return save(fig, path), {"instr_id": r["instr_id"], "scan": t["scan"], "instruction": instr, "why": why,
+                             "NE": m["NE"], "SR": m["SR"]}
 
 
 # ----------------------------------------------------------------------------------------------------------
-# results.md
+# results.md: every number of ours by fmt (one metric) or stat_md (a mean ± std over seeds), every table by md_table
 
 
 def fmt(v, col, printed=False):
@@ -836,19 +740,34 @@ def fmt(v, col, printed=False):
     return "%.1f" % (100 * v) if col in PERCENT else "%.2f" % v
 
 
-def fmt_stat(mean, std, f, n=None, of=None):
-    """mean, or mean ± std with several seeds, each by the formatter f; (n of N seeds) where some lack it."""
-    if mean is None:
+def decimals(d, scale=1):
+    return lambda v: "%.*f" % (d, scale * v)
+
+
+PCT, F1, F2, F4 = decimals(1, 100), decimals(1), decimals(2), decimals(4)
+
+
+def stat_md(s, f, of):
+    """A number of ours over `of` seeds, s = {"mean", "std", "n"}, each by the formatter f: the mean, ± the
+    std with several seeds, "(n of N seeds)" where some seeds lack it; "–" where there is none."""
+    if not s or s["mean"] is None:
         return "–"
-    text = f(mean) + (" ± " + f(std) if std is not None else "")
-    return text + (" (%d of %d seeds)" % (n, of) if n is not None and of and n < of else "")
+    text = f(s["mean"]) + (" ± " + f(s["std"]) if s["std"] is not None else "")
+    return text + (" (%d of %d seeds)" % (s["n"], of) if s["n"] is not None and s["n"] < of else "")
 
 
-def fmt_cell(cell, col):
+def cell_md(cell, col):
     if cell["metrics"] is None:
         return "not run"
-    return fmt_stat(cell["metrics"].get(col), cell["std"].get(col), lambda v: fmt(v, col), cell["n"].get(col),
-                    len(cell["per_seed"]))
+    s = {"mean": cell["metrics"].get(col), "std": cell["std"].get(col), "n": cell["n"].get(col)}
+    return stat_md(s, lambda v: fmt(v, col), len(cell["per_seed"]))
+
+
+def md_table(head, align, rows):
+    """The lines of a markdown table: head and each row a list of cells; align a letter a column, l or r."""
+    def line(cells):
+        return "|" + "".join(" %s |" % c if c else " |" for c in cells)
+    return [line(head), "|" + "".join("---|" if a == "l" else "---:|" for a in align)] + [line(r) for r in rows]
 
 
 def iterations(its):
@@ -856,159 +775,125 @@ def iterations(its):
     return " (iteration%s %s)" % ("s" if len(its) > 1 else "", ", ".join(map(str, its))) if its else ""
 
 
-def header(cols):
-    return ["| model | row | " + " | ".join("%s %s" % (s.replace("val_", ""), c) for s in SPLITS for c in cols) + " |",
-            "|---|---|" + "---:|" * (len(SPLITS) * len(cols))]
-
-
-def table_md(table, checkpoints):
-    lines = header(COLUMNS)
+def table_md(table, checkpoints, seeds=None):
+    """Table 1 or 2: each row of the paper's, then ours (mean ± std over the seeds); with seeds, instead,
+    each seed's value of every variant that a seed has."""
+    rows = []
     for row in table:
-        printed = row["paper_printed"]
-        lines.append("| %s | paper | %s |" % (row["row"], " | ".join(
-            fmt(printed.get(s, {}).get(c), c, True) for s in SPLITS for c in COLUMNS)))
+        if seeds is None:
+            printed = row["paper_printed"]
+            rows.append([row["row"], "paper"] + [fmt(printed.get(s, {}).get(c), c, True) for s in SPLITS
+                                                 for c in COLUMNS])
         for variant, splits in row["ours"].items():
-            label = "ours"
-            if variant != "measured":
-                label = "ours, %s%s" % (variant, iterations(checkpoints.get(row["name"], {}).get(
-                    "%s_iteration" % variant, [])))
-            cells = [fmt_cell(splits[s], c) for s in SPLITS for c in COLUMNS]
-            lines.append("| %s | %s | %s |" % (row["row"], label, " | ".join(cells)))
-    return "\n".join(lines)
+            if seeds is None:
+                its = iterations(checkpoints.get(row["name"], {}).get("%s_iteration" % variant, []))
+                label = "ours" if variant == "measured" else "ours, %s%s" % (variant, its)
+                rows.append([row["row"], label] + [cell_md(splits[s], c) for s in SPLITS for c in COLUMNS])
+            elif any(one["metrics"] is not None for s in SPLITS for one in splits[s]["per_seed"]):
+                for k, seed in enumerate(seeds):
+                    ms = [splits[s]["per_seed"][k]["metrics"] for s in SPLITS]
+                    rows.append([row["row"], "seed %s, %s" % (seed, variant)]
+                                + ["not run" if m is None else fmt(m.get(c), c) for m in ms for c in COLUMNS])
+    head = ["model", "row"] + ["%s %s" % (s.replace("val_", ""), c) for s in SPLITS for c in COLUMNS]
+    return md_table(head, "ll" + "r" * len(SPLITS) * len(COLUMNS), rows)
 
 
-def paper_test_md():
-    lines = ["| model | test TL | test NE | test SR | test OSR |", "|---|---:|---:|---:|---:|"]
-    for label in PAPER_TABLE1:
-        t = PAPER_TABLE1[label].get("test", {})
-        lines.append("| %s | %s |" % (label, " | ".join(fmt(t.get(c), c, True) for c in PAPER_COLUMNS)))
-    return "\n".join(lines)
-
-
-def per_seed_md(table, seeds):
-    lines = header(COLUMNS)
-    for row in table:
-        for variant, splits in row["ours"].items():
-            if all(one["metrics"] is None for s in SPLITS for one in splits[s]["per_seed"]):
-                continue
-            for k, seed in enumerate(seeds):
-                cells = []
-                for s in SPLITS:
-                    m = splits[s]["per_seed"][k]["metrics"]
-                    cells += ["not run" if m is None else fmt(m.get(c), c) for c in COLUMNS]
-                lines.append("| %s | seed %s, %s | %s |" % (row["row"], seed, variant, " | ".join(cells)))
-    return "\n".join(lines)
-
-
-PCT = lambda v: "%.1f" % (100 * v)  # noqa: E731
-F2 = lambda v: "%.2f" % v  # noqa: E731
-F1 = lambda v: "%.1f" % v  # noqa: E731
-F4 = lambda v: "%.4f" % v  # noqa: E731
+BEHAVIOUR = [("turns undoing the previous action", "turn_undo_share", PCT), ("mean length", "length_mean", F2),
+             ("median", "length_median", F1), ("p10", "length_p10", F1), ("p90", "length_p90", F1),
+             ("stops within 2 actions", "stop_within_2", PCT), ("SR", "SR", PCT)]
 
 
 def diagnostics_md(diag, n_seeds):
-    def stat(summary, key, f):
-        s = summary.get(key)
-        return fmt_stat(s["mean"], s["std"], f, s["n"], n_seeds) if s else "–"
-
-    acts = ["| model | split | " + " | ".join(ACTION_KINDS) + " |", "|---|---|" + "---:|" * len(ACTION_KINDS)]
-    beh = ["| model | split | turns undoing the previous action | mean length | median | p10 | p90 | stops within "
-           "2 actions | SR | SR, instructions shuffled |", "|---|---|" + "---:|" * 8]
+    """The table of action shares and the table of behaviour, each a row a run and split."""
+    acts, beh = [], []
     for name in TRAINED_RUNS:
         for s in SPLITS:
-            d = diag[name][s]
-            sm = d["summary"]
+            sm = diag[name][s]["summary"]
             if not sm:
-                acts.append("| %s | %s | %s |" % (name, s, " | ".join(["not run"] * len(ACTION_KINDS))))
-                beh.append("| %s | %s | %s |" % (name, s, " | ".join(["not run"] * 8)))
+                acts.append([name, s] + ["not run"] * len(ACTION_KINDS))
+                beh.append([name, s] + ["not run"] * (len(BEHAVIOUR) + 1))
                 continue
-            acts.append("| %s | %s | %s |" % (name, s, " | ".join(stat(sm, "share_" + a, PCT) for a in ACTION_KINDS)))
-            shuffled = stat(sm, "SR_shuffled", PCT) if sm.get("SR_shuffled", {}).get("n") else "not run"
-            beh.append("| %s | %s | %s |" % (name, s, " | ".join(
-                [stat(sm, "turn_undo_share", PCT), stat(sm, "length_mean", F2), stat(sm, "length_median", F1),
-                 stat(sm, "length_p10", F1), stat(sm, "length_p90", F1), stat(sm, "stop_within_2", PCT),
-                 stat(sm, "SR", PCT), shuffled])))
-    return acts, beh
+            acts.append([name, s] + [stat_md(sm.get("share_" + a), PCT, n_seeds) for a in ACTION_KINDS])
+            shuffled = stat_md(sm["SR_shuffled"], PCT, n_seeds) if sm.get("SR_shuffled", {}).get("n") else "not run"
+            beh.append([name, s] + [stat_md(sm.get(key), f, n_seeds) for _, key, f in BEHAVIOUR] + [shuffled])
+    return (md_table(["model", "split"] + list(ACTION_KINDS), "ll" + "r" * len(ACTION_KINDS), acts),
+            md_table(["model", "split"] + [h for h, _, _ in BEHAVIOUR] + ["SR, instructions shuffled"],
+                     "ll" + "r" * (len(BEHAVIOUR) + 1), beh))
 
 
 def envmodel_md(env, n_seeds):
     sm = env["summary"]
     if not sm:
         return ["not run (no validation in envmodel/log.jsonl)."]
-    if sm["overall"]["mean_state"]["n"] == 0:
-        note = ["The log has no trivial predictors' MSE (written by an older rpa.py); the model's alone:", ""]
-    else:
-        note = []
-
-    def stat(row, col, f):
-        s = sm[row][col]
-        return fmt_stat(s["mean"], s["std"], f, s["n"], n_seeds)
-
-    lines = note + ["| transitions | model | mean next state | copy of current state | model / min(baselines) | "
-                    "target <= %g | n |" % ENVMODEL_TARGET, "|---|---:|---:|---:|---:|---|---:|"]
-    for row in sm:
-        r = sm[row]["ratio"]["mean"]
-        exact = sm[row]["ratio"]["n"] == 0 and sm[row]["mean_state"]["n"] and sm[row]["copy_state"]["n"]
-        lines.append("| %s | %s | %s | %s | %s | %s | %s |" % (
-            "all" if row == "overall" else row, stat(row, "model", F4), stat(row, "mean_state", F4),
-            stat(row, "copy_state", F4), "– (a baseline is exact)" if exact else stat(row, "ratio", F2),
-            "–" if r is None else ("met" if r <= ENVMODEL_TARGET else "not met"),
-            "–" if sm[row]["n"]["mean"] is None else "%d" % round(sm[row]["n"]["mean"])))
-    return lines
-
-
-def duration(s):
-    if s is None:
-        return "not measured"
-    return "%d s (%dh%02dm)" % (s, s // 3600, s % 3600 // 60) if s >= 60 else "%d s" % s
+    rows = []
+    for row, st in sm.items():
+        r = st["ratio"]["mean"]
+        exact = st["ratio"]["n"] == 0 and st["mean_state"]["n"] and st["copy_state"]["n"]  # no ratio: a baseline is 0
+        rows.append(["all" if row == "overall" else row] + [stat_md(st[c], F4, n_seeds) for c in ENVMODEL_COLUMNS[:3]]
+                    + ["– (a baseline is exact)" if exact else stat_md(st["ratio"], F2, n_seeds),
+                       "–" if r is None else ("met" if r <= ENVMODEL_TARGET else "not met"),
+                       "–" if st["n"]["mean"] is None else "%d" % round(st["n"]["mean"])])
+    note = [] if sm["overall"]["mean_state"]["n"] else [
+        "The log has no trivial predictors' MSE (written by an older rpa.py); the model's alone:", ""]
+    return note + md_table(["transitions", "model", "mean next state", "copy of current state",
+                            "model / min(baselines)", "target <= %g" % ENVMODEL_TARGET, "n"], "lrrrrlr", rows)
 
 
 def numpy_md(nc, several):
-    lines = []
     if nc["status"] == "equal":
-        lines.append("NumPy metrics equal PyTorch (every metric within %g on %s)." % (NUMPY_TOL, " and ".join(SPLITS)))
+        lines = ["NumPy metrics equal PyTorch (every metric within %g on %s)." % (NUMPY_TOL, " and ".join(SPLITS))]
     elif nc["status"] == "differ":
-        lines.append("**FAIL: NumPy metrics differ from PyTorch.**")
+        lines = ["**FAIL: NumPy metrics differ from PyTorch.**"]
     else:
-        lines.append("not run (no eval/numpy_rpa_best_*.metrics.json)." if nc["status"] == "not run" else nc["status"])
+        lines = ["not run (no eval/numpy_rpa_best_*.metrics.json)." if nc["status"] == "not run" else nc["status"]]
     for one in nc["per_seed"]:
         for s, v in one["splits"].items():
-            where = "%s%s" % (s, ", seed %s" % one["seed"] if several else "")
             if isinstance(v, dict):
-                lines.append("- %s: %s; trajectories %s" % (
-                    where, "all metrics equal" if not v["differ"] else "differ: " + ", ".join(
-                        "%s PyTorch %r NumPy %r" % (k, a, b) for k, (a, b) in v["differ"].items()), v["trajectories"]))
-            else:
-                lines.append("- %s: %s" % (where, v))
+                v = "%s; trajectories %s" % ("all metrics equal" if not v["differ"] else "differ: " + ", ".join(
+                    "%s PyTorch %r NumPy %r" % (k, a, b) for k, (a, b) in v["differ"].items()), v["trajectories"])
+            lines.append("- %s%s: %s" % (s, ", seed %s" % one["seed"] if several else "", v))
     return lines
 
 
+def duration(s, std=None):
+    if s is None:
+        return "not measured"
+    text = "%d s (%dh%02dm)" % (s, s // 3600, s % 3600 // 60) if s >= 60 else "%d s" % s
+    return text + (" ± %d s" % std if std is not None else "")
+
+
+def wall_md(w):
+    rows = []
+    for name, st in w["stages"].items():
+        sec, its = st["seconds"], st["iterations"]
+        rows.append([name + ("" if st["done"] else " (not finished)"), "–" if its is None else "%d" % its,
+                     duration(sec, st["seconds_std"]), "%.2f s" % (sec / its) if sec and its else "–"])
+    rows += [["training stages, sum", "", duration(sum(st["seconds"] or 0 for st in w["stages"].values())), ""],
+             ["greedy evaluation (model time, eval/log.txt)", "",
+              duration(w["evaluation_seconds"]["mean"], w["evaluation_seconds"]["std"]), ""],
+             ["this train.sh invocation (--wall)", "", duration(w["train_sh_seconds"]), ""]]
+    return md_table(["stage", "iterations", "wall", "per iteration"], "lrrr", rows)
+
+
 def render(res, plots, episode):
-    w = res["wall"]
-    nc = res["numpy_check"]
-    seeds = res["seeds_of_runs"]
-    n = len(seeds)
-    several = n > 1
-    title = "%s preset, %s features, seed%s %s" % (res["preset"], res["features"] or "unknown",
-                                                  "s" if len(res["seeds"]) > 1 else "",
-                                                  ", ".join(map(str, res["seeds"])) or "unknown")
+    nc, seeds = res["numpy_check"], res["seeds_of_runs"]
+    n, several = len(seeds), len(seeds) > 1
+    plural, seed_list = "s" if len(res["seeds"]) > 1 else "", ", ".join(map(str, res["seeds"])) or "unknown"
     vm = res["val_max"]  # None: no checkpoint to read it from
     validations = (" (on the first %d instructions of each split)" % vm if vm
                    else " (on all instructions)" if vm == 0 else "")
-    lines = ["# Results: %s" % title, ""]
+    lines = ["# Results: %s preset, %s features, seed%s %s" % (res["preset"], res["features"] or "unknown", plural,
+                                                              seed_list), ""]
     if nc["status"] == "differ":
         lines += ["**FAIL: the NumPy inference of the RPA model does not reproduce the PyTorch metrics** "
                   "(see the NumPy check below).", ""]
     lines += [
         "- **Features:** %s" % res["feature_note"],
-        "- **Preset:** %s; **seed%s:** %s; **commit:** %s" % (
-            res["preset"], "s" if len(res["seeds"]) > 1 else "", ", ".join(map(str, res["seeds"])) or "unknown",
-            res["commit"]),
+        "- **Preset:** %s; **seed%s:** %s; **commit:** %s" % (res["preset"], plural, seed_list, res["commit"]),
         "- **Command:** `%s`; this report: `%s`" % (res["command"]["train"], res["command"]["report"]),
         "- **Run directories:** %s" % ", ".join("`%s`" % d for d in res["run_dirs"]),
-        "- **Machine** (that ran this report): %s; %s, %s cores; GPU: %s; Python %s" % (
-            res["machine"]["platform"], res["machine"]["cpu"], res["machine"]["cores"], res["machine"]["gpu"],
-            res["machine"]["python"]),
+        "- **Machine** (that ran this report): %(platform)s; %(cpu)s, %(cores)s cores; GPU: %(gpu)s; Python %(python)s"
+        % res["machine"],
         "- Splits: %s, greedy decoding. The paper's test split is scored only by the R2R evaluation server; we have "
         "no test scores, and its test columns are shown below for reference." % " and ".join(
             "%s (%s instructions)" % (s, "{:,}".format(res["episodes"][s]) if s in res["episodes"] else "?")
@@ -1021,95 +906,66 @@ def render(res, plots, episode):
         lines.append("- Each cell of ours: mean ± sample standard deviation (ddof=1) over the %d seeds %s; each "
                      "seed's value is in the \"Per seed\" tables below and in results.json." % (
                          n, ", ".join(map(str, seeds))))
+    acts, beh = diagnostics_md(res["diagnostics"], n)
+    table2 = ["not run (train with `ABLATION=1 bash train.sh`: model-free RL with each of the four rewards)."]
+    if res["table2"] is not None:
+        table2 = table_md(res["table2"], res["checkpoints"]) + [
+            "", "The paper's rows are from Table 2 of the paper, which gives NE, SR and OSR only. Discounted & "
+            "Success is the Model-free RL row of Table 1 (the same run)."]
     lines += [
         "- TL and NE in metres, SR, OSR, SPL and nDTW in percent; \"–\": no number (the paper gives none, or has "
-        "no such row); \"not run\": no measurement file.",
-        "",
-        "## Table 1: comparison with the baselines (the paper's Table 1)",
-        "",
-        table_md(res["table1"], res["checkpoints"]),
-        "",
+        "no such row); \"not run\": no measurement file.", "",
+        "## Table 1: comparison with the baselines (the paper's Table 1)", "",
+        *table_md(res["table1"], res["checkpoints"]), "",
         "The paper's rows are from Table 1 of the paper. Its Teacher-forcing and Student-forcing rows are the "
         "models of Anderson et al. (CVPR 2018); our Teacher-forcing row is our policy trained with cross-entropy "
         "and teacher forcing, and our XE is trained with student forcing (actions sampled from the policy), the "
         "paper's XE. Model-free RL, continued is the model-free policy trained on from Model-free RL's last "
         "checkpoint for as many iterations as RPA is, the comparison that gives both the same training; the "
-        "paper has no such row. Stop is the agent that stops at once; the paper has no such row.",
-        "",
-        "The paper's test (unseen) split, for reference (Table 1 of the paper; no score of ours):",
-        "",
-        paper_test_md(),
-        "",
-        "## Table 2: reward shaping (the paper's Table 2)",
-        "",
-    ]
-    if res["table2"] is None:
-        lines += ["not run (train with `ABLATION=1 bash train.sh`: model-free RL with each of the four rewards)."]
-    else:
-        lines += [table_md(res["table2"], res["checkpoints"]), "",
-                  "The paper's rows are from Table 2 of the paper, which gives NE, SR and OSR only. Discounted & "
-                  "Success is the Model-free RL row of Table 1 (the same run)."]
-    acts, beh = diagnostics_md(res["diagnostics"], n)
-    lines += ["", "## Diagnostics of the trained policies", "",
-              "The last checkpoint of each run, read from its trajectories (eval/<run>_last_<split>.results.json): "
-              "each action is derived from two consecutive poses (`derive_actions` in report.py).", "",
-              "Share of each action among all actions (percent)¹:", ""] + acts + [
-              "", "Behaviour: share of turns that undo the previous action (a left right after a right, a right right "
-              "after a left); actions per episode; share of episodes that stop within their first two actions; SR, "
-              "and SR with the instructions shuffled across episodes (`rpa.py eval --shuffle-instructions`), which "
-              "falls towards a language-blind agent's if the policy reads the instruction:", ""] + beh + [
-              "", "¹ An unchanged pose is read as stop when it is the episode's last, else as no-op. Only a camera up "
-              "at the top or down at the bottom elevation leaves the pose unchanged (forward is masked where no "
-              "location is ahead), so a no-op is such an up or down; the same action as the last of an episode cut "
-              "at the step limit reads as stop.", ""]
-    lines += ["## Environment model: next-state MSE against two trivial predictors", "",
-              "val_unseen, last validation%s of envmodel/log.jsonl; on the same randomized-teacher transitions, the "
-              "MSE of predicting the average next state and of copying the current state. The model should be at "
-              "most %g of the better of the two." % (
-                  iterations([p.get("iteration") for p in res["envmodel"]["per_seed"]]), ENVMODEL_TARGET), ""]
-    lines += envmodel_md(res["envmodel"], n)
-    lines += ["", "## NumPy inference (infer_numpy.py) of the RPA best checkpoint", ""] + numpy_md(nc, several)
-    lines += ["", "## Wall time", "", "| stage | iterations | wall | per iteration |", "|---|---:|---:|---:|"]
-    total = 0
-    for name, st in w["stages"].items():
-        sec = st["seconds"]
-        total += sec or 0
-        per = "%.2f s" % (sec / st["iterations"]) if sec and st["iterations"] else "–"
-        wall = duration(sec) + (" ± %d s" % st["seconds_std"] if st["seconds_std"] is not None else "")
-        its = "%d" % st["iterations"] if st["iterations"] is not None else "–"
-        lines.append("| %s | %s | %s | %s |" % (name + ("" if st["done"] else " (not finished)"), its, wall, per))
-    ev = w["evaluation_seconds"]
-    lines += [
-        "| training stages, sum | | %s | |" % duration(total),
-        "| greedy evaluation (model time, eval/log.txt) | | %s | |" % (
-            duration(ev["mean"]) + (" ± %d s" % ev["std"] if ev["std"] is not None else "")),
-        "| this train.sh invocation (--wall) | | %s | |" % duration(w["train_sh_seconds"]),
-        "",
+        "paper has no such row. Stop is the agent that stops at once; the paper has no such row.", "",
+        "The paper's test (unseen) split, for reference (Table 1 of the paper; no score of ours):", "",
+        *md_table(["model"] + ["test " + c for c in PAPER_COLUMNS], "lrrrr", [
+            [row] + [fmt(splits.get("test", {}).get(c), c, True) for c in PAPER_COLUMNS]
+            for row, splits in PAPER_TABLE1.items()]), "",
+        "## Table 2: reward shaping (the paper's Table 2)", "",
+        *table2, "",
+        "## Diagnostics of the trained policies", "",
+        "The last checkpoint of each run, read from its trajectories (eval/<run>_last_<split>.results.json): "
+        "each action is derived from two consecutive poses (`derive_actions` in report.py).", "",
+        "Share of each action among all actions (percent)¹:", "", *acts, "",
+        "Behaviour: share of turns that undo the previous action (a left right after a right, a right right "
+        "after a left); actions per episode; share of episodes that stop within their first two actions; SR, "
+        "and SR with the instructions shuffled across episodes (`rpa.py eval --shuffle-instructions`), which "
+        "falls towards a language-blind agent's if the policy reads the instruction:", "", *beh, "",
+        "¹ An unchanged pose is read as stop when it is the episode's last, else as no-op. Only a camera up "
+        "at the top or down at the bottom elevation leaves the pose unchanged (forward is masked where no "
+        "location is ahead), so a no-op is such an up or down; the same action as the last of an episode cut "
+        "at the step limit reads as stop.", "",
+        "## Environment model: next-state MSE against two trivial predictors", "",
+        "val_unseen, last validation%s of envmodel/log.jsonl; on the same randomized-teacher transitions, the "
+        "MSE of predicting the average next state and of copying the current state. The model should be at "
+        "most %g of the better of the two." % (
+            iterations([p.get("iteration") for p in res["envmodel"]["per_seed"]]), ENVMODEL_TARGET), "",
+        *envmodel_md(res["envmodel"], n), "",
+        "## NumPy inference (infer_numpy.py) of the RPA best checkpoint", "", *numpy_md(nc, several), "",
+        "## Wall time", "", *wall_md(res["wall"]), "",
         "Per iteration includes the stage's data loading and its periodic validations. A train.sh rerun skips the "
         "stages already done, so its own wall time counts only what it ran.%s" % (
-            " With several seeds: the mean over seeds ± the sample standard deviation." if several else ""),
-        "",
-        "## Plots",
-        "",
-        "- Environment model losses (the paper's Figure 3), `envmodel_loss.png`: %s" % plots["envmodel_loss.png"],
-        "",
-        "  ![environment model losses](envmodel_loss.png)",
-        "",
-        "- Validation SR over iterations, `val_sr.png`: %s" % plots["val_sr.png"],
-        "",
-        "  ![validation SR](val_sr.png)",
-        "",
+            " With several seeds: the mean over seeds ± the sample standard deviation." if several else ""), "",
+        "## Plots", "",
+        "- Environment model losses (the paper's Figure 3), `envmodel_loss.png`: %s" % plots["envmodel_loss.png"], "",
+        "  ![environment model losses](envmodel_loss.png)", "",
+        "- Validation SR over iterations, `val_sr.png`: %s" % plots["val_sr.png"], "",
+        "  ![validation SR](val_sr.png)", "",
         "- One val_unseen episode of the RPA model (the paper's Figure 5), `episode.png`%s: %s" % (
             " (seed %s)" % seeds[0] if several else "", plots["episode.png"]),
-    ]
-    if episode:
-        lines.append("  %s: %s (scan %s), NE %.2f m, %s." % (episode["why"], episode["instr_id"], episode["scan"],
-                                                           episode["NE"], "success" if episode["SR"] else "failure"))
-    lines += ["", "  ![episode](episode.png)", ""]
+        *(["  %s: %s (scan %s), NE %.2f m, %s." % (episode["why"], episode["instr_id"], episode["scan"], episode["NE"],
+                                                  "success" if episode["SR"] else "failure")] if episode else []),
+        "", "  ![episode](episode.png)", ""]
     if several:
-        lines += ["## Per seed", "", "Table 1, each seed:", "", per_seed_md(res["table1"], seeds), ""]
+        lines += ["## Per seed", "", "Table 1, each seed:", ""] + table_md(res["table1"], {}, seeds) + [""]
         if res["table2"] is not None:
-            lines += ["Table 2, each seed:", "", per_seed_md(res["table2"], seeds), ""]
+            lines += ["Table 2, each seed:", ""] + table_md(res["table2"], {}, seeds) + [""]
     if res["missing"]:
         lines += ["## Cells without a measurement", ""] + ["- " + m for m in res["missing"]] + [""]
     return "\n".join(lines)
@@ -1131,40 +987,27 @@ def main(argv=None):
     p.add_argument("--data-dir", help="R2R data for the episode plot (default: $R2R_DATA, else ./data/r2r)")
     p.add_argument("--strict", action="store_true", help="exit 2 when a cell of ours has no measurement")
     args = p.parse_args(argv)
-    for d in args.runs:
-        if not os.path.isdir(d):
-            print("error: %s is not a run directory" % d, file=sys.stderr)
-            return 2
-    out = args.out or (args.runs[0] if len(args.runs) == 1 else default_out(args.runs))
-    if out is None:
-        print("error: several run directories not all named <name>-s<seed>: give --out", file=sys.stderr)
-        return 2
     try:
-        runs = [collect_run(d) for d in args.runs]
-        err = check_same_experiment(runs) if len(runs) > 1 else None
-        if err:
-            print("error: %s" % err, file=sys.stderr)
-            return 2
+        runs, out = read_runs(args.runs, args.out)
         res = collect(runs, args.wall, args.commit, "python report.py " + shlex.join(argv))
         os.makedirs(out, exist_ok=True)
-        runs = [{"run_dir": d, "seed": s} for d, s in zip(res["run_dirs"], res["seeds_of_runs"])]
         plots = {"envmodel_loss.png": plot_envmodel(runs, os.path.join(out, "envmodel_loss.png")),
                  "val_sr.png": plot_val_sr(runs, os.path.join(out, "val_sr.png"), res["val_max"])}
-        plots["episode.png"], episode = plot_episode(res["run_dirs"][0], os.path.join(out, "episode.png"),
+        plots["episode.png"], episode = plot_episode(runs[0]["run_dir"], os.path.join(out, "episode.png"),
                                                      args.data_dir)
+        res["out_dir"], res["plots"], res["episode"] = os.path.abspath(out), plots, episode
+        E.write_json(os.path.join(out, "results.json"), res)
+        E.atomic_save(os.path.join(out, "results.md"), lambda f: f.write(render(res, plots, episode).encode()))
     except E.DataError as err:
-        print("error: %s" % err, file=sys.stderr)
-        return 2
-    res["out_dir"], res["plots"], res["episode"] = os.path.abspath(out), plots, episode
-    E.write_json(os.path.join(out, "results.json"), res)
-    E.atomic_save(os.path.join(out, "results.md"), lambda f: f.write(render(res, plots, episode).encode()))
+        return E.cli_exit(err)
     status = 0
     if res["numpy_check"]["status"] == "differ":
         print("FAIL: the NumPy inference of the RPA model does not reproduce the PyTorch metrics: %s"
               % json.dumps([one["splits"] for one in res["numpy_check"]["per_seed"]]), file=sys.stderr)
         status = 1
     elif args.strict and res["missing"]:
-        print("error: %d cells have no measurement, e.g. %s" % (len(res["missing"]), res["missing"][0]), file=sys.stderr)
+        print("error: %d cells have no measurement, e.g. %s" % (len(res["missing"]), res["missing"][0]),
+              file=sys.stderr)
         status = 2
     print(json.dumps({"results": os.path.join(out, "results.md"), "missing": len(res["missing"]),
                       "numpy": res["numpy_check"]["status"], "plots": plots}))

@@ -1,13 +1,14 @@
 """RPA: Reinforced Planning Ahead for vision-and-language navigation (Wang, Xiong, Wang and Wang, ECCV 2018).
 
-One file, in the paper's order: Config and presets; the modules (language encoder, recurrent policy,
-environment model, look-ahead module with its trajectory encoder, action predictor); returns and losses;
-rollouts; the two training phases (environment model learning, policy learning); evaluation, export, CLI.
+One file, in the paper's order: Config and presets; the modules of Figure 2 (language encoder, recurrent
+policy, environment model, look-ahead module with its trajectory encoder, the agent with its action
+predictor); returns and the mixed loss; rollouts; the two training phases of Algorithm 1 (environment model
+learning, policy learning). The plumbing (config checks, checkpoints, run directories, bench, CLI) follows.
 
     python rpa.py train --phase xe --feedback sample --preset cpu --out runs/cpu/xe_sample
-    python rpa.py train --phase rl --preset cpu --out runs/cpu/rl
+    python rpa.py train --phase rl --preset cpu --init runs/cpu/xe_sample/last.pt --out runs/cpu/rl
     python rpa.py train --phase envmodel --preset cpu --out runs/cpu/envmodel
-    python rpa.py train --phase rpa --preset cpu --envmodel runs/cpu/envmodel/last.pt --init runs/cpu/rl/best.pt \
+    python rpa.py train --phase rpa --preset cpu --envmodel runs/cpu/envmodel/last.pt --init runs/cpu/rl/last.pt \
         --out runs/cpu/rpa
     python rpa.py eval runs/cpu/rpa/best.pt --split val_unseen
     python rpa.py export runs/cpu/rpa/best.pt rpa.npz
@@ -25,7 +26,7 @@ import json
 import math
 import os
 import pickle
-import random
+import subprocess
 import sys
 import textwrap
 import time
@@ -43,7 +44,7 @@ START = A  # the <start> token of the previous-action embedding
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Config: defaults are the paper's appendix
+# Config: the defaults are the paper's appendix
 
 
 @dataclasses.dataclass
@@ -115,8 +116,6 @@ class Config:
     predictor_residual: bool = False
     """the action predictor's logits add to the model-free head's, its last layer starting at zero so that RPA
     starts as its --init policy (True, our deviation), or they stand alone (False, the paper's)"""
-    share_lookahead: bool = True
-    """the look-ahead policy is the model-free path's recurrent policy (True) or a frozen copy of --init (False)"""
     val_every: int = 1000
     """validate on val_seen and val_unseen every this many iterations (and at the end)"""
     val_max: int = 0
@@ -127,61 +126,20 @@ class Config:
 
 PRESETS = {
     "paper": {},
-    # cpu: an hour on 2 cores. No weight decay: at lr 1e-3 Adam's coupled L2 outweighs the data gradient of the
+    # cpu: an hour on 2 cores (README gives the measured time per stage). No weight decay: at lr 1e-3 Adam's coupled L2 outweighs the data gradient of the
     # word embedding and wipes out the instruction within a few hundred iterations (README, deviations). The
     # environment model learns without dropout, at lr 1e-3, predicting the change of the state.
-    "cpu": dict(hidden=256, enc_hidden=256, traj_hidden=128, lr=1e-3, weight_decay=0.0, iters=1000, w_sl_T=330.0,
+    "cpu": dict(hidden=256, enc_hidden=256, traj_hidden=128, lr=1e-3, weight_decay=0.0, iters=2000, w_sl_T=660.0,
                 env_iters=3000, env_lr=1e-3, env_dropout=0.0, env_residual=True, predictor_residual=True,
                 val_every=250, val_max=0, ckpt_every=100),
     "smoke": dict(batch_size=8, max_steps=8, word_emb=16, enc_hidden=16, hidden=16, action_emb=8, env_action_emb=16,
                   env_proj=32, traj_hidden=16, lr=1e-3, env_lr=1e-3, iters=4, env_iters=4, w_sl_T=2.0,
                   val_every=2, val_max=16, ckpt_every=2),
 }
-CHOICES = {"feedback": ("teacher", "sample"), "reward": ("global", "success", "discounted", "discounted_success"),
-           "device": ("auto", "cpu", "cuda")}
-
-
-def field_types():
-    """{Config field: its type (bool, int, float or str)}."""
-    return {f.name: f.type if isinstance(f.type, type) else eval(f.type) for f in dataclasses.fields(Config)}
-
-
-def validate(cfg):
-    """A config value out of range is a user's mistake: one line, before anything is written."""
-    for k, allowed in CHOICES.items():
-        if getattr(cfg, k) not in allowed:
-            raise E.DataError("--%s %s: choose from %s" % (k.replace("_", "-"), getattr(cfg, k), ", ".join(allowed)))
-    for name, kind in field_types().items():  # finite in float32, which the models compute in
-        if kind is float and not abs(getattr(cfg, name)) <= float(np.finfo(np.float32).max):
-            raise E.DataError("--%s %s: not a finite number" % (name.replace("_", "-"), getattr(cfg, name)))
-    checks = [("seed", 0 <= cfg.seed < 2 ** 32), ("J", 1 <= cfg.J <= A - 1), ("depth", cfg.depth >= 1),
-              ("lr", 0 < cfg.lr <= 1), ("env_lr", 0 < cfg.env_lr <= 1),  # Adam moves a weight by about lr a step
-              ("batch_size", cfg.batch_size >= 1), ("max_steps", cfg.max_steps >= 1), ("iters", cfg.iters >= 0),
-              ("env_iters", cfg.env_iters >= 0), ("gamma", 0 <= cfg.gamma <= 1), ("dropout", 0 <= cfg.dropout < 1),
-              ("p_human", 0 <= cfg.p_human <= 1), ("w_sl_floor", 0 <= cfg.w_sl_floor <= 1), ("w_sl_T", cfg.w_sl_T > 0),
-              ("weight_decay", cfg.weight_decay >= 0), ("clip", cfg.clip > 0), ("val_every", cfg.val_every >= 1),
-              ("ckpt_every", cfg.ckpt_every >= 1), ("val_max", cfg.val_max >= 0),
-              ("env_dropout", 0 <= cfg.env_dropout < 1), ("reward_loss_weight", cfg.reward_loss_weight >= 0)]
-    for name in ("word_emb", "enc_hidden", "hidden", "action_emb", "env_action_emb", "env_proj", "traj_hidden"):
-        checks.append((name, getattr(cfg, name) >= 1))
-    for name, ok in checks:
-        if not ok:
-            raise E.DataError("--%s %s is out of range" % (name.replace("_", "-"), getattr(cfg, name)))
-    return cfg
-
-
-def make_config(preset="paper", **overrides):
-    if preset not in PRESETS:
-        raise E.DataError("unknown preset %r; choose from %s" % (preset, ", ".join(PRESETS)))
-    fields = {f.name for f in dataclasses.fields(Config)}
-    bad = set(overrides) - fields
-    if bad:
-        raise E.DataError("unknown config field %s" % ", ".join(sorted(bad)))
-    return validate(Config(**{**PRESETS[preset], **overrides}))
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Modules: one per box of the paper's Figure 2
+# The model: one module per box of the paper's Figure 2
 
 
 class LanguageEncoder(nn.Module):
@@ -195,18 +153,24 @@ class LanguageEncoder(nn.Module):
         self.drop = nn.Dropout(cfg.dropout)
 
     def forward(self, instr, lengths):
+        """instr (B, L), lengths (B,) -> text: the word features w (B, L, H), w^T (B, H, L) and their mask (B, L)."""
         x = self.drop(self.embedding(instr))  # (B, L, word_emb)
-        out, _ = self.lstm(x)  # (B, L, enc_hidden); padding lies after the words, so it never reaches them
+        out = x.new_zeros(*instr.shape, self.lstm.hidden_size)  # (B, L, enc_hidden)
+        # Speed only: the LSTM reads length-sorted quarters of the batch, each cut to its longest instruction, so
+        # that less time goes into padding (the same values up to float rounding; padding follows the words).
+        for rows in torch.argsort(lengths, descending=True, stable=True).chunk(4):
+            n = int(lengths[rows].max())
+            out[rows, :n] = self.lstm(x[rows, :n])[0]
         words = torch.tanh(self.proj(out))  # (B, L, H)
         mask = torch.arange(instr.shape[1], device=instr.device)[None] < lengths[:, None]  # (B, L)
-        return words, words.transpose(1, 2).contiguous(), mask  # the transposed copy makes attention a fast bmm
+        return words, words.transpose(1, 2).contiguous(), mask  # the transposed copy makes attention a faster bmm
 
 
 def attend(h, text):
-    """Sec. 3.2 attention: e_{t,i} = h_{t-1}^T w_i, alpha = softmax(e), c_t = sum_i alpha_i w_i.
+    """Sec. 3.2 attention (Eqs. 4-5): e_{t,i} = h_{t-1}^T w_i, alpha_t = softmax(e_t), c_t = sum_i alpha_{t,i} w_i.
 
-    h (B, K, H) attends over the words of text = (w (B, L, H), w^T (B, H, L), mask (B, L)), shared by
-    its K rows -> c (B, K, H).
+    h (B, K, H) attends over the words of text = (w (B, L, H), w^T (B, H, L), mask (B, L)), shared by its
+    K rows -> c (B, K, H).
     """
     words, words_t, mask = text
     e = torch.bmm(h, words_t).masked_fill(~mask[:, None, :], float("-inf"))  # (B, K, L)
@@ -214,7 +178,7 @@ def attend(h, text):
 
 
 class RecurrentPolicy(nn.Module):
-    """Sec. 3.2: an attention LSTM over [c_t, s_t, a_{t-1}] whose feature is [h_t; c_t], and its projection
+    """Sec. 3.2: h_t = LSTM(h_{t-1}, [c_t, s_t, a_{t-1}]) (Eq. 6), whose feature is [h_t; c_t], and its projection
     to action logits when it acts alone (the model-free agent and the look-ahead policy)."""
 
     def __init__(self, feature_dim, cfg):
@@ -261,10 +225,56 @@ class EnvironmentModel(nn.Module):
         return s_next, self.reward(z)[..., 0]
 
 
+class LookAhead(nn.Module):
+    """Sec. 3.3, Figure 2(b), Algorithm 1 lines 10-16: the look-ahead module. J imagined rollouts of depth M
+    from the state s_t, encoded by the trajectory encoder into [tau'_1 .. tau'_J].
+
+    The j-th rollout starts with action j; the look-ahead policy picks the following actions greedily (the
+    model-free path's recurrent policy, as in all the paper's experiments, passed in); the frozen environment
+    model imagines (s'_{t+1}, r'_t), (s'_{t+2}, r'_{t+1}), ... All B x J rollouts run as one batch, the J rows
+    of an episode sharing its word features. Discrete actions and a frozen model carry no gradient, so the
+    rollouts run without autograd; of this module only the trajectory encoder learns.
+    """
+
+    def __init__(self, feature_dim, cfg):
+        super().__init__()
+        self.J, self.M = cfg.J, cfg.depth
+        self.env_model = EnvironmentModel(feature_dim, cfg).requires_grad_(False)  # trained in the first phase
+        self.traj_encoder = nn.LSTMCell(feature_dim + 1, cfg.traj_hidden)  # an LSTM unrolled over the M steps
+
+    def train(self, mode=True):
+        super().train(mode)
+        self.env_model.eval()  # frozen: it never drops out
+        return self
+
+    def forward(self, policy, text, s, h, m):
+        """s (B, F), h and m (B, H) the recurrent policy's state after reading s_t -> tau' (B, J traj_hidden)."""
+        B, J = s.shape[0], self.J
+        with torch.no_grad():
+            a = torch.arange(J, device=s.device).expand(B, J)  # (B, J) a'_t = the j-th action
+            s_j = s[:, None].expand(B, J, s.shape[-1])  # (B, J, F)
+            h, m = h[:, None].expand(B, J, h.shape[-1]), m[:, None].expand(B, J, m.shape[-1])  # (B, J, H)
+            states, rewards = [], []
+            for d in range(self.M):
+                s_j, r_j = self.env_model(s_j, a)  # (B, J, F), (B, J): s'_{t+d+1}, r'_{t+d}
+                states.append(s_j)
+                rewards.append(r_j)
+                if d + 1 < self.M:
+                    feat, h, m = policy.step(text, s_j, a, h, m)  # (B, J, 2H)
+                    a = policy.head(feat).argmax(-1)  # (B, J) a'_{t+d+1}
+            x = torch.cat([torch.stack(states, 2), torch.stack(rewards, 2)[..., None]], -1)  # (B, J, M, F + 1)
+        tau = m = x.new_zeros(B * J, self.traj_encoder.hidden_size)  # (B J, traj_hidden)
+        for d in range(self.M):  # the trajectory encoder reads the imagined steps in time order
+            tau, m = self.traj_encoder(x[:, :, d].reshape(B * J, -1), (tau, m))
+        return tau.reshape(B, -1)  # (B, J traj_hidden): [tau'_1 .. tau'_J], concatenated
+
+
 class Agent(nn.Module):
-    """The model-free agent (encoder + recurrent policy), and with rpa=True the full RPA agent (Figure 2):
-    the frozen environment model, the look-ahead module (look-ahead policy and trajectory encoder) and the
-    action predictor over [tau_1 .. tau_J, h_t, c_t]."""
+    """The model-free agent (language encoder + recurrent policy), and with rpa=True the full RPA agent of
+    Figure 2(a): the look-ahead module (model-based path) and the action predictor over [tau'_1 .. tau'_J, h_t, c_t].
+
+    act(text, s, a_prev, h, m) is one decision: the action logits (B, A) and the policy's new state.
+    """
 
     def __init__(self, vocab_size, feature_dim, cfg, rpa=False):
         super().__init__()
@@ -273,58 +283,29 @@ class Agent(nn.Module):
         self.policy = RecurrentPolicy(feature_dim, cfg)
         self.drop = nn.Dropout(cfg.dropout)
         if rpa:
-            self.env_model = EnvironmentModel(feature_dim, cfg).requires_grad_(False)
-            if not cfg.share_lookahead:
-                self.lookahead_encoder = LanguageEncoder(vocab_size, cfg).requires_grad_(False)
-                self.lookahead_policy = RecurrentPolicy(feature_dim, cfg).requires_grad_(False)
-            self.traj_encoder = nn.LSTMCell(feature_dim + 1, cfg.traj_hidden)  # unrolled over M: faster than nn.LSTM here
-            self.predictor = nn.Sequential(  # the action predictor
+            self.lookahead = LookAhead(feature_dim, cfg)
+            self.predictor = nn.Sequential(  # the action predictor (Sec. 3.2): an MLP over both paths
                 nn.Linear(cfg.J * cfg.traj_hidden + 2 * cfg.hidden, 512), nn.ReLU(), nn.Linear(512, 256), nn.ReLU(),
                 nn.Linear(256, A))
             if cfg.predictor_residual:  # RPA starts as the model-free policy; the look-ahead learns what to add
                 nn.init.zeros_(self.predictor[4].weight)
                 nn.init.zeros_(self.predictor[4].bias)
 
-    def train(self, mode=True):
-        super().train(mode)
-        for name in ("env_model", "lookahead_encoder", "lookahead_policy"):  # frozen parts never drop out
-            if hasattr(self, name):
-                getattr(self, name).eval()
-        return self
-
-    def look_ahead(self, text, s, h, m):
-        """Sec. 3.3, Algorithm 1 lines 10-16: J imagined rollouts of depth M from the state s_t.
-
-        The j-th rollout starts with action j; the look-ahead policy (greedy) picks the following actions;
-        the environment model imagines (s'_{t+1}, r'_t), (s'_{t+2}, r'_{t+1}), ... All B x J rollouts run
-        as one batch, the J rows of an episode sharing its word features. Discrete actions and a frozen
-        model carry no gradient, so this runs without autograd; only the trajectory encoder learns.
-        s (B, F), h and m (B, H) the look-ahead policy's state -> tau (B, J * traj_hidden).
-        """
-        cfg = self.cfg
-        B, J = s.shape[0], cfg.J
-        policy = self.policy if cfg.share_lookahead else self.lookahead_policy
-        with torch.no_grad():
-            a = torch.arange(J, device=s.device).expand(B, J)  # (B, J)
-            s_j = s[:, None].expand(B, J, s.shape[-1])  # (B, J, F)
-            h, m = h[:, None].expand(B, J, h.shape[-1]), m[:, None].expand(B, J, m.shape[-1])  # (B, J, H)
-            states, rewards = [], []
-            for d in range(cfg.depth):
-                s_j, r_j = self.env_model(s_j, a)  # (B, J, F), (B, J)
-                states.append(s_j)
-                rewards.append(r_j)
-                if d + 1 < cfg.depth:
-                    feat, h, m = policy.step(text, s_j, a, h, m)  # (B, J, 2H)
-                    a = policy.head(feat).argmax(-1)  # (B, J)
-            x = torch.cat([torch.stack(states, 2), torch.stack(rewards, 2)[..., None]], -1)  # (B, J, M, F + 1)
-        tau = c = x.new_zeros(B * J, cfg.traj_hidden)  # (B J, traj_hidden)
-        for d in range(cfg.depth):  # the trajectory encoder reads the imagined steps in time order
-            tau, c = self.traj_encoder(x[:, :, d].reshape(B * J, -1), (tau, c))
-        return tau.reshape(B, J * cfg.traj_hidden)  # (B, J traj_hidden): [tau_1 .. tau_J]
+    def act(self, text, s, a_prev, h, m):
+        """s (B, F), a_prev (B,), h and m (B, H) -> logits (B, A), h, m."""
+        feat, h, m = self.policy.step(text, s[:, None], a_prev[:, None], h[:, None], m[:, None])  # (B, 1, 2H)
+        feat, h, m = self.drop(feat[:, 0]), h[:, 0], m[:, 0]  # (B, 2H), (B, H), (B, H)
+        if not self.rpa:
+            return self.policy.head(feat), h, m  # the model-free agent
+        tau = self.lookahead(self.policy, text, s, h, m)  # (B, J traj_hidden)
+        logits = self.predictor(torch.cat([tau, feat], -1))  # (B, A) the action predictor; its softmax is in the loss
+        if self.cfg.predictor_residual:
+            logits = logits + self.policy.head(feat)
+        return logits, h, m
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Returns and losses
+# Returns and the mixed loss
 
 
 def w_sl(cfg, iteration):
@@ -348,7 +329,7 @@ def returns(cfg, dist, active):
     dist (T + 1, B) distance to the goal before each action and after the last, active (T, B) float.
       global:  the same per-path reward on every action, D(s_0) - D(s_T) (the distance travelled toward the goal)
       success: 1 on every action when the episode succeeds (NE < 3 m), else 0
-      discounted: Eq. (immediate reward) r_t = D(s_t) - D(s_{t+1}), then R_t = sum_k gamma^k r_{t+k}
+      discounted: r_t = D(s_t) - D(s_{t+1}) (Eq. 10), then R_t = sum_{t' >= t} gamma^{t'-t} r_{t'} (Eq. 11)
       discounted_success: as discounted, with the success bonus added to the final action's r_t
     """
     r = (dist[:-1] - dist[1:]) * active  # (T, B)
@@ -367,8 +348,8 @@ def returns(cfg, dist, active):
 def losses(cfg, roll, iteration, rl):
     """Algorithm 1: l_policy = - w_SL J_sl - (1 - w_SL) J_rl.
 
-    J_sl = sum_t mean_b log pi(a_h | s_t) (Eq. 10), over the running episodes of each step, and J_rl its
-    REINFORCE surrogate sum_t mean_b log pi(a_t | s_t) (R_t - b_t) (Eq. 13). Summing the per-step means
+    J_sl = sum_t mean_b log pi(a_h | s_t) (Eq. 9), over the running episodes of each step, and J_rl (Eq. 12) by
+    its REINFORCE surrogate sum_t mean_b log pi(a_t | s_t) (R_t - b_t) (Eq. 13). Summing the per-step means
     over the steps is the original R2R code's normalisation; it sets how strongly Adam's coupled L2 decay
     pulls against the data (a mean over all steps would make the decay ten to twenty times stronger).
     The baseline b_t (our deviation, for variance) is the mean return of the batch's running episodes at
@@ -381,7 +362,7 @@ def losses(cfg, roll, iteration, rl):
     xe = -((log_pi_h * active).sum(1) / n_t).sum()  # -J_sl
     if not rl:
         return xe, {"xe": xe.item()}
-    R = returns(cfg, roll["dist"], active)  # (T, B) Eq. (12), or the other rewards of Table 2
+    R = returns(cfg, roll["dist"], active)  # (T, B) R(s_t, a_t) of Eq. 11, or another reward of Table 2
     b = (R * active).sum(1, keepdim=True) / n_t[:, None]  # (T, 1) the baseline b_t
     log_pi_a = logp.gather(-1, roll["actions"][..., None])[..., 0]  # (T, B) log pi(a_t)
     pg = -((log_pi_a * (R - b) * active).sum(1) / n_t).sum()  # -J_rl
@@ -398,38 +379,21 @@ def rollout(model, env, obs, mode, device):
     """One batch of episodes, at most max_steps actions. mode: teacher (feed the teacher's action),
     sample (sample from the policy), greedy (argmax; evaluation). The forward logit is masked where
     forward is not available, as in the original agent. Returns per-step tensors (T, B, ...)."""
-    T = lambda x, dt=torch.float32: torch.as_tensor(x, dtype=dt, device=device)  # noqa: E731
-    cfg = model.cfg
-    instr = (T(obs["instr"], torch.long), T(obs["instr_len"], torch.long))  # (B, L), (B,)
-    text = model.encoder(*instr)  # (B, L, H), (B, H, L), (B, L)
-    B, H = text[0].shape[0], cfg.hidden
-    h = m = torch.zeros(B, 1, H, device=device)  # (B, 1, H)
-    a_prev = torch.full((B, 1), START, dtype=torch.long, device=device)  # (B, 1)
-    if model.rpa and not cfg.share_lookahead:
-        la_text = model.lookahead_encoder(*instr)
-        la_h = la_m = h
+    def tensor(x, dtype=torch.float32):
+        return torch.as_tensor(x, dtype=dtype, device=device)
+
+    text = model.encoder(tensor(obs["instr"], torch.long), tensor(obs["instr_len"], torch.long))  # w, w^T, mask
+    B = len(obs["ended"])
+    h = m = torch.zeros(B, model.cfg.hidden, device=device)  # (B, H)
+    a_prev = torch.full((B,), START, dtype=torch.long, device=device)  # (B,)
     out = {k: [] for k in ("logits", "actions", "teacher", "active", "dist")}
-    for t in range(cfg.max_steps):
+    for t in range(model.cfg.max_steps):
         if obs["ended"].all():
             break
-        s = T(obs["feature"])[:, None]  # (B, 1, F)
-        feat, h, m = model.policy.step(text, s, a_prev, h, m)  # (B, 1, 2H)
-        feat = feat[:, 0]  # (B, 2H)
-        if model.rpa:
-            if cfg.share_lookahead:
-                tau = model.look_ahead(text, s[:, 0], h[:, 0], m[:, 0])  # (B, J traj_hidden)
-            else:
-                _, la_h, la_m = model.lookahead_policy.step(la_text, s, a_prev, la_h, la_m)
-                tau = model.look_ahead(la_text, s[:, 0], la_h[:, 0], la_m[:, 0])
-            feat = model.drop(feat)
-            logits = model.predictor(torch.cat([tau, feat], -1))  # (B, A) the action predictor
-            if cfg.predictor_residual:
-                logits = logits + model.policy.head(feat)  # (B, A)
-        else:
-            logits = model.policy.head(model.drop(feat))  # (B, A)
-        no_fwd = T(~obs["can_forward"], torch.bool)[:, None] & (torch.arange(A, device=device) == E.FORWARD)
+        logits, h, m = model.act(text, tensor(obs["feature"]), a_prev, h, m)  # (B, A)
+        no_fwd = tensor(~obs["can_forward"], torch.bool)[:, None] & (torch.arange(A, device=device) == E.FORWARD)
         logits = logits.masked_fill(no_fwd, -1e9)  # (B, A) forward is masked where it is not available
-        teacher, ended = T(obs["teacher"], torch.long), T(obs["ended"], torch.bool)  # (B,), (B,)
+        teacher, ended = tensor(obs["teacher"], torch.long), tensor(obs["ended"], torch.bool)  # (B,), (B,)
         if mode == "teacher":
             a = teacher
         elif mode == "sample":
@@ -438,11 +402,11 @@ def rollout(model, env, obs, mode, device):
             a = logits.argmax(-1)
         a = a.masked_fill(ended, E.STOP)  # (B,)
         for k, v in (("logits", logits), ("actions", a), ("teacher", teacher), ("active", (~ended).float()),
-                     ("dist", T(obs["distance"]))):
+                     ("dist", tensor(obs["distance"]))):
             out[k].append(v)
         obs = env.step(a.cpu().numpy())
-        a_prev = a[:, None]
-    out["dist"].append(T(obs["distance"]))
+        a_prev = a
+    out["dist"].append(tensor(obs["distance"]))
     return {k: torch.stack(v) for k, v in out.items()}
 
 
@@ -462,7 +426,203 @@ def evaluate(model, world, episodes, batch_size, device, limit=0):
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Checkpoints: one dict carrying its own config, loadable with weights_only=True
+# Environment model learning (Algorithm 1, lines 3-6)
+
+
+def transitions(cfg, env, obs, gen):
+    """(s_t, a_t, s_{t+1}, r_t) of one batch of episodes under the randomized teacher (Algorithm 1 line 4):
+    the teacher's action with probability p_human, else a uniform random action. (N, F), (N,), (N, F), (N,)."""
+    S, Act, S1, R = [], [], [], []
+    while not obs["ended"].all():
+        live = ~obs["ended"]
+        n = len(live)
+        a = np.where(gen.random(n) < cfg.p_human, obs["teacher"], gen.integers(0, A, n))
+        nxt = env.step(a)
+        S.append(obs["feature"][live])
+        Act.append(a[live])
+        S1.append(nxt["feature"][live])
+        R.append((obs["distance"] - nxt["distance"])[live])  # Eq. 10: r_t = D(s_t) - D(s_{t+1})
+        obs = nxt
+    return [np.concatenate(x) for x in (S, Act, S1, R)]
+
+
+def envmodel_losses(model, batch, device):
+    """l_transition and l_reward (Eqs. 7-8): mean squared errors of the predicted s'_{t+1} and r'_t."""
+    s, a, s1, r = (torch.as_tensor(x, device=device) for x in batch)
+    s_pred, r_pred = model(s.float(), a.long())  # (N, F), (N,)
+    return F.mse_loss(s_pred, s1.float()), F.mse_loss(r_pred, r.float())
+
+
+def val_transition_losses(cfg, model, world, val_sets, device):
+    """Both losses on the randomized teacher's transitions of each val split (a fixed seed, so every
+    validation sees the same transitions), beside two predictors that imagine nothing: the average next
+    state of those transitions (mean_state) and a copy of the current state (copy_state); overall and per
+    action."""
+    model.eval()
+    res = {}
+    with torch.no_grad():
+        for name, ep in val_sets.items():
+            env, gen = E.R2RBatch(world, ep, cfg.batch_size, max_steps=cfg.max_steps), np.random.default_rng(12345)
+            n = len(ep) if cfg.val_max <= 0 else min(cfg.val_max, len(ep))
+            batches = [transitions(cfg, env, env.reset(np.arange(s, min(s + cfg.batch_size, n))), gen)
+                       for s in range(0, n, cfg.batch_size)]
+            s, a, s1, r = (np.concatenate(x) for x in zip(*batches))  # (N, F), (N,), (N, F), (N,)
+            s_pred, r_pred = model(torch.as_tensor(s, device=device).float(), torch.as_tensor(a, device=device).long())
+            err = {"model": ((s_pred.cpu().numpy() - s1) ** 2).mean(1),  # (N,) squared error per transition
+                   "mean_state": ((s1.mean(0) - s1) ** 2).mean(1), "copy_state": ((s - s1) ** 2).mean(1)}
+            res[name] = {"l_transition": float(err["model"].mean()),
+                         "l_reward": float(((r_pred.cpu().numpy() - r) ** 2).mean()),
+                         "mean_state": float(err["mean_state"].mean()), "copy_state": float(err["copy_state"].mean()),
+                         "per_action": {E.ACTIONS[k]: {**{p: float(e[a == k].mean()) for p, e in err.items()},
+                                                       "n": int((a == k).sum())}
+                                        for k in range(A) if (a == k).any()}}
+    model.train()
+    return res
+
+
+def train_envmodel(cfg, world, train_ep, val_sets, vocab, out, resume=False, quiet=False):
+    """Environment model learning, the first phase (Algorithm 1, lines 3-6):
+    l = 1 * l_transition + 0.001 * l_reward on the randomized teacher's transitions. Returns the last log row."""
+    device = pick_device(cfg)
+    env = E.R2RBatch(world, train_ep, cfg.batch_size, seed=cfg.seed, max_steps=cfg.max_steps)
+
+    def make():
+        model = EnvironmentModel(world.feature_dim, cfg).to(device)
+        return model, torch.optim.Adam(model.parameters(), lr=cfg.env_lr, weight_decay=cfg.weight_decay)
+
+    model, opt, gen, state, run = setup_run(cfg, "envmodel", out, resume, make, env, cfg.env_iters, quiet)
+    model.train()
+    row = state.get("row", {})
+    for it in range(run.start, cfg.env_iters):
+        l_t, l_r = envmodel_losses(model, transitions(cfg, env, env.reset(), gen), device)
+        loss = l_t + cfg.reward_loss_weight * l_r  # Algorithm 1 line 6, with the appendix's weights
+        opt.zero_grad()
+        loss.backward()
+        nn.utils.clip_grad_norm_(model.parameters(), cfg.clip)
+        opt.step()
+        check_finite(it + 1, {"l_transition": l_t.item(), "l_reward": l_r.item(), "loss": loss.item()}, model)
+        row = {"iteration": it + 1, "l_transition": l_t.item(), "l_reward": l_r.item()}
+        if (it + 1) % cfg.val_every == 0 or it + 1 == cfg.env_iters:
+            row["val"] = val_transition_losses(cfg, model, world, val_sets, device)
+        run.log(row)
+        run.progress(it + 1, "l_transition %.4f  l_reward %.3f" % (l_t.item(), l_r.item()))
+        if (it + 1) % cfg.ckpt_every == 0 or it + 1 == cfg.env_iters:
+            state["row"] = row
+            save_run(out, "last.pt", "envmodel", model, opt, cfg, it + 1, env, gen, state, vocab, world)
+    run.done()
+    return row
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Policy learning (Algorithm 1, lines 7-23)
+
+
+def make_agent(cfg, vocab, feature_dim, phase, init=None, envmodel=None):
+    """The agent of a policy phase; rpa starts from the model-free checkpoint init and the frozen envmodel."""
+    if phase == "rpa" and not envmodel:
+        raise E.DataError("--phase rpa needs --envmodel CKPT (a trained environment model)")
+    model = Agent(len(vocab), feature_dim, cfg, rpa=phase == "rpa")
+    for path, want in ((init, ("xe", "rl")), (envmodel, ("envmodel",))):
+        if not path:
+            continue
+        ckpt = load_checkpoint(path, want)
+        if ckpt["vocab"] != vocab or ckpt["feature_dim"] != feature_dim:
+            raise E.DataError("%s was trained with another vocabulary or feature dimension (%d, here %d)"
+                              % (path, ckpt["feature_dim"], feature_dim))
+        if want == ("envmodel",):
+            load_weights(model.lookahead.env_model, ckpt["model"], path)
+        else:  # the model-free path: its language encoder and recurrent policy
+            load_weights(model, ckpt["model"], path, strict=False)
+    return model
+
+
+def train_policy(cfg, phase, world, train_ep, val_sets, vocab, out, init=None, envmodel=None, resume=False,
+                 quiet=False):
+    """Policy learning (Algorithm 1, lines 7-23). xe: cross-entropy with teacher or student forcing;
+    rl: the mixed loss with REINFORCE on the model-free policy; rpa: the same mixed loss on the action
+    predictor over the model-free and model-based paths, the environment model frozen.
+    Keeps best.pt (by val_unseen SR) and last.pt; returns the last validation."""
+    device = pick_device(cfg)
+    env = E.R2RBatch(world, train_ep, cfg.batch_size, seed=cfg.seed, max_steps=cfg.max_steps)
+
+    def make():
+        model = make_agent(cfg, vocab, world.feature_dim, phase, init, envmodel).to(device)
+        params = [p for p in model.parameters() if p.requires_grad]
+        return model, torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+
+    model, opt, gen, state, run = setup_run(cfg, phase, out, resume, make, env, cfg.iters, quiet)
+    mode = cfg.feedback if phase == "xe" else "sample"
+    for it in range(run.start, cfg.iters):
+        model.train()
+        roll = rollout(model, env, env.reset(), mode, device)
+        loss, terms = losses(cfg, roll, it, rl=phase != "xe")
+        opt.zero_grad()
+        loss.backward()
+        nn.utils.clip_grad_norm_([p for p in model.parameters() if p.requires_grad], cfg.clip)
+        opt.step()
+        check_finite(it + 1, {**terms, "loss": loss.item()}, model)
+        row = {"iteration": it + 1, **terms}
+        if (it + 1) % cfg.val_every == 0 or it + 1 == cfg.iters:
+            row["val"] = {name: evaluate(model, world, ep, cfg.batch_size, device, cfg.val_max)[0]
+                          for name, ep in val_sets.items()}
+            sr = row["val"].get("val_unseen", next(iter(row["val"].values())))["SR"]
+            if sr > state.get("best_sr", -1.0):
+                state.update(best_sr=sr, best_iteration=it + 1)
+                save_run(out, "best.pt", phase, model, opt, cfg, it + 1, env, gen, state, vocab, world)
+            state["val"] = row["val"]
+        run.log(row)
+        run.progress(it + 1, "loss %.3f%s" % (loss.item(), "  w_SL %.2f" % terms["w_sl"] if "w_sl" in terms else ""))
+        if (it + 1) % cfg.ckpt_every == 0 or it + 1 == cfg.iters:
+            save_run(out, "last.pt", phase, model, opt, cfg, it + 1, env, gen, state, vocab, world)
+    run.done()
+    return state.get("val", {})
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Plumbing: config checks, checkpoints, run directories, data, export, bench
+
+
+CHOICES = {"feedback": ("teacher", "sample"), "reward": ("global", "success", "discounted", "discounted_success"),
+           "device": ("auto", "cpu", "cuda")}
+
+
+def field_types():
+    """{Config field: its type (bool, int, float or str)}."""
+    return {f.name: f.type for f in dataclasses.fields(Config)}
+
+
+def validate(cfg):
+    """A config value out of range is a user's mistake: one line, before anything is written."""
+    for k, allowed in CHOICES.items():
+        if getattr(cfg, k) not in allowed:
+            raise E.DataError("--%s %s: choose from %s" % (k.replace("_", "-"), getattr(cfg, k), ", ".join(allowed)))
+    for name, kind in field_types().items():  # finite in float32, which the models compute in
+        if kind is float and not abs(getattr(cfg, name)) <= float(np.finfo(np.float32).max):
+            raise E.DataError("--%s %s: not a finite number" % (name.replace("_", "-"), getattr(cfg, name)))
+    checks = [("seed", 0 <= cfg.seed < 2 ** 32), ("J", 1 <= cfg.J <= A - 1), ("depth", cfg.depth >= 1),
+              ("lr", 0 < cfg.lr <= 1), ("env_lr", 0 < cfg.env_lr <= 1),  # Adam moves a weight by about lr a step
+              ("batch_size", cfg.batch_size >= 1), ("max_steps", cfg.max_steps >= 1), ("iters", cfg.iters >= 0),
+              ("env_iters", cfg.env_iters >= 0), ("gamma", 0 <= cfg.gamma <= 1), ("dropout", 0 <= cfg.dropout < 1),
+              ("p_human", 0 <= cfg.p_human <= 1), ("w_sl_floor", 0 <= cfg.w_sl_floor <= 1), ("w_sl_T", cfg.w_sl_T > 0),
+              ("weight_decay", cfg.weight_decay >= 0), ("clip", cfg.clip > 0), ("val_every", cfg.val_every >= 1),
+              ("ckpt_every", cfg.ckpt_every >= 1), ("val_max", cfg.val_max >= 0),
+              ("env_dropout", 0 <= cfg.env_dropout < 1), ("reward_loss_weight", cfg.reward_loss_weight >= 0)]
+    for name in ("word_emb", "enc_hidden", "hidden", "action_emb", "env_action_emb", "env_proj", "traj_hidden"):
+        checks.append((name, getattr(cfg, name) >= 1))
+    for name, ok in checks:
+        if not ok:
+            raise E.DataError("--%s %s is out of range" % (name.replace("_", "-"), getattr(cfg, name)))
+    return cfg
+
+
+def make_config(preset="paper", **overrides):
+    if preset not in PRESETS:
+        raise E.DataError("unknown preset %r; choose from %s" % (preset, ", ".join(PRESETS)))
+    fields = {f.name for f in dataclasses.fields(Config)}
+    bad = set(overrides) - fields
+    if bad:
+        raise E.DataError("unknown config field %s" % ", ".join(sorted(bad)))
+    return validate(Config(**{**PRESETS[preset], **overrides}))
 
 
 def save_checkpoint(path, **ckpt):
@@ -528,22 +688,17 @@ def load_weights(module, weights, path, strict=True):
         raise E.DataError("%s does not fit this config: %s" % (path, detail)) from None
 
 
-def rng_state(env, gen):
-    return {"python": list(random.getstate()[1]), "torch": torch.get_rng_state(), "env": env.state_dict(),
-            "numpy": gen.bit_generator.state}
-
-
-def set_rng_state(state, env, gen):
-    random.setstate((3, tuple(state["python"]), None))
-    torch.set_rng_state(state["torch"])
-    env.load_state_dict(state["env"])
-    gen.bit_generator.state = state["numpy"]
+RETIRED = {"share_lookahead": True}  # the look-ahead policy is the model-free path's recurrent policy (Sec. 4.2)
 
 
 def config_from(ckpt, path="checkpoint"):
     """The Config a checkpoint carries, each field checked for its name and type, then validated as the flags."""
-    types = field_types()
-    for k, v in ckpt["config"].items():
+    types, config = field_types(), dict(ckpt["config"])
+    for k, v in RETIRED.items():  # a field of older checkpoints: accepted with the value now built in
+        if config.get(k, v) != v:
+            raise E.DataError("%s: its config has %s=%r, which this version no longer offers" % (path, k, config[k]))
+        config.pop(k, None)
+    for k, v in config.items():
         kind = types.get(k)
         if kind is None:
             raise E.DataError("%s: its config has an unknown field %r" % (path, k))
@@ -552,13 +707,20 @@ def config_from(ckpt, path="checkpoint"):
             raise E.DataError("%s: its config field %s is %r, not a%s %s" % (
                 path, k, v, "n" if kind is int else "", kind.__name__))
     try:
-        return validate(Config(**ckpt["config"]))
+        return validate(Config(**config))
     except E.DataError as err:
         raise E.DataError("%s: its config is invalid: %s" % (path, err)) from None
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Training phases
+def rng_state(env, gen):
+    """The random states a run draws from: torch's (dropout, sampling), the data order's and the randomized teacher's."""
+    return {"torch": torch.get_rng_state(), "env": env.state_dict(), "numpy": gen.bit_generator.state}
+
+
+def set_rng_state(state, env, gen):
+    torch.set_rng_state(state["torch"])
+    env.load_state_dict(state["env"])
+    gen.bit_generator.state = state["numpy"]
 
 
 class Run:
@@ -651,8 +813,6 @@ def check_finite(it, terms, model):
 def setup_run(cfg, phase, out, resume, make, env, total, quiet):
     """Seed, build, take the run directory (refused while another run owns it) and resume where asked:
     (model, optimizer, gen, state, run)."""
-    random.seed(cfg.seed)
-    np.random.seed(cfg.seed)
     torch.manual_seed(cfg.seed)
     gen = np.random.default_rng(cfg.seed + 1)
     model, opt = make()
@@ -704,159 +864,6 @@ def save_run(out, name, phase, model, opt, cfg, it, env, gen, state, vocab, worl
     save_checkpoint(os.path.join(out, name), **ckpt)
 
 
-def transitions(cfg, env, obs, gen):
-    """(s_t, a_t, s_{t+1}, r_t) of one batch of episodes under the randomized teacher (Algorithm 1 line 4):
-    the teacher's action with probability p_human, else a uniform random action. (N, F), (N,), (N, F), (N,)."""
-    S, Act, S1, R = [], [], [], []
-    while not obs["ended"].all():
-        live = ~obs["ended"]
-        n = len(live)
-        a = np.where(gen.random(n) < cfg.p_human, obs["teacher"], gen.integers(0, A, n))
-        nxt = env.step(a)
-        S.append(obs["feature"][live])
-        Act.append(a[live])
-        S1.append(nxt["feature"][live])
-        R.append((obs["distance"] - nxt["distance"])[live])  # Eq. (immediate reward): r_t = D(s_t) - D(s_{t+1})
-        obs = nxt
-    return [np.concatenate(x) for x in (S, Act, S1, R)]
-
-
-def envmodel_losses(model, batch, device):
-    """l_transition and l_reward: mean squared errors of the predicted s_{t+1} and r_t (Sec. 3.3)."""
-    s, a, s1, r = (torch.as_tensor(x, device=device) for x in batch)
-    s_pred, r_pred = model(s.float(), a.long())  # (N, F), (N,)
-    return F.mse_loss(s_pred, s1.float()), F.mse_loss(r_pred, r.float())
-
-
-def val_transition_losses(cfg, model, world, val_sets, device):
-    """Both losses on the randomized teacher's transitions of each val split (a fixed seed, so every
-    validation sees the same transitions), beside two predictors that imagine nothing: the average next
-    state of those transitions (mean_state) and a copy of the current state (copy_state); overall and per
-    action."""
-    model.eval()
-    res = {}
-    with torch.no_grad():
-        for name, ep in val_sets.items():
-            env, gen = E.R2RBatch(world, ep, cfg.batch_size, max_steps=cfg.max_steps), np.random.default_rng(12345)
-            n = len(ep) if cfg.val_max <= 0 else min(cfg.val_max, len(ep))
-            batches = [transitions(cfg, env, env.reset(np.arange(s, min(s + cfg.batch_size, n))), gen)
-                       for s in range(0, n, cfg.batch_size)]
-            s, a, s1, r = (np.concatenate(x) for x in zip(*batches))  # (N, F), (N,), (N, F), (N,)
-            s_pred, r_pred = model(torch.as_tensor(s, device=device).float(), torch.as_tensor(a, device=device).long())
-            err = {"model": ((s_pred.cpu().numpy() - s1) ** 2).mean(1),  # (N,) squared error per transition
-                   "mean_state": ((s1.mean(0) - s1) ** 2).mean(1), "copy_state": ((s - s1) ** 2).mean(1)}
-            res[name] = {"l_transition": float(err["model"].mean()),
-                         "l_reward": float(((r_pred.cpu().numpy() - r) ** 2).mean()),
-                         "mean_state": float(err["mean_state"].mean()), "copy_state": float(err["copy_state"].mean()),
-                         "per_action": {E.ACTIONS[k]: {**{p: float(e[a == k].mean()) for p, e in err.items()},
-                                                       "n": int((a == k).sum())}
-                                        for k in range(A) if (a == k).any()}}
-    model.train()
-    return res
-
-
-def train_envmodel(cfg, world, train_ep, val_sets, vocab, out, resume=False, quiet=False):
-    """Environment model learning, the first phase (Algorithm 1, lines 3-6):
-    l = 1 * l_transition + 0.001 * l_reward on the randomized teacher's transitions. Returns the last log row."""
-    device = pick_device(cfg)
-    env = E.R2RBatch(world, train_ep, cfg.batch_size, seed=cfg.seed, max_steps=cfg.max_steps)
-
-    def make():
-        model = EnvironmentModel(world.feature_dim, cfg).to(device)
-        return model, torch.optim.Adam(model.parameters(), lr=cfg.env_lr, weight_decay=cfg.weight_decay)
-
-    model, opt, gen, state, run = setup_run(cfg, "envmodel", out, resume, make, env, cfg.env_iters, quiet)
-    model.train()
-    row = state.get("row", {})
-    for it in range(run.start, cfg.env_iters):
-        l_t, l_r = envmodel_losses(model, transitions(cfg, env, env.reset(), gen), device)
-        loss = l_t + cfg.reward_loss_weight * l_r  # Algorithm 1 line 6, with the appendix's weights
-        opt.zero_grad()
-        loss.backward()
-        nn.utils.clip_grad_norm_(model.parameters(), cfg.clip)
-        opt.step()
-        check_finite(it + 1, {"l_transition": l_t.item(), "l_reward": l_r.item(), "loss": loss.item()}, model)
-        row = {"iteration": it + 1, "l_transition": l_t.item(), "l_reward": l_r.item()}
-        if (it + 1) % cfg.val_every == 0 or it + 1 == cfg.env_iters:
-            row["val"] = val_transition_losses(cfg, model, world, val_sets, device)
-        run.log(row)
-        run.progress(it + 1, "l_transition %.4f  l_reward %.3f" % (l_t.item(), l_r.item()))
-        if (it + 1) % cfg.ckpt_every == 0 or it + 1 == cfg.env_iters:
-            state["row"] = row
-            save_run(out, "last.pt", "envmodel", model, opt, cfg, it + 1, env, gen, state, vocab, world)
-    run.done()
-    return row
-
-
-def make_agent(cfg, vocab, feature_dim, phase, init=None, envmodel=None):
-    """The agent of a policy phase; rpa starts from the model-free checkpoint init and the frozen envmodel."""
-    model = Agent(len(vocab), feature_dim, cfg, rpa=phase == "rpa")
-    for path, want in ((init, ("xe", "rl")), (envmodel, ("envmodel",))):
-        if not path:
-            continue
-        ckpt = load_checkpoint(path, want)
-        if ckpt["vocab"] != vocab or ckpt["feature_dim"] != feature_dim:
-            raise E.DataError("%s was trained with another vocabulary or feature dimension (%d, here %d)"
-                              % (path, ckpt["feature_dim"], feature_dim))
-        if want == ("envmodel",):
-            load_weights(model.env_model, ckpt["model"], path)
-            continue
-        mf = {k: v for k, v in ckpt["model"].items() if k.startswith(("encoder.", "policy."))}
-        load_weights(model, mf, path, strict=False)
-        if phase == "rpa" and not cfg.share_lookahead:  # the frozen look-ahead policy starts as the same one
-            load_weights(model.lookahead_encoder, {k[8:]: v for k, v in mf.items() if k.startswith("encoder.")}, path)
-            load_weights(model.lookahead_policy, {k[7:]: v for k, v in mf.items() if k.startswith("policy.")}, path)
-    if phase == "rpa" and not envmodel:
-        raise E.DataError("--phase rpa needs --envmodel CKPT (a trained environment model)")
-    return model
-
-
-def train_policy(cfg, phase, world, train_ep, val_sets, vocab, out, init=None, envmodel=None, resume=False,
-                 quiet=False):
-    """Policy learning (Algorithm 1, lines 7-23). xe: cross-entropy with teacher or student forcing;
-    rl: the mixed loss with REINFORCE on the model-free policy; rpa: the same mixed loss on the action
-    predictor over the model-free and model-based paths, the environment model frozen.
-    Keeps best.pt (by val_unseen SR) and last.pt; returns the last validation."""
-    device = pick_device(cfg)
-    env = E.R2RBatch(world, train_ep, cfg.batch_size, seed=cfg.seed, max_steps=cfg.max_steps)
-
-    def make():
-        model = make_agent(cfg, vocab, world.feature_dim, phase, init, envmodel).to(device)
-        params = [p for p in model.parameters() if p.requires_grad]
-        return model, torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-
-    model, opt, gen, state, run = setup_run(cfg, phase, out, resume, make, env, cfg.iters, quiet)
-    mode = cfg.feedback if phase == "xe" else "sample"
-    for it in range(run.start, cfg.iters):
-        model.train()
-        roll = rollout(model, env, env.reset(), mode, device)
-        loss, terms = losses(cfg, roll, it, rl=phase != "xe")
-        opt.zero_grad()
-        loss.backward()
-        nn.utils.clip_grad_norm_([p for p in model.parameters() if p.requires_grad], cfg.clip)
-        opt.step()
-        check_finite(it + 1, {**terms, "loss": loss.item()}, model)
-        row = {"iteration": it + 1, **terms}
-        if (it + 1) % cfg.val_every == 0 or it + 1 == cfg.iters:
-            row["val"] = {name: evaluate(model, world, ep, cfg.batch_size, device, cfg.val_max)[0]
-                          for name, ep in val_sets.items()}
-            sr = row["val"].get("val_unseen", next(iter(row["val"].values())))["SR"]
-            if sr > state.get("best_sr", -1.0):
-                state.update(best_sr=sr, best_iteration=it + 1)
-                save_run(out, "best.pt", phase, model, opt, cfg, it + 1, env, gen, state, vocab, world)
-            state["val"] = row["val"]
-        run.log(row)
-        run.progress(it + 1, "loss %.3f%s" % (loss.item(), "  w_SL %.2f" % terms["w_sl"] if "w_sl" in terms else ""))
-        if (it + 1) % cfg.ckpt_every == 0 or it + 1 == cfg.iters:
-            save_run(out, "last.pt", phase, model, opt, cfg, it + 1, env, gen, state, vocab, world)
-    run.done()
-    return state.get("val", {})
-
-
-# ----------------------------------------------------------------------------------------------------------
-# Data, evaluation of checkpoints, export
-
-
 def load_splits(cfg, splits, vocab=None, log=None):
     """One world over the scans of all splits: (world, {split: Episodes}, vocab)."""
     data_dir = E.resolve_data_dir(cfg.data_dir or None)
@@ -872,7 +879,7 @@ def agent_from_checkpoint(ckpt, path="checkpoint"):
     return model
 
 
-EXPORT_FORMAT = 1
+EXPORT_FORMAT = 2  # 2: the look-ahead module's weights under lookahead.*, no share_lookahead
 
 
 def export(ckpt, path):
@@ -887,35 +894,92 @@ def export(ckpt, path):
 
 def bench(cfg, iters=5, log=None):
     """Seconds per training iteration of xe, rl and rpa on one preset, measured side by side (interleaved,
-    median of `iters` after a warm-up), on train episodes and random weights; and greedy evaluation of
-    val_unseen per phase. The environment model is untrained: speed does not depend on its weights."""
+    median of `iters` after a warm-up), on train episodes and random weights, with where the time goes (the
+    language encoder, the simulator, the rest of the forward pass: the decoder steps, the backward pass, the
+    optimizer step); and greedy evaluation of val_unseen per phase. The environment model is untrained:
+    speed does not depend on its weights."""
     device = pick_device(cfg)
     world, eps, vocab = load_splits(cfg, ["train", "val_unseen"], log=log)
     env = E.R2RBatch(world, eps["train"], cfg.batch_size, seed=cfg.seed, max_steps=cfg.max_steps)
     torch.manual_seed(cfg.seed)
     models = {p: Agent(len(vocab), world.feature_dim, cfg, rpa=p == "rpa").to(device) for p in ("xe", "rl", "rpa")}
     opts = {p: torch.optim.Adam([q for q in m.parameters() if q.requires_grad], lr=cfg.lr) for p, m in models.items()}
+    spent = {}
+
+    def timed(name, f):
+        def call(*a):
+            t0 = time.perf_counter()
+            out = f(*a)
+            spent[name] = spent.get(name, 0.0) + time.perf_counter() - t0
+            return out
+        return call
+
+    env.reset, env.step = timed("simulator", env.reset), timed("simulator", env.step)
+    for model in models.values():
+        model.encoder.forward = timed("encoder", model.encoder.forward)
     times = {p: [] for p in models}
     for it in range(iters + 1):
         for phase, model in models.items():
             model.train()
+            spent.clear()
             t0 = time.perf_counter()
             roll = rollout(model, env, env.reset(), cfg.feedback if phase == "xe" else "sample", device)
             loss, _ = losses(cfg, roll, it, rl=phase != "xe")
+            t1 = time.perf_counter()
             opts[phase].zero_grad()
             loss.backward()
+            t2 = time.perf_counter()
             opts[phase].step()
             if device.type == "cuda":
                 torch.cuda.synchronize()
+            t3 = time.perf_counter()
             if it > 0:  # the first round warms up
-                times[phase].append(time.perf_counter() - t0)
-    out = {"s_per_iter_%s" % p: float(np.median(t)) for p, t in times.items()}
+                times[phase].append([t3 - t0, spent["encoder"], spent["simulator"],
+                                     t1 - t0 - spent["encoder"] - spent["simulator"], t2 - t1, t3 - t2])
+    out = {}
+    for phase, t in times.items():
+        med = np.median(t, 0)
+        out["s_per_iter_%s" % phase] = float(med[0])
+        out.update({"%s_%s" % (phase, k): float(v) for k, v in zip(BENCH_PARTS, med[1:])})
     out["rpa_over_rl"] = out["s_per_iter_rpa"] / out["s_per_iter_rl"]
     for phase in ("rl", "rpa"):
         t0 = time.perf_counter()
         evaluate(models[phase], world, eps["val_unseen"], 100, device)
         out["eval_val_unseen_s_%s" % phase] = time.perf_counter() - t0
     return out
+
+
+BENCH_PARTS = ("encoder", "simulator", "decoder_steps", "backward", "optimizer")
+
+
+def bench_against(args):
+    """`rpa.py bench` of this tree and of args.against, alternating for args.rounds rounds (subprocesses, the same
+    flags and threads), so that a slow spell of a shared machine hits both: the medians and their ratio."""
+    trees = {"this": os.path.dirname(os.path.abspath(__file__)), "against": os.path.abspath(args.against)}
+    if not os.path.isfile(os.path.join(trees["against"], "rpa.py")):
+        raise E.DataError("--against %s: no rpa.py there" % args.against)
+    flags = ["bench", "--preset", args.preset, "--iters", str(args.iters), "--device", args.device]
+    flags += ["--data-dir", args.data_dir] if args.data_dir else []
+    flags += ["--traj-hidden", str(args.traj_hidden)] if args.traj_hidden else []
+    runs = {name: [] for name in trees}
+    for r in range(args.rounds):
+        for name, tree in trees.items():
+            E.progress("\r[bench] round %d/%d: %s   " % (r + 1, args.rounds, tree))
+            p = subprocess.run([sys.executable, os.path.join(tree, "rpa.py"), *flags], cwd=tree, capture_output=True,
+                               text=True)
+            if p.returncode:
+                raise E.DataError("%s/rpa.py bench failed: %s" % (tree, (p.stderr.strip().splitlines() or ["?"])[-1]))
+            runs[name].append(json.loads(p.stdout.strip().splitlines()[-1]))
+    E.progress("\n")
+    print("%s preset, %d round(s), median: this tree (%s) against %s" % (args.preset, args.rounds, trees["this"],
+                                                                          trees["against"]))
+    print("| figure | against | this | this / against |\n|---|---:|---:|---:|")
+    res = {}
+    for key in (k for k in runs["this"][0] if k in runs["against"][0]):
+        old, new = (float(np.median([run[key] for run in runs[name]])) for name in ("against", "this"))
+        res[key] = {"against": old, "this": new, "ratio": new / old}
+        print("| %s | %.3f | %.3f | %.2fx |" % (key, old, new, new / old))
+    print(json.dumps(res))
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -988,8 +1052,12 @@ def main(argv=None):
     b = sub.add_parser("bench", help="seconds per xe / rl / rpa iteration side by side, and val_unseen eval time")
     b.add_argument("--preset", default="cpu")
     b.add_argument("--iters", type=E.bounded(int, 1), default=5, help="timed iterations per phase (after one warm-up)")
+    b.add_argument("--traj-hidden", type=E.bounded(int, 1), help="trajectory encoder size (default: the preset's)")
     b.add_argument("--device", default="auto")
     b.add_argument("--data-dir", default="")
+    b.add_argument("--against", metavar="TREE", help="also time TREE's rpa.py bench (e.g. a git worktree of an older "
+                   "commit), alternating with this one in subprocesses, and print this / TREE per figure")
+    b.add_argument("--rounds", type=E.bounded(int, 1), default=2, help="--against: runs of each tree (medians)")
     x = sub.add_parser("export", help="write a checkpoint's weights as .npz for infer_numpy.py")
     x.add_argument("ckpt")
     x.add_argument("out")
@@ -1049,14 +1117,21 @@ def main(argv=None):
             print(E.metrics_table(table))
             only = len(args.ckpt) == 1 and len(splits) == 1
             print(json.dumps(table[name] if only else last))
+        elif args.cmd == "bench" and args.against:
+            bench_against(args)
         elif args.cmd == "bench":
-            cfg = make_config(args.preset, device=args.device, data_dir=args.data_dir)
+            over = {} if args.traj_hidden is None else {"traj_hidden": args.traj_hidden}
+            cfg = make_config(args.preset, device=args.device, data_dir=args.data_dir, **over)
             res = bench(cfg, args.iters, log=E.progress)
             print("%s preset on %s (%d torch threads): s/iteration xe %.3f, rl %.3f, rpa %.3f; rpa / rl = %.2fx; "
                   "val_unseen eval %.1f s (rl), %.1f s (rpa)" % (
                       args.preset, pick_device(cfg), torch.get_num_threads(), res["s_per_iter_xe"],
                       res["s_per_iter_rl"], res["s_per_iter_rpa"], res["rpa_over_rl"], res["eval_val_unseen_s_rl"],
                       res["eval_val_unseen_s_rpa"]))
+            print("| phase | s/iteration | %s |\n|---|%s" % (" | ".join(BENCH_PARTS), "---:|" * (len(BENCH_PARTS) + 1)))
+            for phase in ("xe", "rl", "rpa"):
+                print("| %s | %.3f | %s |" % (phase, res["s_per_iter_" + phase], " | ".join(
+                    "%.3f" % res["%s_%s" % (phase, k)] for k in BENCH_PARTS)))
             print(json.dumps(res))
         elif args.cmd == "export":
             E.check_output(args.out, [args.ckpt])

@@ -54,7 +54,7 @@ fi
 # Evaluation on the first EVAL_LIMIT instructions of each split (0: all); the smoke preset only checks the plumbing.
 EVAL_LIMIT=${EVAL_LIMIT:-$([ "$PRESET" = smoke ] && echo 200 || echo 0)}
 # RPA and "model-free RL, continued" both train this many iterations from the model-free RL model (0: the preset's).
-CONT_ITERS=${CONT_ITERS:-$(case $PRESET in cpu) echo 500;; *) echo 0;; esac)}
+CONT_ITERS=${CONT_ITERS:-$(case $PRESET in cpu) echo 1000;; *) echo 0;; esac)}
 CONT=(); [ "$CONT_ITERS" != 0 ] && CONT=(--iters "$CONT_ITERS")
 say() { echo "[$(date +%H:%M:%S)] $*" >&2; }
 

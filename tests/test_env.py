@@ -694,6 +694,157 @@ def test_real_data_counts(real_dir, real_world, real_episodes):
     assert len(real_world.scans) == 72
 
 
+# ----------------------------------------------------------------------------------------------------------
+# The vectorised simulator against the reference: the batched logic of commit 1de99a5, before the tables
+
+
+class ReferenceBatch:
+    """R2RBatch's reset, observe, step and trajectories as they were before the step was a table lookup:
+    heading and elevation arithmetic, the forward target, the teacher's geometry and the distance computed
+    from the world's graph (positions, next hops, distances, forward targets) at every step."""
+
+    def __init__(self, world, episodes, max_steps):
+        self.world, self.episodes, self.max_steps = world, episodes, max_steps
+
+    def pair(self, a, b):
+        w, s = self.world, self.world.scan_of[a]
+        return w.pair_off[s] + w.local[a] * w.n_of[s] + w.local[b]
+
+    def teacher_action(self, vp, view, goal):
+        w = self.world
+        heading = (view % 12) * E.HEADING_STEP
+        level = view // 12
+        nh = w.next_flat[self.pair(vp, goal)]
+        d = w.pos[nh] - w.pos[vp]
+        target = np.arctan2(d[:, 0], d[:, 1])
+        rh = E.wrap(target - heading)
+        re_ = np.arctan2(d[:, 2], np.hypot(d[:, 0], d[:, 1])) - (level - 1) * E.HEADING_STEP
+        in_view = np.abs(rh) <= E.HALF_HFOV
+        seen = np.select(
+            [rh > np.pi / 6, rh < -np.pi / 6, (re_ > np.pi / 6) & (level < 2), (re_ < -np.pi / 6) & (level > 0)],
+            [E.RIGHT, E.LEFT, E.UP, E.DOWN], E.FORWARD)
+        dh = target % (2 * np.pi) - heading
+        turn = np.where(((dh < 0) & (dh > -np.pi)) | (dh > np.pi), E.LEFT, E.RIGHT)
+        unseen = np.select([level == 0, level == 2], [E.UP, E.DOWN], turn)
+        return np.where(vp == goal, E.STOP, np.where(in_view, seen, unseen)).astype(np.int64)
+
+    def reset(self, idx):
+        ep = self.episodes
+        self.idx = np.asarray(idx)
+        self.vp = ep.start[self.idx].copy()
+        self.view = np.round(ep.heading[self.idx] / E.HEADING_STEP).astype(np.int64) % 12 + 12
+        self.goal = ep.goal[self.idx]
+        self.ended = np.zeros(len(self.idx), dtype=bool)
+        self.t = 0
+        self.history, self.active = [(self.vp, self.view)], []
+        return self.observe()
+
+    def observe(self):
+        w, ep, i = self.world, self.episodes, self.idx
+        return {
+            "feature": w.feats[self.vp, self.view],
+            "teacher": np.where(self.ended, E.STOP, self.teacher_action(self.vp, self.view, self.goal)),
+            "can_forward": w.fwd[self.vp, self.view] >= 0,
+            "ended": self.ended.copy(),
+            "distance": w.dist_flat[self.pair(self.vp, self.goal)],
+            "instr": ep.instr[i][:, : ep.instr_len[i].max()],
+            "instr_len": ep.instr_len[i],
+            "view": self.view.copy(), "vp": self.vp.copy(),
+        }
+
+    def move(self, vp, view, a, live):
+        heading, level = view % 12, view // 12
+        heading = np.where(live & (a == E.LEFT), (heading - 1) % 12,
+                           np.where(live & (a == E.RIGHT), (heading + 1) % 12, heading))
+        level = np.where(live & (a == E.UP), np.minimum(level + 1, 2),
+                         np.where(live & (a == E.DOWN), np.maximum(level - 1, 0), level))
+        fwd = self.world.fwd[vp, view]
+        return np.where(live & (a == E.FORWARD) & (fwd >= 0), fwd, vp), heading + 12 * level
+
+    def step(self, actions):
+        a, live = np.asarray(actions), ~self.ended
+        self.vp, self.view = self.move(self.vp, self.view, a, live)
+        self.t += 1
+        self.ended = self.ended | (a == E.STOP) | (self.t >= self.max_steps)
+        self.history.append((self.vp, self.view))
+        self.active.append(live)
+        return self.observe()
+
+    def trajectories(self):
+        w, out = self.world, []
+        pose = lambda vp, view, b: [w.vp_ids[vp[b]], float((view[b] % 12) * E.HEADING_STEP),  # noqa: E731
+                                    float((view[b] // 12 - 1) * E.HEADING_STEP)]
+        for b, e in enumerate(self.idx):
+            traj = [pose(*self.history[0], b)] + [pose(*self.history[t + 1], b)
+                                                  for t, live in enumerate(self.active) if live[b]]
+            out.append({"instr_id": self.episodes.instr_ids[e], "trajectory": traj})
+        return out
+
+
+def assert_same_obs(got, want, where):
+    assert sorted(got) == sorted(want), where
+    for k in want:
+        assert got[k].dtype == want[k].dtype and got[k].shape == want[k].shape, (where, k)
+        assert np.array_equal(got[k], want[k]), (where, k)
+
+
+def _same_rollouts(world, episodes, seed, batch=100, max_steps=40):
+    """Random batches of episodes under random action sequences, half teacher actions and half uniform
+    over the six (stop rarer, so that episodes run long), compared with the reference at every step.
+    Returns how many steps moved to another viewpoint."""
+    rng = np.random.default_rng(seed)
+    env, ref = E.R2RBatch(world, episodes, batch, max_steps=max_steps), ReferenceBatch(world, episodes, max_steps)
+    moves = 0
+    for k in range(3):
+        idx = rng.choice(len(episodes), batch, replace=False)
+        obs, want = env.reset(idx), ref.reset(idx)
+        assert_same_obs(obs, want, (k, 0))
+        while not want["ended"].all():
+            a = np.where(rng.random(batch) < 0.5, want["teacher"],
+                         rng.choice(E.N_ACTIONS, batch, p=[0.24, 0.24, 0.12, 0.12, 0.26, 0.02]))
+            vp = want["vp"]
+            obs, want = env.step(a), ref.step(a)
+            assert_same_obs(obs, want, (k, ref.t))
+            assert env.t == ref.t
+            moves += int((want["vp"] != vp).sum())
+        assert env.trajectories() == ref.trajectories()
+    return moves
+
+
+def test_vectorised_simulator_matches_the_reference(real_dir, real_world, real_episodes, real_vocab):
+    # real geometric features on four small val_unseen scans: every feature row looked up must match
+    scans = ["8194nk5LbLH", "EU6Fwq7SyZv", "Z6MFQCViBuw", "x8F5xyUWy9e"]
+    geo = E.World(real_dir, scans)
+    tasks = [t for t in E.load_tasks(real_dir, "val_unseen") if t["scan"] in scans]
+    assert _same_rollouts(geo, E.Episodes(geo, tasks, real_vocab), seed=0) == 1519  # of 7,323 agent steps
+    # every scan of train, val_seen and val_unseen (no features): moves, teacher, distances, trajectories
+    for seed, split in enumerate(("train", "val_seen", "val_unseen")):
+        assert _same_rollouts(real_world, real_episodes(split), seed=seed + 1) > 1000
+
+
+def test_teacher_and_transition_tables_match_the_reference_everywhere(real_world):
+    # agents placed at random states toward random goals of their scan, all goals reachable
+    w, rng, n = real_world, np.random.default_rng(0), 200_000
+    vp = rng.integers(len(w.vp_ids), size=n)
+    goal = w.off[w.scan_of[vp]] + rng.integers(w.n_of[w.scan_of[vp]])
+    goal[::50] = vp[::50]  # some at the goal
+    view = rng.integers(E.N_VIEWS, size=n)
+    ref = ReferenceBatch(w, None, 20)
+    reach = w.next_flat[ref.pair(vp, goal)] >= 0
+    assert 0.99 < reach.mean() < 1  # real scans have a few viewpoints apart from the rest
+    want = ref.teacher_action(vp[reach], view[reach], goal[reach])
+    for got in (w.teacher(vp, view, goal), E.teacher_action(w, vp, view, goal)):  # the table, the definition
+        assert got.dtype == np.int64
+        np.testing.assert_array_equal(got[reach], want)
+        assert (got[~reach] == E.STOP).all()  # no path to the goal: stop (the reference's answer is meaningless)
+    np.testing.assert_array_equal(w.distance(vp, goal), w.dist_flat[ref.pair(vp, goal)])
+    # every (state, action) transition against the reference's arithmetic, for one agent each
+    s = np.arange(len(w.vp_ids) * E.N_VIEWS)
+    for a in range(E.N_ACTIONS):
+        vp_ref, view_ref = ref.move(s // E.N_VIEWS, s % E.N_VIEWS, a, np.ones(len(s), bool))
+        np.testing.assert_array_equal(w.transition[s, a], vp_ref * E.N_VIEWS + view_ref)
+
+
 def simulator_doc():
     with open(SIMULATOR_DOC) as f:
         return f.read()
@@ -915,3 +1066,22 @@ def test_cli_teacher_and_features(synth_dir, tmp_path):
     assert r.returncode == 0 and json.loads(r.stdout.splitlines()[-1])["scans"] == 2
     names = sorted(os.listdir(tmp_path / "c" / ("geometry-v%d" % E.GEOMETRY_VERSION)))  # <scan>-<graph digest>.npy
     assert [n.split("-")[0] for n in names] == ["synthA", "synthB"] and all(n.endswith(".npy") for n in names)
+
+
+def test_cli_bench_against_another_checkout(synth_dir, tmp_path):
+    # this checkout against itself: both figures and their ratio, measured in the same run
+    r = cli("--data-dir", synth_dir, "bench", "--seconds", "0.2", "--against", ROOT)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout.splitlines()[-1])
+    assert sorted(out) == ["baseline_steps_per_s", "ratio", "steps_per_s"]
+    assert out["steps_per_s"] > 1000 and out["baseline_steps_per_s"] > 1000
+    assert out["ratio"] == pytest.approx(out["steps_per_s"] / out["baseline_steps_per_s"], abs=0.01)
+    assert "%.2fx as fast" % out["ratio"] in r.stdout
+    r = cli("--data-dir", synth_dir, "bench", "--seconds", "0.2")
+    assert r.returncode == 0 and list(json.loads(r.stdout.splitlines()[-1])) == ["steps_per_s"]
+    assert_user_error(cli("--data-dir", synth_dir, "bench", "--against", tmp_path), "no env_r2r.py there")
+    (tmp_path / "env_r2r.py").write_text("raise RuntimeError('broken checkout')\n")
+    assert_user_error(cli("--data-dir", synth_dir, "bench", "--against", tmp_path),
+                      "cannot import it \\(RuntimeError: broken checkout\\)")
+    (tmp_path / "env_r2r.py").write_text("x = 1\n")
+    assert_user_error(cli("--data-dir", synth_dir, "bench", "--against", tmp_path), "not a simulator")

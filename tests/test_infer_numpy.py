@@ -1,15 +1,18 @@
 """Tests of infer_numpy.py: the NumPy agent against rpa.py's PyTorch agent on the same exported weights.
 
-Random weights of the smoke preset, for the model-free agent and RPA with shared and separate look-ahead
-weights (and J = 3, M = 3): per-step logits agree to 1e-4 and the greedy actions and trajectories are
-identical, on the synthetic episodes of conftest.py and on 200 real val_unseen episodes; the CLI without
-torch equals rpa.evaluate; then every refusal of the loader.
+Random weights of the smoke preset, for the model-free agent and RPA (also with the cpu preset's residual
+environment model and action predictor, and with other J and M): per-step logits agree to 1e-4 and the
+greedy actions and trajectories are identical, on the synthetic episodes of conftest.py and on 200 real
+val_unseen episodes; the CLI without torch equals rpa.evaluate; then every refusal of the loader.
 """
+import io
 import json
 import os
 import pickle
+import struct
 import subprocess
 import sys
+import zipfile
 
 import numpy as np
 import pytest
@@ -22,10 +25,9 @@ import infer_numpy as N
 import rpa
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-# name: (phase, share_lookahead, seed). The seeds give agents that take several different actions and stop
-# some episodes early on the real episodes (test_parity_real checks that, so the test cannot go weak).
-VARIANTS = {"model_free": ("rl", True, 0), "rpa_shared": ("rpa", True, 2), "rpa_separate": ("rpa", False, 0),
-            "rpa_residual": ("rpa", True, 2)}  # + env_residual and predictor_residual (the cpu preset's)
+# name: (phase, seed). The seeds give agents that take several different actions and stop some episodes
+# early on the real episodes (test_parity_real checks that, so the test cannot go weak).
+VARIANTS = {"model_free": ("rl", 0), "rpa": ("rpa", 2), "rpa_residual": ("rpa", 2)}  # + the cpu preset's residuals
 RESIDUAL = dict(env_residual=True, predictor_residual=True)
 # python -c NO_TORCH SCRIPT ARGS...: runs SCRIPT with `import torch` failing
 NO_TORCH = ("import sys, runpy; sys.modules['torch'] = None; sys.argv = sys.argv[1:]; "
@@ -37,8 +39,8 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 def make(variant, vocab, feature_dim, path):
     """(torch model, NumPy params, meta) of one variant, through rpa.export."""
-    phase, share, seed = VARIANTS[variant]
-    model, ckpt = bench_infer.random_agent(vocab, feature_dim, "smoke", phase, share, seed, spread=3.0, stop_bias=1.0,
+    phase, seed = VARIANTS[variant]
+    model, ckpt = bench_infer.random_agent(vocab, feature_dim, "smoke", phase, seed, spread=3.0, stop_bias=1.0,
                                            **(RESIDUAL if variant == "rpa_residual" else {}))
     params, meta = bench_infer.exported(ckpt, str(path))
     return model, params, meta
@@ -82,11 +84,18 @@ def test_no_torch_in_the_import_chain():
     assert out.stdout.strip() == "[]"
 
 
+def test_the_export_format_is_rpa_py_s():
+    assert N.EXPORT_FORMAT == rpa.EXPORT_FORMAT
+
+
 @pytest.mark.parametrize("variant", VARIANTS)
-def test_expected_shapes_are_the_state_dict(variant, synth, tmp_path):
+def test_the_layout_is_the_state_dict(variant, synth, tmp_path):
+    """The keys and shapes the loader asks of an export are exactly those of the torch model's state_dict."""
     _, world, _, vocab = synth
     model, _, meta = make(variant, vocab, world.feature_dim, tmp_path / "m.npz")
-    assert N.expected_shapes(meta) == {k: tuple(v.shape) for k, v in model.state_dict().items()}
+    with np.load(tmp_path / "m.npz") as f:
+        arrays = {k: f[k] for k in f.files if k != "__meta__"}
+    assert N.layout(meta, arrays) == {k: tuple(v.shape) for k, v in model.state_dict().items()}
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -102,14 +111,14 @@ def test_parity_synthetic(variant, synth, tmp_path):
     assert summary["same_metrics"] and summary["episodes"] == len(episodes) == 13
 
 
-@pytest.mark.parametrize("share", [True, False])
-def test_parity_other_look_ahead_sizes(share, synth, tmp_path):
-    """J = 3 rollouts of depth M = 3: the look-ahead policy steps twice in imagination, carrying its state."""
+@pytest.mark.parametrize("J, depth", [(3, 3), (2, 1)])
+def test_parity_other_look_ahead_sizes(J, depth, synth, tmp_path):
+    """M = 3: the look-ahead policy steps twice in imagination, carrying its state; M = 1: not at all."""
     _, world, episodes, vocab = synth
-    model, ckpt = bench_infer.random_agent(vocab, world.feature_dim, "smoke", "rpa", share, 1, spread=3.0, J=3, depth=3,
+    model, ckpt = bench_infer.random_agent(vocab, world.feature_dim, "smoke", "rpa", 1, spread=3.0, J=J, depth=depth,
                                            traj_hidden=8)
     params, meta = bench_infer.exported(ckpt, str(tmp_path / "m.npz"))
-    assert meta["config"]["J"] == 3 and meta["config"]["depth"] == 3
+    assert meta["config"]["J"] == J and meta["config"]["depth"] == depth
     check_parity(*bench_infer.compare(model, params, meta, world, episodes, batch_size=8))
 
 
@@ -125,9 +134,26 @@ def test_parity_real(variant, real, tmp_path):
     assert (steps < meta["config"]["max_steps"]).any() and (steps == meta["config"]["max_steps"]).any()
 
 
+def test_float32_throughout(synth, tmp_path, monkeypatch):
+    """No silent upcast to float64: every array that a layer function takes or returns in a rollout is float32."""
+    _, world, episodes, vocab = synth
+    _, params, meta = make("rpa_residual", vocab, world.feature_dim, tmp_path / "m.npz")
+    seen = set()
+    for name in ("linear", "lstm_cell", "sigmoid", "softmax", "attend", "environment_model", "predictor"):
+        def spy(*args, _f=getattr(N, name), **kw):
+            out = _f(*args, **kw)
+            seen.update(x.dtype for x in (*args, *kw.values(), *(out if isinstance(out, tuple) else (out,)))
+                        if isinstance(x, np.ndarray) and x.dtype.kind == "f")
+            return out
+        monkeypatch.setattr(N, name, spy)
+    env = E.R2RBatch(world, episodes, 8, max_steps=meta["config"]["max_steps"])
+    logits, _ = N.rollout(params, meta["config"], env, env.reset(np.arange(8)))
+    assert seen == {np.dtype(np.float32)} and logits.dtype == np.float32
+
+
 def test_cli_without_torch_equals_rpa_evaluate(synth, tmp_path):
     d, world, _, vocab = synth
-    model, _, _ = make("rpa_separate", vocab, world.feature_dim, tmp_path / "m.npz")
+    model, _, _ = make("rpa_residual", vocab, world.feature_dim, tmp_path / "m.npz")
     _, episodes, _ = E.load(d, "val_seen", vocab=vocab)
     metrics, results = rpa.evaluate(model, world, episodes, 100, torch.device("cpu"))
     out = tmp_path / "results.json"
@@ -158,14 +184,14 @@ def test_cli_limit_equals_rpa_eval_limit(synth, tmp_path):
 
 
 def rewrite(src, dst, edit):
-    """Copy an export with edit(arrays, meta) applied; edit may drop __meta__ by returning False."""
+    """Copy an export with edit(arrays, meta) applied (the edited meta is written unless edit replaced __meta__)."""
     with np.load(src, allow_pickle=False) as f:
         arrays = {k: f[k] for k in f.files}
-    meta = json.loads(str(arrays["__meta__"]))
-    if edit(arrays, meta) is not False:
+    raw = arrays["__meta__"]
+    meta = json.loads(str(raw))
+    edit(arrays, meta)
+    if arrays.get("__meta__") is raw:
         arrays["__meta__"] = np.array(json.dumps(meta))
-    else:
-        del arrays["__meta__"]
     np.savez(dst, **arrays)
 
 
@@ -173,20 +199,40 @@ def _set(d, k, v):
     d[k] = v
 
 
-BAD = {
-    "format": (lambda a, m: _set(m, "format", 2), "export format 2; this infer_numpy.py reads format 1"),
-    "missing key": (lambda a, m: a.pop("predictor.4.bias"), "1 missing key(s) for a rpa model, e.g. predictor.4.bias"),
-    "unexpected key": (lambda a, m: _set(a, "policy.extra", np.zeros(3, np.float32)), "unexpected key(s)"),
-    "look-ahead keys of another config": (lambda a, m: _set(m["config"], "share_lookahead", True),
-                                          "unexpected key(s) for a rpa model with share_lookahead=True, e.g. lookahead_"),
-    "shape": (lambda a, m: _set(a, "traj_encoder.weight_hh", a["traj_encoder.weight_hh"][:, :-1]),
-              "traj_encoder.weight_hh has shape (64, 15); the config, vocabulary and feature_dim give (64, 16)"),
-    "vocabulary": (lambda a, m: m["vocab"].pop(), "encoder.embedding.weight has shape"),
-    "config": (lambda a, m: _set(m["config"], "hidden", 32), "has shape"),
-    "dtype": (lambda a, m: _set(a, "policy.head.2.bias", np.zeros(6, np.int64)), "dtype int64; expected float32"),
+def _rename(a, old, new):
+    for k in [k for k in a if k.startswith(old)]:
+        a[new + k[len(old):]] = a.pop(k)
+
+
+def _cut(a, key):  # the last output of a layer: its weight's last row and its bias's last entry
+    a[key + ".weight"], a[key + ".bias"] = a[key + ".weight"][:-1], a[key + ".bias"][:-1]
+
+
+LA = "lookahead.traj_encoder.weight_hh"
+BAD = {  # case: (edit, what the one line says)
+    "format": (lambda a, m: _set(m, "format", 1), "export format 1; this infer_numpy.py reads format 2"),
+    "no meta": (lambda a, m: a.pop("__meta__"), "no __meta__"),
+    "meta not JSON": (lambda a, m: _set(a, "__meta__", np.array("{")), "__meta__ is not a JSON string"),
+    "meta config": (lambda a, m: m["config"].pop("depth"), "__meta__ lacks or has a bad config.depth"),
+    "missing key": (lambda a, m: a.pop("predictor.4.bias"),
+                    "1 missing and 0 unexpected key(s) for a rpa model, e.g. predictor.4.bias"),
+    "unexpected key": (lambda a, m: _set(a, "policy.extra", np.zeros(3, np.float32)),
+                       "0 missing and 1 unexpected key(s) for a rpa model, e.g. policy.extra"),
+    "look-ahead keys of a model-free phase": (lambda a, m: _set(m, "phase", "rl"),
+                                              "0 missing and 23 unexpected key(s) for a rl model, e.g. lookahead."),
+    "keys of format 1": (lambda a, m: _rename(a, "lookahead.", ""),
+                         "17 missing and 17 unexpected key(s) for a rpa model, e.g. lookahead.env_model."),
+    "shape": (lambda a, m: _set(a, LA, a[LA][:, :-1]), LA + " is float32 (64, 15); "
+              "the arrays it joins, the vocabulary, feature_dim and J need float (64, 16)"),
+    "layers that do not chain": (lambda a, m: _cut(a, "predictor.2"), "predictor.4.weight is float32 (6, 256);"),
+    "a 1-D embedding": (lambda a, m: _set(a, "policy.action_embedding.weight", a["policy.action_embedding.weight"][0]),
+                        "policy.action_embedding.weight is float32 (8,);"),
+    "vocabulary": (lambda a, m: m["vocab"].pop(), "encoder.embedding.weight is float32 ("),
+    "config J": (lambda a, m: _set(m["config"], "J", 3), "predictor.0.weight is float32 (512, 112);"),
+    "dtype": (lambda a, m: _set(a, "policy.head.2.bias", np.zeros(6, np.int64)),
+              "policy.head.2.bias is int64 (6,);"),
     "object array": (lambda a, m: _set(a, "policy.head.2.bias", np.array([None] * 6, dtype=object)),
-                     "'policy.head.2.bias' holds Python objects (pickled data); refused"),
-    "no meta": (lambda a, m: False, "no __meta__"),
+                     "not an export of rpa.py (Object arrays cannot be loaded when allow_pickle=False)"),
 }
 
 
@@ -194,7 +240,7 @@ BAD = {
 def good_export(synth, tmp_path_factory):
     _, world, _, vocab = synth
     path = tmp_path_factory.mktemp("export") / "good.npz"
-    make("rpa_separate", vocab, world.feature_dim, path)
+    make("rpa", vocab, world.feature_dim, path)
     return path
 
 
@@ -205,12 +251,30 @@ def refusals(good, tmp_path):
         rewrite(good, path, edit)
         yield case, path, msg
     (tmp_path / "pickle.npz").write_bytes(pickle.dumps({"__meta__": "{}"}))
-    yield "pickle", tmp_path / "pickle.npz", "is not an .npz of `rpa.py export`"
+    yield "pickle", tmp_path / "pickle.npz", "not an .npz of `rpa.py export` (no zip archive)"
     (tmp_path / "junk.npz").write_bytes(b"PK\x03\x04 not really a zip")
-    yield "junk", tmp_path / "junk.npz", "is not an .npz of `rpa.py export`"
+    yield "junk", tmp_path / "junk.npz", "not an .npz of `rpa.py export` (no zip archive)"
     np.save(tmp_path / "one.npy", np.zeros(3, np.float32))
-    yield "npy", tmp_path / "one.npy", "is a single array, not an .npz"
-    yield "absent", tmp_path / "absent.npz", "no model at"
+    yield "npy", tmp_path / "one.npy", "not an .npz of `rpa.py export` (no zip archive)"
+    with zipfile.ZipFile(tmp_path / "text.npz", "w") as z:
+        z.writestr("__meta__.npy", "not an array")
+    yield "no .npy header", tmp_path / "text.npz", "not an export of rpa.py (the magic string is not correct"
+    with zipfile.ZipFile(tmp_path / "claims.npz", "w") as z, zipfile.ZipFile(good) as export:
+        header = io.BytesIO()
+        np.lib.format.write_array_header_1_0(header, {"descr": "<f4", "fortran_order": False, "shape": (10 ** 12,)})
+        for n in export.namelist():
+            z.writestr(n, header.getvalue() + b"\0" * 64 if n == "encoder.embedding.weight.npy" else export.read(n))
+    yield "a claimed shape", tmp_path / "claims.npz", "encoder.embedding.weight.npy claims shape (1000000000000,)"
+    data = tmp_path / "truncated.npz"
+    data.write_bytes(good.read_bytes())
+    with zipfile.ZipFile(data) as z:
+        info = z.getinfo("predictor.0.weight.npy")  # (512, 112): its headers come whole in the first 4 kB read
+    raw = bytearray(data.read_bytes())
+    name_len, extra_len = struct.unpack("<HH", raw[info.header_offset + 26: info.header_offset + 30])
+    raw[info.header_offset + 30 + name_len + extra_len + 100000] ^= 0xFF  # a weight's byte flipped: a bad CRC
+    data.write_bytes(bytes(raw))
+    yield "damaged data", data, "not an export of rpa.py (Bad CRC-32"
+    yield "absent", tmp_path / "absent.npz", "no model here"
 
 
 def test_refusals_in_process(good_export, tmp_path):
@@ -219,6 +283,14 @@ def test_refusals_in_process(good_export, tmp_path):
         with pytest.raises(E.DataError) as err:
             N.load(str(path))
         assert msg in str(err.value), case
+
+
+def test_a_zip_bomb_is_refused_unread(tmp_path, monkeypatch):
+    """An .npz whose zip directory claims more than any export (compressed zeros): refused before np.load."""
+    np.savez_compressed(tmp_path / "bomb.npz", x=np.zeros(10 ** 6, np.float32))
+    monkeypatch.setattr(E, "MAX_MODEL_BYTES", 10 ** 5)  # the real limit, 4 GB, scaled down: the file is 1 kB
+    with pytest.raises(E.DataError, match="claims 0.0 GB of arrays, more than any export"):
+        N.load(str(tmp_path / "bomb.npz"))
 
 
 def test_refusals_from_the_cli(good_export, synth, tmp_path):

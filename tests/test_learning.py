@@ -328,6 +328,52 @@ def test_the_policy_feature_drops_out_in_training_only(kind, synth):
     assert not torch.equal(*logits["train"]) and torch.equal(*logits["eval"])
 
 
+def plain_encoder(enc, instr, lengths):
+    """LanguageEncoder.forward as the paper writes it: one LSTM over the whole padded batch."""
+    words = torch.tanh(enc.proj(enc.lstm(enc.drop(enc.embedding(instr)))[0]))
+    return words, words.transpose(1, 2).contiguous(), torch.arange(instr.shape[1])[None] < lengths[:, None]
+
+
+def test_length_sorted_encoder_equals_one_lstm_over_the_padded_batch():
+    """A speed change that claims the same computation: the encoder's LSTM over length-sorted chunks of the
+    batch gives the plain LSTM's word features and weight gradients, to float rounding. Planted bugs caught:
+    a chunk cut one word short; the rows of a chunk put back in the wrong order. (The sort only saves time.)"""
+    torch.manual_seed(0)
+    enc = rpa.LanguageEncoder(40, rpa.make_config("smoke")).eval()
+    lengths = torch.tensor([7, 3, 9, 1, 9, 4, 6, 2, 8])
+    instr = torch.randint(3, 40, (9, 9)) * (torch.arange(9)[None] < lengths[:, None])  # PAD (0) after the words
+    weight = torch.randn(9, 9, enc.proj.out_features)
+    fast, slow = enc(instr, lengths), plain_encoder(enc, instr, lengths)
+    mask = slow[2]
+    assert torch.equal(fast[2], mask)
+    torch.testing.assert_close(fast[0][mask], slow[0][mask], rtol=1e-6, atol=1e-6)
+    grads = [torch.autograd.grad((out[0] * weight)[mask].sum(), list(enc.parameters())) for out in (fast, slow)]
+    for g_fast, g_slow in zip(*grads):
+        torch.testing.assert_close(g_fast, g_slow, rtol=1e-5, atol=1e-6)
+
+
+def test_length_sorted_encoder_keeps_every_greedy_action(synth, monkeypatch):
+    """Greedy rollouts of an RPA agent take the same actions with the length-sorted encoder and the plain one."""
+    d, world, eps, vocab = synth
+    torch.manual_seed(1)
+    model = rpa.Agent(len(vocab), world.feature_dim, smoke(d), rpa=True).eval()
+    with torch.no_grad():
+        for name, p in model.named_parameters():  # spread out, so that the greedy actions vary
+            if name.endswith("weight") and not name.startswith("lookahead.env_model"):
+                p.mul_(4.0)
+    ep = copy.deepcopy(eps["train"])
+    n = len(ep)
+    ep.instr_len = np.minimum(ep.instr_len, np.arange(n) % 7 * 3 + 1)  # instructions of 1 to 19 words
+    ep.instr = ep.instr * (np.arange(ep.instr.shape[1])[None] < ep.instr_len[:, None])
+    env = E.R2RBatch(world, ep, n)
+    with torch.no_grad():
+        fast = rpa.rollout(model, env, env.reset(np.arange(n)), "greedy", CPU)
+        monkeypatch.setattr(model.encoder, "forward", lambda instr, lengths: plain_encoder(model.encoder, instr, lengths))
+        slow = rpa.rollout(model, env, env.reset(np.arange(n)), "greedy", CPU)
+    assert torch.equal(fast["actions"], slow["actions"]) and len(set(fast["actions"].flatten().tolist())) > 2
+    torch.testing.assert_close(fast["logits"], slow["logits"], rtol=1e-5, atol=1e-5)
+
+
 # ----------------------------------------------------------------------------------------------------------
 # The look-ahead and the environment model
 
@@ -341,11 +387,11 @@ def test_look_ahead_carries_gradient_only_into_the_trajectory_encoder():
     model = rpa.Agent(30, 128, cfg, rpa=True).train()
     text = model.encoder(torch.randint(3, 30, (2, 5)), torch.tensor([5, 3]))
     text = tuple(x.detach() for x in text)
-    tau = model.look_ahead(text, torch.rand(2, 128), torch.randn(2, cfg.hidden), torch.randn(2, cfg.hidden))
+    tau = model.lookahead(model.policy, text, torch.rand(2, 128), torch.randn(2, cfg.hidden), torch.randn(2, cfg.hidden))
     tau.sum().backward()
-    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.traj_encoder.parameters())
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.lookahead.traj_encoder.parameters())
     assert all(p.grad is None for p in model.policy.parameters())
-    assert all(p.grad is None and not p.requires_grad for p in model.env_model.parameters())
+    assert all(p.grad is None and not p.requires_grad for p in model.lookahead.env_model.parameters())
 
 
 def test_look_ahead_imagines_action_j_then_the_policy_s_greedy_actions():
@@ -366,23 +412,23 @@ def test_look_ahead_imagines_action_j_then_the_policy_s_greedy_actions():
         def forward(self, s, a):  # s' = s + a / 10 in every dimension, r' = 100 + a
             return s + a[..., None].float() / 10, 100 + a.float()
 
-    model.env_model = Imagined()
+    model.lookahead.env_model = Imagined()
     reads = []
 
     class Reading(torch.nn.Module):
         def __init__(self, cell):
             super().__init__()
-            self.cell = cell
+            self.cell, self.hidden_size = cell, cell.hidden_size
 
         def forward(self, x, hc):
             reads.append(x.detach().clone())
             return self.cell(x, hc)
 
-    model.traj_encoder = Reading(model.traj_encoder)
+    model.lookahead.traj_encoder = Reading(model.lookahead.traj_encoder)
     text = tuple(x.detach() for x in model.encoder(torch.randint(3, 30, (B, 5)), torch.tensor([5, 2])))
     s, h, m = torch.rand(B, F), torch.randn(B, cfg.hidden), torch.randn(B, cfg.hidden)
     with torch.no_grad():
-        tau = model.look_ahead(text, s, h, m)
+        tau = model.lookahead(model.policy, text, s, h, m)
     assert tau.shape == (B, cfg.J * cfg.traj_hidden) and len(reads) == cfg.depth
     x = [r.view(B, cfg.J, F + 1) for r in reads]  # (B, J, F + 1) per imagined step
     a = torch.arange(cfg.J).expand(B, cfg.J)  # the first actions: 0 .. J-1
@@ -484,7 +530,7 @@ def test_rpa_training_trains_predictor_and_trajectory_encoder_not_the_environmen
     def spy_make_agent(*a, **kw):
         model = make_agent(*a, **kw)
         made["model"], made["init"] = model, copy.deepcopy(model.state_dict())
-        model.env_model.register_forward_pre_hook(lambda mod, args: modes.append((mod.training, mod.drop.training)))
+        model.lookahead.env_model.register_forward_pre_hook(lambda mod, args: modes.append((mod.training, mod.drop.training)))
         return model
 
     def spy_adam(params, *a, **kw):
@@ -500,31 +546,31 @@ def test_rpa_training_trains_predictor_and_trajectory_encoder_not_the_environmen
     assert modes and not any(m or dm for m, dm in modes)  # every call of the environment model: eval, no dropout
     trained = {id(p) for g in opts[0].param_groups for p in g["params"]}
     names = {id(p): n for n, p in model.named_parameters()}
-    assert {names[i].split(".")[0] for i in trained} == {"encoder", "policy", "traj_encoder", "predictor"}
-    assert trained == {id(p) for n, p in model.named_parameters() if not n.startswith("env_model.")}
+    assert {names[i].split(".")[0] for i in trained} == {"encoder", "policy", "lookahead", "predictor"}
+    assert trained == {id(p) for n, p in model.named_parameters() if not n.startswith("lookahead.env_model.")}
     for k, v in init.items():
-        if k.startswith("env_model."):
+        if k.startswith("lookahead.env_model."):
             assert torch.equal(after[k], v), k
-        elif k.startswith(("predictor.", "traj_encoder.", "policy.lstm.")) or (residual and k == "policy.head.2.weight"):
+        elif k.startswith(("predictor.", "lookahead.traj_encoder.", "policy.lstm.")) or (residual and k == "policy.head.2.weight"):
             assert not torch.equal(after[k], v), k  # every tensor of them learned
-    np.testing.assert_array_equal(after["env_model.proj.0.weight"].numpy(), em.proj[0].weight.detach().numpy())
+    np.testing.assert_array_equal(after["lookahead.env_model.proj.0.weight"].numpy(), em.proj[0].weight.detach().numpy())
 
 
-def test_frozen_parts_stay_in_eval_mode_and_deterministic():
-    """Agent.train() keeps the environment model (and a separate look-ahead policy) in eval mode: the
-    look-ahead gives the same tau twice in training. Planted bug caught: Agent.train not overridden."""
+def test_frozen_environment_model_stays_in_eval_mode_and_deterministic():
+    """LookAhead.train() keeps the environment model in eval mode: the look-ahead gives the same tau twice in
+    training. Planted bug caught: LookAhead.train not overridden."""
     torch.manual_seed(0)
-    cfg = rpa.make_config("smoke", share_lookahead=False)
+    cfg = rpa.make_config("smoke")
     model = rpa.Agent(30, 128, cfg, rpa=True).train()
-    assert model.training and model.policy.training and model.predictor.training
-    assert not model.env_model.training and not model.lookahead_policy.training and not model.lookahead_encoder.training
+    assert model.training and model.policy.training and model.predictor.training and model.lookahead.training
+    assert not model.lookahead.env_model.training
     text = tuple(x.detach() for x in model.encoder(torch.randint(3, 30, (2, 5)), torch.tensor([5, 3])))
-    args = (text, torch.rand(2, 128), torch.randn(2, cfg.hidden), torch.randn(2, cfg.hidden))
-    torch.testing.assert_close(model.look_ahead(*args), model.look_ahead(*args), rtol=0, atol=0)
-    model.env_model.train()  # what dropout would do: the two differ
-    assert not torch.equal(model.look_ahead(*args), model.look_ahead(*args))
+    args = (model.policy, text, torch.rand(2, 128), torch.randn(2, cfg.hidden), torch.randn(2, cfg.hidden))
+    torch.testing.assert_close(model.lookahead(*args), model.lookahead(*args), rtol=0, atol=0)
+    model.lookahead.env_model.train()  # what dropout would do: the two differ
+    assert not torch.equal(model.lookahead(*args), model.lookahead(*args))
     model.eval()
-    assert not model.env_model.training and not model.training
+    assert not model.lookahead.env_model.training and not model.training
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -227,7 +227,7 @@ def test_checkpoints_of_another_phase_vocabulary_or_feature_dimension_are_refuse
     (["--J", "6"], "--J"),
     (["--depth", "0"], "--depth"),
     (["--reward", "money"], "--reward"),
-    (["--share-lookahead", "maybe"], "share-lookahead"),
+    (["--env-residual", "maybe"], "env-residual"),
 ])
 def test_bad_config_values_get_one_line_and_exit_2(flags, says, synth_dir, tmp_path, capsys):
     out = tmp_path / "run"
@@ -521,7 +521,8 @@ def edited_checkpoint(runs, tmp_path, edit):
 @pytest.mark.parametrize("edit, says", [
     (lambda c: c.pop("config"), "its config is missing"),
     (lambda c: c["config"].update(hidden="16"), "config field hidden is '16', not an int"),
-    (lambda c: c["config"].update(share_lookahead=1), "config field share_lookahead is 1, not a bool"),
+    (lambda c: c["config"].update(env_residual=1), "config field env_residual is 1, not a bool"),
+    (lambda c: c["config"].update(share_lookahead=False), "share_lookahead=False, which this version no longer offers"),
     (lambda c: c["config"].update(colour="red"), "unknown field 'colour'"),
     (lambda c: c["config"].update(lr=float("nan")), "config is invalid: --lr nan"),
     (lambda c: c["config"].update(hidden=32), "does not fit this config: size mismatch"),

@@ -29,9 +29,14 @@ LRFS = [["v0", 0.0, 0.0], ["v0", 11 * T, 0.0], ["v0", 0.0, 0.0], ["v1", 0.0, 0.0
 STOP = [["v0", 0.0, 0.0], ["v0", 0.0, 0.0]]
 
 
-def make_seed(root, seed, sr, tl, episodes, shuffled_sr=None, envmodel=None, preset="cpu", features="geometry"):
-    """A run directory <preset>-<features>-s<seed> with the RPA last checkpoint's metrics and trajectories."""
+def make_seed(root, seed, sr, tl, episodes, shuffled_sr=None, envmodel=None, preset="cpu", features="geometry",
+              rpa_seconds=None):
+    """A run directory <preset>-<features>-s<seed> with the RPA last checkpoint's metrics and trajectories, and
+    with rpa_seconds, a finished rpa stage of 50 iterations."""
     run = os.path.join(str(root), "%s-%s-s%d" % (preset, features, seed))
+    if rpa_seconds is not None:
+        write(os.path.join(run, "rpa", "done.json"), {"seconds": rpa_seconds})
+        write(os.path.join(run, "rpa", "log.jsonl"), [{"iteration": i} for i in range(1, 51)])
     for split in report.SPLITS:
         m = dict(TL=tl, NE=5.0, SR=sr, OSR=0.4, SPL=0.2, nDTW=0.3, SDTW=0.1, CLS=0.3)
         if seed == 2:
@@ -97,10 +102,20 @@ def test_action_stats_by_hand():
     assert report.action_stats([["right", "left", "left", "right", "stop"]])["values"]["turn_undo_share"] == 0.5
 
 
-def test_best_iteration_is_the_earliest_highest_val_unseen_sr():
-    rows = [{"iteration": i, "val": {"val_seen": {"SR": 0.9}, "val_unseen": {"SR": sr}}}
-            for i, sr in ((1, 0.1), (2, 0.3), (3, 0.2), (4, 0.3))]
-    assert report.best_iteration(rows) == 2
+def test_the_star_of_val_sr_is_the_iteration_best_pt_holds(tmp_path, monkeypatch):
+    """report.py does not pick the best iteration again: it marks the one rpa.train_policy saved in best.pt,
+    here 3, though the log's highest val_unseen SR is at 2."""
+    run = str(tmp_path / "run")
+    write(os.path.join(run, "rl", "log.jsonl"), [{"iteration": i, "val": {s: {"SR": sr} for s in report.SPLITS}}
+                                               for i, sr in ((1, 0.1), (2, 0.3), (3, 0.2), (4, 0.25))])
+    ckpts = {n: {"best_iteration": None, "last_iteration": None} for n in report.POLICY_RUNS}
+    ckpts["rl"]["best_iteration"] = 3
+    figures = []
+    monkeypatch.setattr(report, "save", lambda fig, path: figures.append(fig) or "ok")
+    assert report.plot_val_sr([{"run_dir": run, "seed": 0, "checkpoints": ckpts}], "val_sr.png", None) == "ok"
+    stars = [(list(line.get_xdata()), list(line.get_ydata())) for ax in figures[0].axes for line in ax.get_lines()
+             if line.get_marker() == "*"]
+    assert stars == [([3], [20.0]), ([3], [20.0])]  # val_seen and val_unseen, SR in percent
 
 
 def test_paper_cells_are_the_papers():
@@ -114,11 +129,11 @@ def test_paper_cells_are_the_papers():
 
 def test_three_seeds_mean_and_std(tmp_path, capsys):
     runs = [make_seed(tmp_path, 0, sr=0.30, tl=9.0, episodes=[LRFS, STOP], shuffled_sr=0.10,
-                      envmodel=envmodel_log(0.02)),
+                      envmodel=envmodel_log(0.02), rpa_seconds=100),
             make_seed(tmp_path, 1, sr=0.32, tl=10.0, episodes=[LRFS, LRFS], shuffled_sr=0.12,
-                      envmodel=envmodel_log(0.03)),
+                      envmodel=envmodel_log(0.03), rpa_seconds=110),
             make_seed(tmp_path, 2, sr=0.34, tl=11.0, episodes=[STOP, STOP], shuffled_sr=0.14,
-                      envmodel=envmodel_log(0.04))]
+                      envmodel=envmodel_log(0.04), rpa_seconds=120)]
     assert report.main(runs[::-1] + ["--commit", "abc1234"]) == 0  # any order: sorted by seed
     out = os.path.join(str(tmp_path), "cpu-geometry")  # the default --out: the common name without -sN
     res = read(os.path.join(out, "results.json"))
@@ -165,14 +180,16 @@ def test_three_seeds_mean_and_std(tmp_path, capsys):
     assert md_row(md, "all", "0.0300 ± 0.0100")[2:4] == ["0.75 ± 0.25", "not met"]
     assert md_row(md, "stop", "0.0010 ± 0.0000")[2] == "– (a baseline is exact)"
     assert res["plots"]["envmodel_loss.png"] == "ok" and os.path.isfile(os.path.join(out, "envmodel_loss.png"))
+    assert "\n| rpa | 50 | 110 s (0h01m) ± 10 s | 2.20 s |\n| training stages, sum | | 110 s (0h01m) | |\n" in md
+    assert "\n| this train.sh invocation (--wall) | | not measured | |\n" in md
     assert json.loads(capsys.readouterr().out.splitlines()[-1])["results"] == os.path.join(out, "results.md")
 
 
 def test_one_run_writes_into_it_and_reads_an_old_envmodel_log(tmp_path):
-    run = make_seed(tmp_path, 0, sr=0.3, tl=9.0, episodes=[LRFS], envmodel=[
+    run = make_seed(tmp_path, 0, sr=0.3, tl=9.0, episodes=[LRFS], rpa_seconds=45, envmodel=[
         {"iteration": 1, "l_transition": 0.1, "l_reward": 1.0, "val": {s: {"l_transition": 0.2, "l_reward": 1.0}
                                                                          for s in report.SPLITS}}])
-    assert report.main([run]) == 0
+    assert report.main([run, "--wall", "77"]) == 0
     res = read(os.path.join(run, "results.json"))
     md = open(os.path.join(run, "results.md")).read()
     assert res["seeds"] == [0] and res["run_dirs"] == [os.path.abspath(run)]
@@ -183,6 +200,33 @@ def test_one_run_writes_into_it_and_reads_an_old_envmodel_log(tmp_path):
     assert "## Per seed" not in md and md_row(md, "rpa", "val_unseen", after="Behaviour:")[-1] == "not run"
     assert md_row(md, "all", "0.2000")[:3] == ["–", "–", "–"] and "older rpa.py" in md
     assert "issue" not in md.lower() and "could not be read" not in md
+    assert ("| stage | iterations | wall | per iteration |\n|---|---:|---:|---:|\n"
+            "| envmodel (not finished) | 1 | not measured | – |\n"
+            "| rpa | 50 | 45 s | 0.90 s |\n| training stages, sum | | 45 s | |\n") in md
+    assert "\n| this train.sh invocation (--wall) | | 77 s (0h01m) | |\n" in md
+
+
+def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
+    """A malformed file in a run directory stops the report with one line that names it, and writes nothing."""
+    cases = []
+    run = make_seed(tmp_path / "a", 0, 0.3, 9.0, [LRFS, [["v0", 0.0, 0.0], ["v0", 2 * T, 0.0]]])  # not one action
+    cases.append((run, os.path.join(run, "eval", "rpa_last_val_seen.results.json"), "not one action"))
+    run = make_seed(tmp_path / "b", 0, 0.3, 9.0, [STOP], envmodel=envmodel_log(0.02))
+    with open(os.path.join(run, "envmodel", "log.jsonl"), "r+") as f:
+        rows = f.read()
+        f.seek(0)
+        f.write('{"iteration": 0, "l_tr\n' + rows)  # a line cut short before the last: not a killed run's
+    cases.append((run, os.path.join(run, "envmodel", "log.jsonl") + ", line 1, is not JSON", ""))
+    run = make_seed(tmp_path / "c", 0, 0.3, 9.0, [STOP])
+    with open(os.path.join(run, "eval", "rpa_last_val_unseen.metrics.json"), "w") as f:
+        f.write("{")
+    cases.append((run, os.path.join(run, "eval", "rpa_last_val_unseen.metrics.json"), "not valid JSON"))
+    for run, where, what in cases:
+        capsys.readouterr()
+        assert report.main([run]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and err.count("\n") == 1 and where in err and what in err, err
+        assert not os.path.exists(os.path.join(run, "results.md"))
 
 
 def test_mixed_presets_features_or_a_repeated_seed_are_refused(tmp_path, capsys):
