@@ -3,6 +3,7 @@
     python bench_infer.py            # episodes/s of both on val_unseen (cpu preset RPA model, random weights,
                                      # batch 100), interleaved batch by batch; peak RSS of the NumPy CLI
     OMP_NUM_THREADS=1 python bench_infer.py   # the same with one thread each (torch and OpenBLAS read it)
+    python bench_infer.py --no-cli   # without the CLI run (time and peak memory of infer_numpy.py alone)
     python bench_infer.py --parity   # every episode of val_seen and val_unseen, one smoke RPA model with
                                      # random weights: same actions, identical metrics, max logit difference
 
@@ -126,11 +127,14 @@ def parity(data_dir, seed=2):
     return out
 
 
-def speed(data_dir, split="val_unseen", batch=100, seed=0):
+def speed(data_dir, split="val_unseen", batch=100, seed=0, cli=True):
     """Episodes per second of rpa.py and infer_numpy.py on one cpu-preset RPA model (random weights).
 
     Both decode the same batches, alternating which goes first, so that background load falls on both
-    alike; each side's time is its reset, rollout and trajectories, as rpa.evaluate does per batch.
+    alike; each side's time is its reset, rollout and trajectories, as rpa.evaluate does per batch. Also
+    the ratio of their CPU seconds, which other jobs on the machine disturb less (with one thread each it
+    is the speed ratio of an idle machine; with more it compares work, not speed). cli: also time the
+    NumPy CLI alone and read its peak memory.
     """
     cfg = rpa.make_config("cpu", data_dir=data_dir or "")
     world, eps, vocab = rpa.load_splits(cfg, [split])
@@ -140,11 +144,11 @@ def speed(data_dir, split="val_unseen", batch=100, seed=0):
     path = os.path.join(tmp, "rpa_cpu.npz")
     params, meta = exported(ckpt, path)
     env = E.R2RBatch(world, ep, batch, max_steps=cfg.max_steps)
-    times, per_batch = {"torch": 0.0, "numpy": 0.0}, []  # per_batch: torch seconds / numpy seconds of each batch
+    times, cpu, per_batch = {"torch": 0.0, "numpy": 0.0}, {"torch": 0.0, "numpy": 0.0}, []  # per_batch: torch / numpy
     results, running = {"torch": [], "numpy": []}, []
 
     def run(side, b):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         obs = env.reset(b)
         if side == "torch":
             with torch.no_grad():
@@ -153,6 +157,7 @@ def speed(data_dir, split="val_unseen", batch=100, seed=0):
             N.rollout(params, meta["config"], env, obs)
         results[side] += env.trajectories()
         times[side] += time.perf_counter() - t0
+        cpu[side] += time.process_time() - c0
         running.append((np.sum(env.active), np.size(env.active)))  # rows of episodes still running, rows computed
 
     for k, s in enumerate(range(0, len(ep), batch)):
@@ -169,30 +174,33 @@ def speed(data_dir, split="val_unseen", batch=100, seed=0):
     # child's ru_maxrss (and RUSAGE_CHILDREN here) would count this process's pages, which fork copies.
     env_vars = dict(os.environ, **({"R2R_DATA": data_dir} if data_dir else {}))
     t0 = time.perf_counter()
-    cli = subprocess.run([sys.executable, "-c", PEAK_RSS, os.path.join(ROOT, "infer_numpy.py"), path, "--split", split,
-                          "--batch", str(batch)], capture_output=True, text=True, env=env_vars)
+    if cli:
+        cli = subprocess.run([sys.executable, "-c", PEAK_RSS, os.path.join(ROOT, "infer_numpy.py"), path, "--split",
+                              split, "--batch", str(batch)], capture_output=True, text=True, env=env_vars)
+        if cli.returncode != 0:
+            raise E.DataError("infer_numpy.py failed: %s" % cli.stderr.strip().splitlines()[-1:])
     cli_s = time.perf_counter() - t0
-    if cli.returncode != 0:
-        raise E.DataError("infer_numpy.py failed: %s" % cli.stderr.strip().splitlines()[-1:])
-    peak_mb = json.loads(cli.stderr.strip().splitlines()[-1])["peak_rss_kb"] / 1024
     m_torch = E.score(world, ep, results["torch"])[0]
     blas = next((os.environ[k] for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS") if os.environ.get(k)), "default")
     out = {"split": split, "episodes": len(ep), "batch": batch, "preset": "cpu", "torch_threads": torch.get_num_threads(),
            "numpy_blas_threads": blas,
            "torch_eps": round(eps_s["torch"], 2), "numpy_eps": round(eps_s["numpy"], 2),
-           "ratio": round(eps_s["numpy"] / eps_s["torch"], 3),
+           "ratio": round(eps_s["numpy"] / eps_s["torch"], 3), "cpu_ratio": round(cpu["torch"] / cpu["numpy"], 3),
            "batch_ratio_min_median_max": [round(float(f(per_batch)), 2) for f in (np.min, np.median, np.max)],
            "same_results": results["torch"] == results["numpy"], "running_rows": round(float(np.divide(*np.sum(running, 0))), 3),
-           "cli_seconds": round(cli_s, 1), "cli_same_metrics": json.loads(cli.stdout.splitlines()[-1]) == m_torch,
-           "numpy_peak_rss_mb": round(peak_mb, 1)}
+           }
+    if cli:
+        out.update(cli_seconds=round(cli_s, 1), cli_same_metrics=json.loads(cli.stdout.splitlines()[-1]) == m_torch,
+                   numpy_peak_rss_mb=round(json.loads(cli.stderr.strip().splitlines()[-1])["peak_rss_kb"] / 1024, 1))
     print("%s, %d episodes, batch %d, RPA model of the cpu preset (random weights):" % (split, len(ep), batch))
     print("  PyTorch (CPU, %d threads)  %.2f episodes/s" % (out["torch_threads"], out["torch_eps"]))
     print("  NumPy (BLAS threads: %s)   %.2f episodes/s  (%.2fx PyTorch; per batch min / median / max %s)"
           % (blas, out["numpy_eps"], out["ratio"], " / ".join(map(str, out["batch_ratio_min_median_max"]))))
-    print("  same trajectories: %s; episodes still running in %.0f %% of the rows a step computes"
-          % (out["same_results"], 100 * out["running_rows"]))
-    print("  NumPy CLI alone: %.1f s, peak resident memory %.0f MB; metrics identical to PyTorch's: %s"
-          % (cli_s, peak_mb, out["cli_same_metrics"]))
+    print("  CPU seconds, PyTorch / NumPy: %.2fx; same trajectories: %s; episodes still running in %.0f %% of the rows "
+          "a step computes" % (out["cpu_ratio"], out["same_results"], 100 * out["running_rows"]))
+    if cli:
+        print("  NumPy CLI alone: %.1f s, peak resident memory %.0f MB; metrics identical to PyTorch's: %s"
+              % (cli_s, out["numpy_peak_rss_mb"], out["cli_same_metrics"]))
     os.unlink(path)
     os.rmdir(tmp)
     return out
@@ -205,12 +213,13 @@ def main(argv=None):
     p.add_argument("--batch", type=int, default=100)
     p.add_argument("--seed", type=int, default=None, help="the random weights' seed (parity 2, speed 0)")
     p.add_argument("--data-dir", default="")
+    p.add_argument("--no-cli", action="store_true", help="speed: leave out the NumPy CLI run (its time and memory)")
     args = p.parse_args(argv)
     try:
         if args.parity:
             out = parity(args.data_dir, 2 if args.seed is None else args.seed)
         else:
-            out = speed(args.data_dir, args.split, args.batch, 0 if args.seed is None else args.seed)
+            out = speed(args.data_dir, args.split, args.batch, 0 if args.seed is None else args.seed, not args.no_cli)
     except E.DataError as err:
         print("error: %s" % err, file=sys.stderr)
         return 2

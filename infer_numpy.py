@@ -34,9 +34,7 @@ START = A  # the <start> token of the previous-action embedding
 
 def linear(x, weight, bias):
     """nn.Linear: [..., in] -> [..., out], as one 2-D matmul (NumPy runs 3-D @ 2-D as one per leading index)."""
-    y = x.reshape(-1, x.shape[-1]) @ weight.T  # (N, out)
-    y += bias  # in place: a second array of y's size costs more than the addition (measured: 3 % of a rollout)
-    return y.reshape(*x.shape[:-1], len(weight))
+    return (x.reshape(-1, x.shape[-1]) @ weight.T + bias).reshape(*x.shape[:-1], len(weight))
 
 
 def relu(x):
@@ -66,12 +64,12 @@ def lstm_cell(xw, h, m, weight_hh, bias_hh):
 
 def language_encoder(p, instr, lengths):
     """LanguageEncoder, Sec. 3.2: instr (B, L), lengths (B,) -> text: the word features w (B, L, H), mask (B, L).
-    The LSTM steps only the rows still reading: the padding after the words is masked out of attention, so
-    rpa.py's steps over it change nothing (here w is tanh(b_proj) there). No w^T, which only torch's bmm wants."""
+    The LSTM steps only the rows still reading: padding follows the words and is masked out of attention, so the
+    steps over it that rpa.py takes change nothing (here w is tanh(b_proj) there). No w^T: only torch's bmm wants it."""
     lstm, (B, L) = p["lstm"], instr.shape
     # W_ih embed(x) + b_ih is a row of W_ih E + b_ih: one matmul over the V words of the vocabulary, then lookups
     table = linear(p["embedding"]["weight"], lstm["weight_ih_l0"], lstm["bias_ih_l0"])  # (V, 4 enc_hidden)
-    h, m = (np.zeros((B, lstm["weight_hh_l0"].shape[1]), np.float32) for _ in "hm")  # (B, enc_hidden)
+    h, m = np.zeros((2, B, lstm["weight_hh_l0"].shape[1]), np.float32)  # (B, enc_hidden) each
     out = np.zeros((B, L, h.shape[1]), np.float32)  # (B, L, enc_hidden)
     mask = np.arange(L)[None] < lengths[:, None]  # (B, L)
     for t in range(L):
@@ -96,7 +94,7 @@ def policy_step(p, text, s, a_prev, h, m):
     lstm, H, F = p["lstm"], h.shape[-1], s.shape[-1]
     W = lstm["weight_ih"]  # (4H, H + F + action_emb)
     c = attend(h, text)  # (B, K or 1, H)
-    xw = linear(c, W[:, :H], lstm["bias_ih"]) + linear(s, W[:, H: H + F], 0)  # (B, K, 4H)
+    xw = linear(s, W[:, H: H + F], lstm["bias_ih"]) + linear(c, W[:, :H], 0)  # (B, K, 4H)
     xw += (p["action_embedding"]["weight"] @ W[:, H + F:].T)[a_prev]  # (B, K, 4H)
     h, m = lstm_cell(xw, h, m, lstm["weight_hh"], lstm["bias_hh"])  # (B, K, H)
     return np.concatenate([h, np.broadcast_to(c, h.shape)], -1), h, m  # (B, K, 2H)
@@ -135,7 +133,7 @@ def look_ahead(p, cfg, policy, text, s, h, m):
             feat, h, m = policy_step(policy, text, s_j, a, h, m)  # (B, J, 2H)
             a = policy_head(policy, feat).argmax(-1)  # (B, J) a'_{t+d+1}
     x = np.concatenate([np.stack(states, 2), np.stack(rewards, 2)[..., None]], -1)  # (B, J, M, F + 1)
-    tau = m = np.zeros((1, enc["weight_hh"].shape[1]), np.float32)  # (1, traj_hidden): every row's zero state, once
+    tau = m = np.zeros((B * J, enc["weight_hh"].shape[1]), np.float32)  # (B J, traj_hidden)
     for d in range(M):  # the trajectory encoder reads the imagined steps in time order
         xw = linear(x[:, :, d].reshape(B * J, -1), enc["weight_ih"], enc["bias_ih"])  # (B J, 4 traj_hidden)
         tau, m = lstm_cell(xw, tau, m, enc["weight_hh"], enc["bias_hh"])  # (B J, traj_hidden)
@@ -244,7 +242,7 @@ HEADER = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.rea
 
 
 def load(path):
-    """(params, meta) of an export, its arrays nested by state_dict key, after every check that they need."""
+    """(params, meta) of an export, its float32 arrays nested by state_dict key, after every check they need."""
     need(os.path.isfile(path), path, "no model here")
     E.check_size(path, E.MAX_MODEL_BYTES)
     need(zipfile.is_zipfile(path), path, "not an .npz of `rpa.py export` (no zip archive)")
@@ -287,7 +285,10 @@ def load(path):
     params = {}
     for key, v in flat.items():  # "policy.lstm.weight_ih" -> params["policy"]["lstm"]["weight_ih"]
         *parents, leaf = key.split(".")
-        functools.reduce(lambda node, k: node.setdefault(k, {}), parents, params)[leaf] = v.astype(np.float32)
+        # a matrix is kept column-major, its values and shape torch's: W.T is then contiguous, the operand that
+        # OpenBLAS multiplies fastest in x @ W.T (about 4 % of a rollout)
+        v = np.asfortranarray(v, np.float32) if v.ndim == 2 else v.astype(np.float32)
+        functools.reduce(lambda node, k: node.setdefault(k, {}), parents, params)[leaf] = v
     return params, meta
 
 

@@ -1136,6 +1136,7 @@ def main(argv=None):
         elif args.cmd == "export":
             E.check_output(args.out, [args.ckpt])
             ckpt = load_checkpoint(args.ckpt, ("xe", "rl", "rpa"))
+            agent_from_checkpoint(ckpt, args.ckpt)  # its weights fit today's model: keys and shapes
             n = export(ckpt, args.out)
             print(json.dumps({"out": args.out, "arrays": n, "phase": ckpt["phase"]}))
         sys.stdout.flush()  # here, not at exit: a reader that has gone (| head) is answered by cli_exit

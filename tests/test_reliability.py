@@ -534,6 +534,8 @@ def edited_checkpoint(runs, tmp_path, edit):
 def test_a_checkpoint_that_is_not_what_it_claims_is_refused(edit, says, runs, tmp_path, capsys):
     path = edited_checkpoint(runs, tmp_path, edit)
     assert says in main_error(rpa.main, ["eval", path, "--data-dir", runs["data"]], capsys)
+    assert says in main_error(rpa.main, ["export", path, tmp_path / "x.npz"], capsys)  # export checks the same
+    assert not (tmp_path / "x.npz").exists()
 
 
 def test_an_empty_or_huge_checkpoint_is_refused(runs, tmp_path, capsys):
