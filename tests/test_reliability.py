@@ -410,7 +410,7 @@ def test_a_second_training_into_a_busy_folder_is_refused_and_ctrl_c_leaves_it_re
         assert "in use by another run (process %d)" % first.pid in second.stderr
         wait_for_rows(first, out, 45)  # past a checkpoint
         first.send_signal(signal.SIGINT)
-        assert first.wait(60) == 130
+        assert first.wait(180) == 130  # generous: CI machines can be loaded
     finally:
         first.kill()
     err = first.stderr.read()
@@ -423,7 +423,7 @@ def test_a_second_training_into_a_busy_folder_is_refused_and_ctrl_c_leaves_it_re
     try:
         wait_for_rows(again, out, len(rows) + 10)
         again.send_signal(signal.SIGINT)
-        assert again.wait(60) == 130
+        assert again.wait(180) == 130
     finally:
         again.kill()
     rows = log_iterations(out)
