@@ -36,6 +36,7 @@ import string
 import sys
 import tempfile
 import time
+import zipfile
 
 import numpy as np
 
@@ -743,6 +744,32 @@ def read_json(path):
         raise DataError("%s is not valid JSON: %s" % (path, e)) from None
     except RecursionError:
         raise DataError("%s is nested too deeply to be a file of this project; refused" % path) from None
+
+
+NPY_HEADERS = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
+
+
+def read_npz(path, what):
+    """The arrays of an .npz file, read without pickles and only once every .npy header claims no more than the
+    zip holds (no array is allocated that the file does not hold); anything else is `path: not <what> (why)`."""
+    if not os.path.isfile(path):
+        raise DataError("%s: no such file" % path)
+    check_size(path, MAX_MODEL_BYTES)
+    try:
+        with zipfile.ZipFile(path) as z:
+            claimed = sum(i.file_size for i in z.infolist())
+            if claimed > MAX_MODEL_BYTES:
+                raise DataError("%s claims %.1f GB of arrays, more than any file of this kind" % (path, claimed / 1e9))
+            for info in z.infolist():
+                with z.open(info) as fh:
+                    shape, _, dtype = NPY_HEADERS[np.lib.format.read_magic(fh)](fh)
+                if math.prod(shape) * dtype.itemsize > info.file_size:
+                    raise DataError("%s: %s claims shape %s, more than the file holds; refused"
+                                    % (path, info.filename, shape))
+        with np.load(path, allow_pickle=False) as f:
+            return {k: f[k] for k in f.files}
+    except (KeyError, ValueError, OSError, EOFError, zipfile.BadZipFile) as err:
+        raise DataError("%s: not %s (%s)" % (path, what, str(err).splitlines()[0][:150])) from None
 
 
 def read_task_file(path):

@@ -13,11 +13,9 @@ depth, A actions (6), T steps, K rows per episode (1 on the model-free path, J i
 import argparse
 import functools
 import json
-import math
 import os
 import sys
 import time
-import zipfile
 
 import numpy as np
 
@@ -238,27 +236,9 @@ def need(ok, path, why):
         raise E.DataError("%s: %s" % (path, why))
 
 
-HEADER = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
-
-
 def load(path):
     """(params, meta) of an export, its float32 arrays nested by state_dict key, after every check they need."""
-    need(os.path.isfile(path), path, "no model here")
-    E.check_size(path, E.MAX_MODEL_BYTES)
-    need(zipfile.is_zipfile(path), path, "not an .npz of `rpa.py export` (no zip archive)")
-    try:
-        with zipfile.ZipFile(path) as z:  # the headers first: no array is allocated that the file does not hold
-            total = sum(i.file_size for i in z.infolist())
-            need(total <= E.MAX_MODEL_BYTES, path, "claims %.1f GB of arrays, more than any export" % (total / 1e9))
-            for info in z.infolist():
-                with z.open(info) as fh:
-                    shape, _, dtype = HEADER[np.lib.format.read_magic(fh)](fh)
-                need(math.prod(shape) * dtype.itemsize <= info.file_size, path,
-                     "%s claims shape %s, more than the file holds; refused" % (info.filename, shape))
-        with np.load(path, allow_pickle=False) as f:  # no pickled objects
-            flat = {k: f[k] for k in f.files}
-    except (KeyError, ValueError, OSError, EOFError, zipfile.BadZipFile) as err:
-        raise E.DataError("%s: not an export of rpa.py (%s)" % (path, str(err).splitlines()[0][:150])) from None
+    flat = E.read_npz(path, "an export of rpa.py")
     need("__meta__" in flat, path, "no __meta__: not an export of rpa.py")
     try:
         meta = json.loads(str(flat.pop("__meta__")[()]))

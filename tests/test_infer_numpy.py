@@ -251,11 +251,11 @@ def refusals(good, tmp_path):
         rewrite(good, path, edit)
         yield case, path, msg
     (tmp_path / "pickle.npz").write_bytes(pickle.dumps({"__meta__": "{}"}))
-    yield "pickle", tmp_path / "pickle.npz", "not an .npz of `rpa.py export` (no zip archive)"
+    yield "pickle", tmp_path / "pickle.npz", "not an export of rpa.py (File is not a zip file)"
     (tmp_path / "junk.npz").write_bytes(b"PK\x03\x04 not really a zip")
-    yield "junk", tmp_path / "junk.npz", "not an .npz of `rpa.py export` (no zip archive)"
+    yield "junk", tmp_path / "junk.npz", "not an export of rpa.py (File is not a zip file)"
     np.save(tmp_path / "one.npy", np.zeros(3, np.float32))
-    yield "npy", tmp_path / "one.npy", "not an .npz of `rpa.py export` (no zip archive)"
+    yield "npy", tmp_path / "one.npy", "not an export of rpa.py (File is not a zip file)"
     with zipfile.ZipFile(tmp_path / "text.npz", "w") as z:
         z.writestr("__meta__.npy", "not an array")
     yield "no .npy header", tmp_path / "text.npz", "not an export of rpa.py (the magic string is not correct"
@@ -274,7 +274,7 @@ def refusals(good, tmp_path):
     raw[info.header_offset + 30 + name_len + extra_len + 100000] ^= 0xFF  # a weight's byte flipped: a bad CRC
     data.write_bytes(bytes(raw))
     yield "damaged data", data, "not an export of rpa.py (Bad CRC-32"
-    yield "absent", tmp_path / "absent.npz", "no model here"
+    yield "absent", tmp_path / "absent.npz", "absent.npz: no such file"
 
 
 def test_refusals_in_process(good_export, tmp_path):
@@ -289,7 +289,7 @@ def test_a_zip_bomb_is_refused_unread(tmp_path, monkeypatch):
     """An .npz whose zip directory claims more than any export (compressed zeros): refused before np.load."""
     np.savez_compressed(tmp_path / "bomb.npz", x=np.zeros(10 ** 6, np.float32))
     monkeypatch.setattr(E, "MAX_MODEL_BYTES", 10 ** 5)  # the real limit, 4 GB, scaled down: the file is 1 kB
-    with pytest.raises(E.DataError, match="claims 0.0 GB of arrays, more than any export"):
+    with pytest.raises(E.DataError, match="claims 0.0 GB of arrays, more than any file of this kind"):
         N.load(str(tmp_path / "bomb.npz"))
 
 
