@@ -18,7 +18,7 @@ Legend for shape comments (shared with rpa.py and infer_numpy.py):
     python env_r2r.py eval --agent shortest --split val_unseen
     python env_r2r.py score results.json --split val_unseen
     python env_r2r.py teacher --split train
-    python env_r2r.py bench [--against DIR]
+    python env_r2r.py bench [--against TREE]
     python env_r2r.py features
     python env_r2r.py download --dest data/r2r
 """
@@ -33,6 +33,7 @@ import os
 import re
 import stat
 import string
+import subprocess
 import sys
 import tempfile
 import time
@@ -1104,22 +1105,34 @@ def download(dest, r2r_base=R2R_BASE, connectivity_base=CONNECTIVITY_BASE, log=N
 # Bench
 
 
-def import_simulator(folder):
-    """The env_r2r.py of another checkout (an older commit, say), as a module of its own name."""
-    import importlib.util
-
-    path = os.path.join(folder, "env_r2r.py")
-    if not os.path.isfile(path):
-        raise DataError("--against %s: no env_r2r.py there" % folder)
-    spec = importlib.util.spec_from_file_location("env_r2r_against", path)
-    module = importlib.util.module_from_spec(spec)
-    try:
-        spec.loader.exec_module(module)
-    except Exception as err:  # any failure of a foreign file is its fault, not ours: one line
-        raise DataError("--against %s: cannot import it (%s: %s)" % (path, type(err).__name__, err)) from None
-    if not all(hasattr(module, name) for name in ("load", "R2RBatch")):
-        raise DataError("--against %s: not a simulator (no load and R2RBatch)" % path)
-    return module
+def bench_against(script, flags, against, rounds):
+    """`python TREE/script flags` of this checkout and of the checkout `against` (an older commit, say), alternating
+    for `rounds` rounds in subprocesses with the same flags and threads, so that a slow spell of a shared machine
+    hits both. Each run's last line is a JSON object of figures. Prints and returns {figure: {"against", "this",
+    "ratio"}}: the medians over the rounds of every number both print, and this / against."""
+    trees = {"this": os.path.dirname(os.path.abspath(__file__)), "against": os.path.abspath(against)}
+    if not os.path.isfile(os.path.join(trees["against"], script)):
+        raise DataError("--against %s: no %s there" % (against, script))
+    runs = {name: [] for name in trees}
+    for r in range(rounds):
+        for name, tree in trees.items():
+            progress("\r[bench] round %d/%d: %s   " % (r + 1, rounds, tree))
+            path = os.path.join(tree, script)
+            p = subprocess.run([sys.executable, path, *flags], capture_output=True, text=True)
+            try:
+                runs[name].append(dict(json.loads(p.stdout.strip().splitlines()[-1])))
+            except (IndexError, ValueError, TypeError):
+                why = (p.stderr.strip().splitlines() or ["no figures printed"])[-1]
+                raise DataError("--against: %s %s failed: %s" % (path, " ".join(flags), why)) from None
+    progress("\n")
+    print("%d round(s), medians: this checkout (%s) against %s" % (rounds, trees["this"], trees["against"]))
+    print("| figure | against | this | this / against |\n|---|---:|---:|---:|")
+    res = {}
+    for key in (k for k, v in runs["this"][0].items() if is_number(v) and is_number(runs["against"][0].get(k))):
+        old, new = (float(np.median([run[key] for run in runs[name]])) for name in ("against", "this"))
+        res[key] = {"against": old, "this": new, "ratio": new / old if old else float("nan")}
+        print("| %s | %.3f | %.3f | %.2fx |" % (key, old, new, res[key]["ratio"]))
+    return res
 
 
 def teacher_steps(env, seconds):
@@ -1133,24 +1146,11 @@ def teacher_steps(env, seconds):
     return steps, time.perf_counter() - t0
 
 
-def bench(data_dir, batch=100, seconds=3.0, cache_dir=None, against=None, log=None):
-    """Agent steps per second of R2RBatch on the train episodes (teacher actions, geometry features). With
-    against (a folder holding another env_r2r.py), that simulator too, timed in the same process in
-    alternating rounds of about half a second, so that both see the same load of a shared machine:
-    returns [ours] or [ours, theirs]."""
-    modules = [sys.modules[__name__]] + ([import_simulator(against)] if against else [])
-    envs = []
-    for module in modules:
-        world, ep, _ = module.load(data_dir, "train", cache_dir=cache_dir, log=log)
-        envs.append(module.R2RBatch(world, ep, batch, seed=0))
-    rounds = max(1, round(seconds / 0.5)) if against else 1
-    steps, secs = np.zeros(len(envs)), np.zeros(len(envs))
-    for _ in range(rounds):
-        for k, env in enumerate(envs):
-            n, dt = teacher_steps(env, seconds / rounds)
-            steps[k] += n
-            secs[k] += dt
-    return list(steps / secs)
+def bench(data_dir, batch=100, seconds=3.0, cache_dir=None, log=None):
+    """Agent steps per second of R2RBatch on the train episodes (teacher actions, geometry features)."""
+    world, ep, _ = load(data_dir, "train", cache_dir=cache_dir, log=log)
+    steps, secs = teacher_steps(R2RBatch(world, ep, batch, seed=0), seconds)
+    return steps / secs
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -1240,8 +1240,9 @@ def main(argv=None):
     sub.add_parser("features", help="load all scans of connectivity/scans.txt, computing missing features")
     b = sub.add_parser("bench", help="batched simulator steps per second (batch 100, teacher actions)")
     b.add_argument("--seconds", type=bounded(float, 0.1), default=3.0)
-    b.add_argument("--against", metavar="DIR", help="also time DIR/env_r2r.py (another checkout) in the same "
-                   "run, interleaved, and print the ratio")
+    b.add_argument("--against", metavar="TREE", help="also time TREE/env_r2r.py (another checkout, e.g. a git "
+                   "worktree of an older commit), alternating runs, and print the ratio")
+    b.add_argument("--rounds", type=bounded(int, 1), default=3, help="--against: runs of each checkout (medians)")
     d = sub.add_parser("download", help="fetch the R2R task files and connectivity graphs")
     d.add_argument("--dest", default=os.path.join("data", "r2r"))
     d.add_argument("--r2r-base", default=R2R_BASE)
@@ -1253,16 +1254,14 @@ def main(argv=None):
             check_output(os.path.join(args.dest, "connectivity", "scans.txt"))
             download(args.dest, args.r2r_base, args.connectivity_base, log=progress)
             print(json.dumps({"dest": args.dest}))
+        elif args.cmd == "bench" and args.against:
+            flags = ["--data-dir", args.data_dir] * bool(args.data_dir) + ["--cache-dir", args.cache_dir] * bool(
+                args.cache_dir) + ["bench", "--seconds", str(args.seconds)]
+            print(json.dumps(bench_against("env_r2r.py", flags, args.against, args.rounds)))
         elif args.cmd == "bench":
-            sps = bench(args.data_dir, seconds=args.seconds, against=args.against, **kw)
-            print("%.0f agent steps per second (batch 100, teacher actions, geometry features)" % sps[0])
-            if args.against:
-                print("%.0f agent steps per second of %s in the same run: this one is %.2fx as fast"
-                      % (sps[1], os.path.join(args.against, "env_r2r.py"), sps[0] / sps[1]))
-                print(json.dumps({"steps_per_s": round(sps[0]), "baseline_steps_per_s": round(sps[1]),
-                                  "ratio": round(sps[0] / sps[1], 2)}))
-            else:
-                print(json.dumps({"steps_per_s": round(sps[0])}))
+            sps = bench(args.data_dir, seconds=args.seconds, **kw)
+            print("%.0f agent steps per second (batch 100, teacher actions, geometry features)" % sps)
+            print(json.dumps({"steps_per_s": round(sps)}))
         elif args.cmd == "features":
             t0 = time.perf_counter()
             data_dir = resolve_data_dir(args.data_dir)

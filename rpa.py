@@ -26,7 +26,6 @@ import json
 import math
 import os
 import pickle
-import subprocess
 import sys
 import textwrap
 import time
@@ -952,36 +951,6 @@ def bench(cfg, iters=5, log=None):
 BENCH_PARTS = ("encoder", "simulator", "decoder_steps", "backward", "optimizer")
 
 
-def bench_against(args):
-    """`rpa.py bench` of this tree and of args.against, alternating for args.rounds rounds (subprocesses, the same
-    flags and threads), so that a slow spell of a shared machine hits both: the medians and their ratio."""
-    trees = {"this": os.path.dirname(os.path.abspath(__file__)), "against": os.path.abspath(args.against)}
-    if not os.path.isfile(os.path.join(trees["against"], "rpa.py")):
-        raise E.DataError("--against %s: no rpa.py there" % args.against)
-    flags = ["bench", "--preset", args.preset, "--iters", str(args.iters), "--device", args.device]
-    flags += ["--data-dir", args.data_dir] if args.data_dir else []
-    flags += ["--traj-hidden", str(args.traj_hidden)] if args.traj_hidden else []
-    runs = {name: [] for name in trees}
-    for r in range(args.rounds):
-        for name, tree in trees.items():
-            E.progress("\r[bench] round %d/%d: %s   " % (r + 1, args.rounds, tree))
-            p = subprocess.run([sys.executable, os.path.join(tree, "rpa.py"), *flags], cwd=tree, capture_output=True,
-                               text=True)
-            if p.returncode:
-                raise E.DataError("%s/rpa.py bench failed: %s" % (tree, (p.stderr.strip().splitlines() or ["?"])[-1]))
-            runs[name].append(json.loads(p.stdout.strip().splitlines()[-1]))
-    E.progress("\n")
-    print("%s preset, %d round(s), median: this tree (%s) against %s" % (args.preset, args.rounds, trees["this"],
-                                                                          trees["against"]))
-    print("| figure | against | this | this / against |\n|---|---:|---:|---:|")
-    res = {}
-    for key in (k for k in runs["this"][0] if k in runs["against"][0]):
-        old, new = (float(np.median([run[key] for run in runs[name]])) for name in ("against", "this"))
-        res[key] = {"against": old, "this": new, "ratio": new / old}
-        print("| %s | %.3f | %.3f | %.2fx |" % (key, old, new, new / old))
-    print(json.dumps(res))
-
-
 # ----------------------------------------------------------------------------------------------------------
 # CLI: every Config field is a flag
 
@@ -1118,7 +1087,10 @@ def main(argv=None):
             only = len(args.ckpt) == 1 and len(splits) == 1
             print(json.dumps(table[name] if only else last))
         elif args.cmd == "bench" and args.against:
-            bench_against(args)
+            flags = ["bench", "--preset", args.preset, "--iters", str(args.iters), "--device", args.device]
+            flags += ["--data-dir", args.data_dir] * bool(args.data_dir)
+            flags += ["--traj-hidden", str(args.traj_hidden)] * (args.traj_hidden is not None)
+            print(json.dumps(E.bench_against("rpa.py", flags, args.against, args.rounds)))
         elif args.cmd == "bench":
             over = {} if args.traj_hidden is None else {"traj_hidden": args.traj_hidden}
             cfg = make_config(args.preset, device=args.device, data_dir=args.data_dir, **over)

@@ -1069,19 +1069,21 @@ def test_cli_teacher_and_features(synth_dir, tmp_path):
 
 
 def test_cli_bench_against_another_checkout(synth_dir, tmp_path):
-    # this checkout against itself: both figures and their ratio, measured in the same run
-    r = cli("--data-dir", synth_dir, "bench", "--seconds", "0.2", "--against", ROOT)
+    # this checkout against itself, alternating runs: both medians and their ratio (rpa.py bench --against
+    # runs the same E.bench_against)
+    r = cli("--data-dir", synth_dir, "bench", "--seconds", "0.2", "--against", ROOT, "--rounds", "2")
     assert r.returncode == 0, r.stderr
-    out = json.loads(r.stdout.splitlines()[-1])
-    assert sorted(out) == ["baseline_steps_per_s", "ratio", "steps_per_s"]
-    assert out["steps_per_s"] > 1000 and out["baseline_steps_per_s"] > 1000
-    assert out["ratio"] == pytest.approx(out["steps_per_s"] / out["baseline_steps_per_s"], abs=0.01)
-    assert "%.2fx as fast" % out["ratio"] in r.stdout
+    out = json.loads(r.stdout.splitlines()[-1])["steps_per_s"]
+    assert out["this"] > 1000 and out["against"] > 1000
+    assert out["ratio"] == pytest.approx(out["this"] / out["against"])
+    assert "| steps_per_s | %.3f | %.3f | %.2fx |" % (out["against"], out["this"], out["ratio"]) in r.stdout
     r = cli("--data-dir", synth_dir, "bench", "--seconds", "0.2")
     assert r.returncode == 0 and list(json.loads(r.stdout.splitlines()[-1])) == ["steps_per_s"]
     assert_user_error(cli("--data-dir", synth_dir, "bench", "--against", tmp_path), "no env_r2r.py there")
-    (tmp_path / "env_r2r.py").write_text("raise RuntimeError('broken checkout')\n")
-    assert_user_error(cli("--data-dir", synth_dir, "bench", "--against", tmp_path),
-                      "cannot import it \\(RuntimeError: broken checkout\\)")
-    (tmp_path / "env_r2r.py").write_text("x = 1\n")
-    assert_user_error(cli("--data-dir", synth_dir, "bench", "--against", tmp_path), "not a simulator")
+    for text, why in (("raise RuntimeError('broken checkout')", "RuntimeError: broken checkout"),
+                      ("x = 1", "no figures printed")):  # a checkout that fails or prints nothing: its last word
+        (tmp_path / "env_r2r.py").write_text(text + "\n")
+        r = cli("--data-dir", synth_dir, "bench", "--seconds", "0.2", "--against", tmp_path)
+        last = r.stderr.strip().splitlines()[-1]  # after the progress line of the round that failed
+        assert r.returncode == 2 and "Traceback" not in r.stderr and r.stdout == "", r.stderr
+        assert re.fullmatch(r"error: --against: .*env_r2r.py --data-dir .* bench --seconds 0.2 failed: " + why, last)
