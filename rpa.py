@@ -187,13 +187,17 @@ class RecurrentPolicy(nn.Module):
         self.head = nn.Sequential(nn.Linear(2 * cfg.hidden, cfg.hidden), nn.Tanh(), nn.Linear(cfg.hidden, A))
 
     def step(self, text, s, a_prev, h, m):
-        """text: the encoder's output, s (B, K, F), a_prev (B, K), h and m (B, K, H) -> [h_t; c_t] (B, K, 2H), h, m."""
-        B, K, H = h.shape
-        c = attend(h, text)  # (B, K, H)
-        x = torch.cat([c, s, self.action_embedding(a_prev)], -1)  # (B, K, H + F + action_emb)
-        h, m = self.lstm(x.reshape(B * K, -1), (h.reshape(B * K, H), m.reshape(B * K, H)))  # (B K, H)
-        h, m = h.view(B, K, H), m.view(B, K, H)
-        return torch.cat([h, c], -1), h, m  # (B, K, 2H)
+        """text: the encoder's output, s (B, K, F), a_prev (B, K), h and m (B, K or 1, H) -> [h_t; c_t] (B, K, 2H),
+        h, m. Where the K rows share h (K = 1 here: the J rollouts' first step), c_t and W_hh h are computed once."""
+        B, K, _ = s.shape
+        c = attend(h, text)  # (B, K or 1, H)
+        x = torch.cat([c.expand(B, K, -1), s, self.action_embedding(a_prev)], -1)  # (B, K, H + F + action_emb)
+        cell = self.lstm  # nn.LSTMCell's weights and arithmetic, written out so that h may broadcast
+        gates = F.linear(x, cell.weight_ih, cell.bias_ih) + F.linear(h, cell.weight_hh, cell.bias_hh)  # (B, K, 4H)
+        i, f, g, o = gates.chunk(4, -1)
+        m = torch.sigmoid(f) * m + torch.sigmoid(i) * torch.tanh(g)  # (B, K, H)
+        h = torch.sigmoid(o) * torch.tanh(m)  # (B, K, H)
+        return torch.cat([h, c.expand(B, K, -1)], -1), h, m  # (B, K, 2H)
 
 
 class EnvironmentModel(nn.Module):
@@ -218,8 +222,11 @@ class EnvironmentModel(nn.Module):
         self.drop = nn.Dropout(cfg.env_dropout)
 
     def forward(self, s, a):
-        """s (..., F), a (...) -> s'_{t+1} (..., F), r'_t (...)."""
-        z = self.drop(self.proj(torch.cat([s, self.action_embedding(a)], -1)))  # (..., env_proj)
+        """s (..., F), a (...) -> s'_{t+1} (..., F), r'_t (...); s broadcasts against a."""
+        lin, n_s = self.proj[0], s.shape[-1]  # f_proj [s; embed(a)] = ReLU(W_s s + b + (W_a E)[a]): the action's share
+        # is a row of a table of A rows, and the state's share is computed once for the J actions tried from one state
+        z = self.drop(torch.relu(F.linear(s, lin.weight[:, :n_s], lin.bias)
+                                 + F.linear(self.action_embedding.weight, lin.weight[:, n_s:])[a]))  # (..., env_proj)
         s_next = s + self.transition(z) if self.residual else self.transition(z)  # (..., F)
         return s_next, self.reward(z)[..., 0]
 
@@ -251,8 +258,7 @@ class LookAhead(nn.Module):
         B, J = s.shape[0], self.J
         with torch.no_grad():
             a = torch.arange(J, device=s.device).expand(B, J)  # (B, J) a'_t = the j-th action
-            s_j = s[:, None].expand(B, J, s.shape[-1])  # (B, J, F)
-            h, m = h[:, None].expand(B, J, h.shape[-1]), m[:, None].expand(B, J, m.shape[-1])  # (B, J, H)
+            s_j, h, m = s[:, None], h[:, None], m[:, None]  # (B, 1, F), (B, 1, H): the J rollouts start alike
             states, rewards = [], []
             for d in range(self.M):
                 s_j, r_j = self.env_model(s_j, a)  # (B, J, F), (B, J): s'_{t+d+1}, r'_{t+d}

@@ -374,6 +374,61 @@ def test_length_sorted_encoder_keeps_every_greedy_action(synth, monkeypatch):
     torch.testing.assert_close(fast["logits"], slow["logits"], rtol=1e-5, atol=1e-5)
 
 
+def plain_step(policy, text, s, a_prev, h, m):
+    """RecurrentPolicy.step the straightforward way: every row its own h, one nn.LSTMCell on [c_t; s_t; a_{t-1}]."""
+    B, K, F = s.shape
+    h, m = h.expand(B, K, -1), m.expand(B, K, -1)
+    c = rpa.attend(h, text)
+    x = torch.cat([c, s, policy.action_embedding(a_prev)], -1)
+    h, m = policy.lstm(x.reshape(B * K, -1), (h.reshape(B * K, -1), m.reshape(B * K, -1)))
+    return torch.cat([h.view(B, K, -1), c], -1), h.view(B, K, -1), m.view(B, K, -1)
+
+
+def plain_env_model(env, s, a):
+    """EnvironmentModel.forward the straightforward way: f_proj on the concatenated [s; embed(a)]."""
+    z = env.drop(env.proj(torch.cat([s.expand(*a.shape, -1), env.action_embedding(a)], -1)))
+    return (s + env.transition(z) if env.residual else env.transition(z)), env.reward(z)[..., 0]
+
+
+def test_shared_first_step_equals_the_plain_modules(synth, monkeypatch):
+    """A speed change that claims the same computation: the policy step with nn.LSTMCell's arithmetic written out
+    (c_t and W_hh h once where the J rollouts share h) and f_proj by weight blocks (the action's share a table
+    row, W_s s once per state) give the plain nn.LSTMCell on [c; s; a] and f_proj on [s; embed(a)]: the same
+    logits, greedy actions and weight gradients, to float
+    rounding. Planted bugs caught: the LSTM's gates in the wrong order (i and f swapped); f_proj's action
+    table indexed by another rollout's action (a rolled by one)."""
+    d, world, eps, vocab = synth
+    torch.manual_seed(2)
+    cfg = dataclasses.replace(smoke(d), env_residual=True)
+    model = rpa.Agent(len(vocab), world.feature_dim, cfg, rpa=True).eval()
+    with torch.no_grad():
+        for name, p in model.named_parameters():  # spread out, so that the greedy actions vary
+            if name.endswith("weight"):
+                p.mul_(3.0)
+    env = E.R2RBatch(world, eps["train"], 8)
+    runs = []
+    for plain in (False, True):
+        with monkeypatch.context() as mp:
+            if plain:
+                mp.setattr(model.policy, "step", lambda *x: plain_step(model.policy, *x))
+                mp.setattr(model.lookahead.env_model, "forward", lambda s, a: plain_env_model(model.lookahead.env_model, s, a))
+            roll = rpa.rollout(model, env, env.reset(np.arange(8)), "greedy", CPU)
+            loss = torch.log_softmax(roll["logits"], -1).gather(-1, roll["teacher"][..., None]).sum()
+            params = [p for p in model.parameters() if p.requires_grad]
+            runs.append((roll, torch.autograd.grad(loss, params, allow_unused=True)))  # policy.head: imagination only
+    (fast, g_fast), (slow, g_slow) = runs
+    assert torch.equal(fast["actions"], slow["actions"]) and len(set(fast["actions"].flatten().tolist())) > 2
+    torch.testing.assert_close(fast["logits"], slow["logits"], rtol=1e-5, atol=1e-5)
+    assert sum(g is not None for g in g_fast) > 10
+    for a, b in zip(g_fast, g_slow):
+        assert (a is None) == (b is None)
+        if a is not None:
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4 * float(b.abs().max()))
+    s, a = torch.rand(4, 1, world.feature_dim), torch.randint(0, rpa.A, (4, 5))  # one state, five actions each
+    for x, y in zip(model.lookahead.env_model(s, a), plain_env_model(model.lookahead.env_model, s, a)):
+        torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-5)
+
+
 # ----------------------------------------------------------------------------------------------------------
 # The look-ahead and the environment model
 
