@@ -1120,6 +1120,8 @@ def bench_against(script, flags, against, rounds):
             path = os.path.join(tree, script)
             p = subprocess.run([sys.executable, path, *flags], capture_output=True, text=True)
             try:
+                if p.returncode:
+                    raise ValueError("exit %d" % p.returncode)
                 runs[name].append(dict(json.loads(p.stdout.strip().splitlines()[-1])))
             except (IndexError, ValueError, TypeError):
                 why = (p.stderr.strip().splitlines() or ["no figures printed"])[-1]

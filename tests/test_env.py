@@ -1081,7 +1081,8 @@ def test_cli_bench_against_another_checkout(synth_dir, tmp_path):
     assert r.returncode == 0 and list(json.loads(r.stdout.splitlines()[-1])) == ["steps_per_s"]
     assert_user_error(cli("--data-dir", synth_dir, "bench", "--against", tmp_path), "no env_r2r.py there")
     for text, why in (("raise RuntimeError('broken checkout')", "RuntimeError: broken checkout"),
-                      ("x = 1", "no figures printed")):  # a checkout that fails or prints nothing: its last word
+                      ("x = 1", "no figures printed"),  # a checkout that fails or prints nothing: its last word
+                      ("import json, sys; print(json.dumps({'steps_per_s': 5})); sys.exit('boom')", "boom")):
         (tmp_path / "env_r2r.py").write_text(text + "\n")
         r = cli("--data-dir", synth_dir, "bench", "--seconds", "0.2", "--against", tmp_path)
         last = r.stderr.strip().splitlines()[-1]  # after the progress line of the round that failed
