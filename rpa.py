@@ -162,7 +162,7 @@ class LanguageEncoder(nn.Module):
             out[rows, :n] = self.lstm(x[rows, :n])[0]
         words = torch.tanh(self.proj(out))  # (B, L, H)
         mask = torch.arange(instr.shape[1], device=instr.device)[None] < lengths[:, None]  # (B, L)
-        return words, words.transpose(1, 2).contiguous(), mask  # the transposed copy makes attention a faster bmm
+        return words, words.transpose(1, 2).contiguous(), mask  # w^T makes attention a faster bmm; its gradient goes to w
 
 
 def attend(h, text):
@@ -171,9 +171,30 @@ def attend(h, text):
     h (B, K, H) attends over the words of text = (w (B, L, H), w^T (B, H, L), mask (B, L)), shared by its
     K rows -> c (B, K, H).
     """
-    words, words_t, mask = text
-    e = torch.bmm(h, words_t).masked_fill(~mask[:, None, :], float("-inf"))  # (B, K, L)
-    return torch.bmm(torch.softmax(e, -1), words)  # (B, K, H)
+    return Attention.apply(h, *text)
+
+
+class Attention(torch.autograd.Function):
+    """Eqs. 4-5 with their backward written out (speed only; the same values and gradients to float rounding,
+    tested against autograd's). Autograd's backward of the two bmm forms the gradient of w as two outer products,
+    each a bmm of inner size 1 that MKL runs slowly, and accumulates it twice (into w and into w^T) per decision;
+    here it is one bmm of inner size 2K, returned to w alone (w^T is w's transposed copy)."""
+
+    @staticmethod
+    def forward(ctx, h, words, words_t, mask):
+        e = torch.bmm(h, words_t).masked_fill(~mask[:, None, :], float("-inf"))  # (B, K, L) Eq. 4
+        alpha = torch.softmax(e, -1)  # (B, K, L)
+        ctx.save_for_backward(h, words, words_t, alpha)
+        return torch.bmm(alpha, words)  # (B, K, H) Eq. 5
+
+    @staticmethod
+    def backward(ctx, grad_c):
+        h, words, words_t, alpha = ctx.saved_tensors
+        grad_alpha = torch.bmm(grad_c, words_t)  # (B, K, L)
+        grad_e = alpha * (grad_alpha - (grad_alpha * alpha).sum(-1, keepdim=True))  # (B, K, L) through the softmax
+        # dw = alpha^T dc + de^T h, the two outer products as one bmm over the 2K stacked rows
+        grad_words = torch.bmm(torch.cat([alpha, grad_e], 1).transpose(1, 2), torch.cat([grad_c, h], 1))  # (B, L, H)
+        return torch.bmm(grad_e, words), grad_words, None, None
 
 
 class RecurrentPolicy(nn.Module):

@@ -374,11 +374,39 @@ def test_length_sorted_encoder_keeps_every_greedy_action(synth, monkeypatch):
     torch.testing.assert_close(fast["logits"], slow["logits"], rtol=1e-5, atol=1e-5)
 
 
+def plain_attend(h, text):
+    """Eqs. 4-5 left to autograd: rpa.Attention without its written-out backward."""
+    words, words_t, mask = text
+    e = torch.bmm(h, words_t).masked_fill(~mask[:, None, :], float("-inf"))
+    return torch.bmm(torch.softmax(e, -1), words)
+
+
+@pytest.mark.parametrize("K", [1, 3])
+def test_attention_backward_equals_autograds(K):
+    """rpa.Attention's written-out backward against autograd's (in float64, to 1e-10), and torch's gradcheck.
+    Planted bugs caught: the softmax's backward without its mean term; the gradient of w without the outer
+    product through e (de^T h); the stacked rows paired in the wrong order."""
+    torch.manual_seed(0)
+    B, L, H = 3, 4, 5
+    h = torch.randn(B, K, H, dtype=torch.float64, requires_grad=True)
+    words = torch.randn(B, L, H, dtype=torch.float64, requires_grad=True)
+    mask = torch.arange(L)[None] < torch.tensor([4, 2, 1])[:, None]  # (B, L): padding in two rows
+    weight = torch.randn(B, K, H, dtype=torch.float64)
+    grads = []
+    for attend in (rpa.attend, plain_attend):
+        c = attend(h, (words, words.transpose(1, 2).contiguous(), mask))
+        grads.append((c,) + torch.autograd.grad((c * weight).sum(), (h, words)))
+    for x, y in zip(*grads):
+        torch.testing.assert_close(x, y, rtol=1e-10, atol=1e-10)
+    assert grads[0][2][2, 1:].abs().sum() == 0 and grads[0][2][0].abs().min() > 0  # no gradient into padding
+    assert torch.autograd.gradcheck(lambda h, w: rpa.attend(h, (w, w.transpose(1, 2).contiguous(), mask)), (h, words))
+
+
 def plain_step(policy, text, s, a_prev, h, m):
     """RecurrentPolicy.step the straightforward way: every row its own h, one nn.LSTMCell on [c_t; s_t; a_{t-1}]."""
     B, K, F = s.shape
     h, m = h.expand(B, K, -1), m.expand(B, K, -1)
-    c = rpa.attend(h, text)
+    c = plain_attend(h, text)
     x = torch.cat([c, s, policy.action_embedding(a_prev)], -1)
     h, m = policy.lstm(x.reshape(B * K, -1), (h.reshape(B * K, -1), m.reshape(B * K, -1)))
     return torch.cat([h.view(B, K, -1), c], -1), h.view(B, K, -1), m.view(B, K, -1)
@@ -391,12 +419,13 @@ def plain_env_model(env, s, a):
 
 
 def test_shared_first_step_equals_the_plain_modules(synth, monkeypatch):
-    """A speed change that claims the same computation: the policy step with nn.LSTMCell's arithmetic written out
-    (c_t and W_hh h once where the J rollouts share h) and f_proj by weight blocks (the action's share a table
-    row, W_s s once per state) give the plain nn.LSTMCell on [c; s; a] and f_proj on [s; embed(a)]: the same
-    logits, greedy actions and weight gradients, to float
-    rounding. Planted bugs caught: the LSTM's gates in the wrong order (i and f swapped); f_proj's action
-    table indexed by another rollout's action (a rolled by one)."""
+    """Speed changes that claim the same computation: the policy step with nn.LSTMCell's arithmetic written out
+    (c_t and W_hh h once where the J rollouts share h), the attention with its backward written out
+    (rpa.Attention) and f_proj by weight blocks (the action's share a table row, W_s s once per state) give the
+    plain nn.LSTMCell on [c; s; a], autograd's attention and f_proj on [s; embed(a)]: the same logits, greedy
+    actions and weight gradients (the language encoder's included), to float rounding. Planted bugs caught: the
+    LSTM's gates in the wrong order (i and f swapped); f_proj's action table indexed by another rollout's
+    action (a rolled by one); the attention's gradient of w without its outer product through e."""
     d, world, eps, vocab = synth
     torch.manual_seed(2)
     cfg = dataclasses.replace(smoke(d), env_residual=True)
