@@ -94,7 +94,7 @@ def compare(model, params, meta, world, episodes, batch_size=100, idx=None):
         res_n += env.trajectories()
         lt, at, active = roll["logits"].numpy(), roll["actions"].numpy(), roll["active"].numpy() > 0  # (T, B, A), (T, B)
         T = min(len(lt), len(logits))
-        diff = max(diff, float(np.abs(lt[:T] - logits[:T]).max()))
+        diff = max(diff, float(np.abs(lt[:T] - logits[:T])[active[:T]].max()))  # NumPy computes running episodes only
         pad = lambda a: np.pad(a, ((0, max(len(at), len(actions)) - len(a)), (0, 0)), constant_values=E.STOP)  # noqa: E731
         same += int((pad(at) == pad(actions)).all(0).sum())  # after its stop an episode's action is stop
         steps += int(active.sum())
@@ -127,8 +127,9 @@ def parity(data_dir, seed=2):
     return out
 
 
-def speed(data_dir, split="val_unseen", batch=100, seed=0, cli=True):
-    """Episodes per second of rpa.py and infer_numpy.py on one cpu-preset RPA model (random weights).
+def speed(data_dir, split="val_unseen", batch=100, seed=0, cli=True, ckpt_path=""):
+    """Episodes per second of rpa.py and infer_numpy.py on one cpu-preset RPA model (random weights, or the
+    trained checkpoint ckpt_path: a trained agent's episodes run longer).
 
     Both decode the same batches, alternating which goes first, so that background load falls on both
     alike; each side's time is its reset, rollout and trajectories, as rpa.evaluate does per batch. Also
@@ -140,6 +141,11 @@ def speed(data_dir, split="val_unseen", batch=100, seed=0, cli=True):
     world, eps, vocab = rpa.load_splits(cfg, [split])
     ep = eps[split]
     model, ckpt = random_agent(vocab, world.feature_dim, "cpu", "rpa", seed)
+    if ckpt_path:
+        ckpt = rpa.load_checkpoint(ckpt_path, ("rpa",))
+        model = rpa.agent_from_checkpoint(ckpt, ckpt_path).eval()
+        if ckpt["vocab"] != vocab or ckpt["feature_dim"] != world.feature_dim:
+            raise E.DataError("%s: another vocabulary or feature dimension than the cpu preset's geometry" % ckpt_path)
     tmp = tempfile.mkdtemp()
     path = os.path.join(tmp, "rpa_cpu.npz")
     params, meta = exported(ckpt, path)
@@ -183,7 +189,7 @@ def speed(data_dir, split="val_unseen", batch=100, seed=0, cli=True):
     m_torch = E.score(world, ep, results["torch"])[0]
     blas = next((os.environ[k] for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS") if os.environ.get(k)), "default")
     out = {"split": split, "episodes": len(ep), "batch": batch, "preset": "cpu", "torch_threads": torch.get_num_threads(),
-           "numpy_blas_threads": blas,
+           "numpy_blas_threads": blas, "weights": ckpt_path or "random",
            "torch_eps": round(eps_s["torch"], 2), "numpy_eps": round(eps_s["numpy"], 2),
            "ratio": round(eps_s["numpy"] / eps_s["torch"], 3), "cpu_ratio": round(cpu["torch"] / cpu["numpy"], 3),
            "batch_ratio_min_median_max": [round(float(f(per_batch)), 2) for f in (np.min, np.median, np.max)],
@@ -192,12 +198,12 @@ def speed(data_dir, split="val_unseen", batch=100, seed=0, cli=True):
     if cli:
         out.update(cli_seconds=round(cli_s, 1), cli_same_metrics=json.loads(cli.stdout.splitlines()[-1]) == m_torch,
                    numpy_peak_rss_mb=round(json.loads(cli.stderr.strip().splitlines()[-1])["peak_rss_kb"] / 1024, 1))
-    print("%s, %d episodes, batch %d, RPA model of the cpu preset (random weights):" % (split, len(ep), batch))
+    print("%s, %d episodes, batch %d, RPA model: %s" % (split, len(ep), batch, ckpt_path or "cpu preset, random weights"))
     print("  PyTorch (CPU, %d threads)  %.2f episodes/s" % (out["torch_threads"], out["torch_eps"]))
     print("  NumPy (BLAS threads: %s)   %.2f episodes/s  (%.2fx PyTorch; per batch min / median / max %s)"
           % (blas, out["numpy_eps"], out["ratio"], " / ".join(map(str, out["batch_ratio_min_median_max"]))))
     print("  CPU seconds, PyTorch / NumPy: %.2fx; same trajectories: %s; episodes still running in %.0f %% of the rows "
-          "a step computes" % (out["cpu_ratio"], out["same_results"], 100 * out["running_rows"]))
+          "PyTorch computes (NumPy computes only those)" % (out["cpu_ratio"], out["same_results"], 100 * out["running_rows"]))
     if cli:
         print("  NumPy CLI alone: %.1f s, peak resident memory %.0f MB; metrics identical to PyTorch's: %s"
               % (cli_s, out["numpy_peak_rss_mb"], out["cli_same_metrics"]))
@@ -214,12 +220,13 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=None, help="the random weights' seed (parity 2, speed 0)")
     p.add_argument("--data-dir", default="")
     p.add_argument("--no-cli", action="store_true", help="speed: leave out the NumPy CLI run (its time and memory)")
+    p.add_argument("--ckpt", default="", help="speed: a trained RPA checkpoint of the cpu preset instead of random weights")
     args = p.parse_args(argv)
     try:
         if args.parity:
             out = parity(args.data_dir, 2 if args.seed is None else args.seed)
         else:
-            out = speed(args.data_dir, args.split, args.batch, 0 if args.seed is None else args.seed, not args.no_cli)
+            out = speed(args.data_dir, args.split, args.batch, 0 if args.seed is None else args.seed, not args.no_cli, args.ckpt)
     except E.DataError as err:
         print("error: %s" % err, file=sys.stderr)
         return 2

@@ -159,16 +159,24 @@ def act(params, cfg, text, s, a_prev, h, m):
 
 def rollout(params, cfg, env, obs):
     """rpa.rollout, greedy: one batch of episodes, at most max_steps actions, the forward logit masked where
-    forward is not available. -> logits (T, B, A), actions (T, B)."""
-    text = language_encoder(params["encoder"], obs["instr"], obs["instr_len"])  # w, mask
+    forward is not available. -> logits (T, B, A), actions (T, B).
+
+    Only the episodes still running are computed: without dropout a row's values do not depend on the other
+    rows (rpa.rollout computes every row: in training, dropout's random draws depend on the batch's shape).
+    An ended episode's logits are 0 (before the forward mask) and its action is stop."""
+    words, mask = language_encoder(params["encoder"], obs["instr"], obs["instr_len"])  # (B, L, H), (B, L)
     B = len(obs["ended"])
-    h = m = np.zeros((B, text[0].shape[-1]), np.float32)  # (B, H)
+    h, m = np.zeros((2, B, words.shape[-1]), np.float32)  # (B, H) each
     a_prev = np.full(B, START)  # (B,)
-    all_logits, actions = [], []
+    all_logits, actions, text = [], [], (words, mask)
     for t in range(cfg["max_steps"]):
-        if obs["ended"].all():
+        live = np.flatnonzero(~obs["ended"])  # (n,) the episodes still running
+        if len(live) == 0:
             break
-        logits, h, m = act(params, cfg, text, obs["feature"], a_prev, h, m)  # (B, A)
+        if len(live) < len(text[0]):  # episodes ended: their word features leave the batch
+            text = (words[live], mask[live])
+        logits = np.zeros((B, A), np.float32)  # (B, A)
+        logits[live], h[live], m[live] = act(params, cfg, text, obs["feature"][live], a_prev[live], h[live], m[live])
         no_fwd = ~obs["can_forward"][:, None] & (np.arange(A) == E.FORWARD)  # (B, A)
         logits = np.where(no_fwd, np.float32(-1e9), logits)  # (B, A) forward is masked where it is not available
         a = np.where(obs["ended"], E.STOP, logits.argmax(-1))  # (B,)

@@ -67,9 +67,9 @@ def real(real_dir):
 
 
 def check_parity(pairs, summary):
-    for lt, ln, at, an, _ in pairs:  # (T, B, A), (T, B, A), (T, B), (T, B)
+    for lt, ln, at, an, active in pairs:  # (T, B, A), (T, B, A), (T, B), (T, B), (T, B)
         assert ln.dtype == np.float32 and lt.shape == ln.shape
-        np.testing.assert_allclose(ln, lt, rtol=0, atol=1e-4)
+        np.testing.assert_allclose(ln[active], lt[active], rtol=0, atol=1e-4)  # NumPy computes running episodes only
         np.testing.assert_array_equal(an, at)
     assert summary["same_actions"] == summary["episodes"] and summary["same_results"]
 
