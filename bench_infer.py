@@ -140,12 +140,13 @@ def speed(data_dir, split="val_unseen", batch=100, seed=0, cli=True, ckpt_path="
     cfg = rpa.make_config("cpu", data_dir=data_dir or "")
     world, eps, vocab = rpa.load_splits(cfg, [split])
     ep = eps[split]
-    model, ckpt = random_agent(vocab, world.feature_dim, "cpu", "rpa", seed)
     if ckpt_path:
         ckpt = rpa.load_checkpoint(ckpt_path, ("rpa",))
-        model = rpa.agent_from_checkpoint(ckpt, ckpt_path).eval()
         if ckpt["vocab"] != vocab or ckpt["feature_dim"] != world.feature_dim:
             raise E.DataError("%s: another vocabulary or feature dimension than the cpu preset's geometry" % ckpt_path)
+        model = rpa.agent_from_checkpoint(ckpt, ckpt_path).eval()
+    else:
+        model, ckpt = random_agent(vocab, world.feature_dim, "cpu", "rpa", seed)
     tmp = tempfile.mkdtemp()
     path = os.path.join(tmp, "rpa_cpu.npz")
     params, meta = exported(ckpt, path)
