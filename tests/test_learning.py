@@ -972,7 +972,7 @@ def test_train_sh_resumes_a_killed_stage(killed_and_resumed, tmp_path):
     b = rpa.load_checkpoint(str(tmp_path / "rl_whole" / "last.pt"))
     assert a["iteration"] == b["iteration"] == 4 and a["model"].keys() == b["model"].keys()
     for key in a["model"]:
-        assert torch.equal(a["model"][key], b["model"][key]), key
+        assert torch.equal(a["model"][key], b["model"][key]), (key, float((a["model"][key] - b["model"][key]).abs().max()))
     assert open(k["run"] / "rl" / "log.jsonl").read() == open(tmp_path / "rl_whole" / "log.jsonl").read()
     assert json.load(open(k["run"] / "rl" / "done.json"))["final"] == json.loads(p.stdout.splitlines()[-1])
 
