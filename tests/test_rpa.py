@@ -182,3 +182,26 @@ def test_environment_model_losses_go_down(data, tmp_path):
     assert len(rows) == 30 and "val" in rows[-1]
     assert np.mean([r["l_transition"] for r in rows[-5:]]) < 0.5 * np.mean([r["l_transition"] for r in rows[:5]])
     assert all(math.isfinite(r["l_reward"]) for r in rows)
+
+
+def test_iteration_flops_counts_the_matmuls_and_the_encoder_lstm():
+    """bench's float32 floor: the FLOPs of an nn.LSTM (one fused kernel, which torch's counter does not see) and
+    a Linear, forward and backward, against the formulas."""
+    torch.manual_seed(0)
+    E_, H, rows, steps, out = 3, 4, 2, 5, 6
+    lstm, lin = torch.nn.LSTM(E_, H, batch_first=True), torch.nn.Linear(H, out)
+    x = torch.rand(rows, steps, E_, requires_grad=True)
+    lstm_flops = 3 * 2 * rows * steps * 4 * H * (E_ + H)  # forward, and twice that backward (data and weights)
+    lin_flops = 3 * 2 * rows * steps * H * out
+    assert rpa.iteration_flops(lambda: lin(lstm(x)[0]).sum().backward(), lstm) == lstm_flops + lin_flops
+
+
+@needs_data
+def test_bench_prints_each_phase_with_its_float32_floor():
+    cfg = rpa.make_config("smoke")
+    res = rpa.bench(cfg, iters=1)
+    for phase in ("xe", "rl", "rpa"):
+        assert res["floor_s_" + phase] == pytest.approx(res["gflop_" + phase] / res["matmul_gflop_per_s"])
+        assert 0 < res["floor_s_" + phase] < res["s_per_iter_" + phase]  # a floor, not an estimate
+    assert res["gflop_rpa"] > 5 * res["gflop_rl"]  # the imagination: J rollouts of depth M through the env model
+    assert res["rpa_over_rl_gflop"] == pytest.approx(res["gflop_rpa"] / res["gflop_rl"])
