@@ -393,14 +393,33 @@ def wait_for_rows(proc, out, n, deadline=90):
     raise AssertionError("the run wrote no %d log rows (exit %s)" % (n, proc.poll()))
 
 
+def exit_after_sigint(proc, out, timeout=180):
+    """SIGINT to a training run, then its exit code. A run still alive after `timeout` fails the test with what
+    it was doing: its log rows (did it train on?) and every thread's Python stack, which PYTHONFAULTHANDLER
+    (set by the caller) dumps on SIGABRT."""
+    proc.send_signal(signal.SIGINT)
+    try:
+        return proc.wait(timeout)  # generous: CI machines can be loaded
+    except subprocess.TimeoutExpired:
+        rows = len(log_iterations(out))
+        proc.send_signal(signal.SIGABRT)
+        proc.wait(60)
+        raise AssertionError("still running %d s after SIGINT, %d log rows; its stderr:\n%s"
+                             % (timeout, rows, proc.stderr.read()[-8000:])) from None
+
+
 def test_a_second_training_into_a_busy_folder_is_refused_and_ctrl_c_leaves_it_resumable(runs, tmp_path):
     out = str(tmp_path / "run")
     flags = ["train", "--phase", "xe", "--out", out, *runs["flags"], "--iters", "100000", "--val-every", "100000",
              "--ckpt-every", "20"]
 
     def start(*extra):
+        # SIGINT with its default action, as Ctrl-C finds it: a test run started in the background (`cmd &`,
+        # nohup) inherits SIGINT ignored, and Python then leaves it ignored, so the run would train on
         return subprocess.Popen([sys.executable, os.path.join(ROOT, "rpa.py"), *flags, *extra], cwd=ROOT,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                env=dict(os.environ, PYTHONFAULTHANDLER="1"),
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
     first = start()
     try:
@@ -409,8 +428,7 @@ def test_a_second_training_into_a_busy_folder_is_refused_and_ctrl_c_leaves_it_re
         assert_one_line_error(second)
         assert "in use by another run (process %d)" % first.pid in second.stderr
         wait_for_rows(first, out, 45)  # past a checkpoint
-        first.send_signal(signal.SIGINT)
-        assert first.wait(180) == 130  # generous: CI machines can be loaded
+        assert exit_after_sigint(first, out) == 130
     finally:
         first.kill()
     err = first.stderr.read()
@@ -422,8 +440,7 @@ def test_a_second_training_into_a_busy_folder_is_refused_and_ctrl_c_leaves_it_re
     again = start("--resume")  # the lock went with the interrupted process; the run continues from last.pt
     try:
         wait_for_rows(again, out, len(rows) + 10)
-        again.send_signal(signal.SIGINT)
-        assert again.wait(180) == 130
+        assert exit_after_sigint(again, out) == 130
     finally:
         again.kill()
     rows = log_iterations(out)
