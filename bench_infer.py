@@ -141,9 +141,7 @@ def speed(data_dir, split="val_unseen", batch=100, seed=0, cli=True, ckpt_path="
     world, eps, vocab = rpa.load_splits(cfg, [split])
     ep = eps[split]
     if ckpt_path:
-        ckpt = rpa.load_checkpoint(ckpt_path, ("rpa",))
-        if ckpt["vocab"] != vocab or ckpt["feature_dim"] != world.feature_dim:
-            raise E.DataError("%s: another vocabulary or feature dimension than the cpu preset's geometry" % ckpt_path)
+        ckpt = rpa.load_checkpoint(ckpt_path, ("rpa",), vocab, world.feature_dim)
         model = rpa.agent_from_checkpoint(ckpt, ckpt_path).eval()
     else:
         model, ckpt = random_agent(vocab, world.feature_dim, "cpu", "rpa", seed)

@@ -551,10 +551,7 @@ def make_agent(cfg, vocab, feature_dim, phase, init=None, envmodel=None):
     for path, want in ((init, ("xe", "rl")), (envmodel, ("envmodel",))):
         if not path:
             continue
-        ckpt = load_checkpoint(path, want)
-        if ckpt["vocab"] != vocab or ckpt["feature_dim"] != feature_dim:
-            raise E.DataError("%s was trained with another vocabulary or feature dimension (%d, here %d)"
-                              % (path, ckpt["feature_dim"], feature_dim))
+        ckpt = load_checkpoint(path, want, vocab, feature_dim)
         if want == ("envmodel",):
             load_weights(model.lookahead.env_model, ckpt["model"], path)
         else:  # the model-free path: its language encoder and recurrent policy
@@ -660,10 +657,10 @@ def save_checkpoint(path, **ckpt):
 PHASES = ("xe", "rl", "envmodel", "rpa")
 
 
-def load_checkpoint(path, phases=None):
+def load_checkpoint(path, phases=None, vocab=None, feature_dim=None):
     """A checkpoint of rpa.py, loaded as plain data and tensors (weights_only: no pickled code runs) and checked
-    whole before use: phase, config, vocabulary, feature dimension and finite float weights. Anything else is a
-    DataError naming the file."""
+    whole before use: phase, config, vocabulary, feature dimension and finite float weights, and where given
+    that it was trained with this vocab and feature_dim. Anything else is a DataError naming the file."""
     if not os.path.isfile(path):
         raise E.DataError("no checkpoint at %s" % path)
     E.check_size(path, E.MAX_MODEL_BYTES)
@@ -682,6 +679,9 @@ def load_checkpoint(path, phases=None):
     if phases and ckpt["phase"] not in phases:
         raise E.DataError("%s is a %s checkpoint; expected %s" % (path, ckpt["phase"], " or ".join(phases)))
     config_from(ckpt, path)
+    if vocab is not None and (ckpt["vocab"] != vocab or ckpt["feature_dim"] != feature_dim):
+        raise E.DataError("%s was trained with another vocabulary or feature dimension (%d, here %d)"
+                          % (path, ckpt["feature_dim"], feature_dim))
     return ckpt
 
 

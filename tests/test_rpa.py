@@ -197,7 +197,7 @@ def test_iteration_flops_counts_the_matmuls_and_the_encoder_lstm():
 
 
 @needs_data
-def test_bench_prints_each_phase_with_its_float32_floor():
+def test_bench_gives_each_phase_its_float32_floor():
     cfg = rpa.make_config("smoke")
     res = rpa.bench(cfg, iters=1)
     for phase in ("xe", "rl", "rpa"):
