@@ -23,8 +23,11 @@ import numpy as np
 import torch
 
 import env_r2r as E
+import export_format as X
+import util as U
 import infer_numpy as N
 import rpa
+import runs
 
 ROOT = os.path.dirname(os.path.abspath(__file__))
 # Runs a script with torch blocked, then prints its peak resident set (Linux VmHWM, else ru_maxrss) to stderr.
@@ -46,7 +49,7 @@ sys.exit(code)
 
 
 def random_agent(vocab, feature_dim, preset="smoke", phase="rpa", seed=0, spread=1.0, stop_bias=0.0, **overrides):
-    """An agent with torch's default initialisation under seed, and its checkpoint dict for rpa.export.
+    """An agent with torch's default initialisation under seed, and its checkpoint dict for runs.export.
 
     spread scales every weight matrix and stop_bias is added to the final layer's stop logit, so that a
     random agent's logits differ between episodes and some episodes stop early (default init acts nearly
@@ -57,20 +60,20 @@ def random_agent(vocab, feature_dim, preset="smoke", phase="rpa", seed=0, spread
     model = rpa.Agent(len(vocab), feature_dim, cfg, rpa=phase == "rpa").eval()
     with torch.no_grad():
         if cfg.predictor_residual and phase == "rpa":  # its last layer starts at zero: draw it, so parity tests it
-            torch.nn.init.normal_(model.predictor[4].weight, std=0.05)
+            torch.nn.init.normal_(model.predictor.fc3.weight, std=0.05)
         for name, p in model.named_parameters():
             if name.endswith("weight"):
                 p.mul_(spread)
-        (model.predictor[4] if phase == "rpa" else model.policy.head[2]).bias[E.STOP] += stop_bias
+        (model.predictor.fc3 if phase == "rpa" else model.policy.head.fc2).bias[E.STOP] += stop_bias
     ckpt = dict(phase=phase, model=model.state_dict(), config=dataclasses.asdict(cfg), vocab=list(vocab),
                 feature_dim=feature_dim, iteration=0)
     return model, ckpt
 
 
 def exported(ckpt, path):
-    """rpa.export, then infer_numpy.load: (params, meta)."""
-    rpa.export(ckpt, path)
-    return N.load(path)
+    """runs.export, then infer_numpy.load: (params, meta)."""
+    runs.export(ckpt, path)
+    return X.load(path)
 
 
 def compare(model, params, meta, world, episodes, batch_size=100, idx=None):
@@ -109,7 +112,7 @@ def compare(model, params, meta, world, episodes, batch_size=100, idx=None):
 
 def parity(data_dir, seed=2):
     """The full-split check: one smoke RPA model, random weights, every episode of val_seen and val_unseen."""
-    world, eps, vocab = rpa.load_splits(rpa.make_config("smoke", data_dir=data_dir or ""), ["val_seen", "val_unseen"])
+    world, eps, vocab = runs.load_splits(rpa.make_config("smoke", data_dir=data_dir or ""), ["val_seen", "val_unseen"])
     model, ckpt = random_agent(vocab, world.feature_dim, "smoke", "rpa", seed, spread=3.0, stop_bias=1.0)
     with tempfile.TemporaryDirectory() as d:
         params, meta = exported(ckpt, os.path.join(d, "model.npz"))
@@ -138,11 +141,13 @@ def speed(data_dir, split="val_unseen", batch=100, seed=0, cli=True, ckpt_path="
     NumPy CLI alone and read its peak memory.
     """
     cfg = rpa.make_config("cpu", data_dir=data_dir or "")
-    world, eps, vocab = rpa.load_splits(cfg, [split])
+    world, eps, vocab = runs.load_splits(cfg, [split])
     ep = eps[split]
     if ckpt_path:
-        ckpt = rpa.load_checkpoint(ckpt_path, ("rpa",), vocab, world.feature_dim)
-        model = rpa.agent_from_checkpoint(ckpt, ckpt_path).eval()
+        ckpt = runs.load_checkpoint(ckpt_path, rpa.Config, ("rpa",), vocab, world.feature_dim)
+        model = rpa.Agent(len(vocab), ckpt["feature_dim"], runs.config_from(ckpt, rpa.Config, ckpt_path), rpa=True)
+        runs.load_weights(model, ckpt["model"], ckpt_path)
+        model.eval()
     else:
         model, ckpt = random_agent(vocab, world.feature_dim, "cpu", "rpa", seed)
     tmp = tempfile.mkdtemp()
@@ -183,7 +188,7 @@ def speed(data_dir, split="val_unseen", batch=100, seed=0, cli=True, ckpt_path="
         cli = subprocess.run([sys.executable, "-c", PEAK_RSS, os.path.join(ROOT, "infer_numpy.py"), path, "--split",
                               split, "--batch", str(batch)], capture_output=True, text=True, env=env_vars)
         if cli.returncode != 0:
-            raise E.DataError("infer_numpy.py failed: %s" % cli.stderr.strip().splitlines()[-1:])
+            raise U.DataError("infer_numpy.py failed: %s" % cli.stderr.strip().splitlines()[-1:])
     cli_s = time.perf_counter() - t0
     m_torch = E.score(world, ep, results["torch"])[0]
     blas = next((os.environ[k] for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS") if os.environ.get(k)), "default")
@@ -226,7 +231,7 @@ def main(argv=None):
             out = parity(args.data_dir, 2 if args.seed is None else args.seed)
         else:
             out = speed(args.data_dir, args.split, args.batch, 0 if args.seed is None else args.seed, not args.no_cli, args.ckpt)
-    except E.DataError as err:
+    except U.DataError as err:
         print("error: %s" % err, file=sys.stderr)
         return 2
     print(json.dumps(out))

@@ -3,7 +3,8 @@
 One file, in the paper's order: Config and presets; the modules of Figure 2 (language encoder, recurrent
 policy, environment model, look-ahead module with its trajectory encoder, the agent with its action
 predictor); returns and the mixed loss; rollouts; the two training phases of Algorithm 1 (environment model
-learning, policy learning). The plumbing (config checks, checkpoints, run directories, bench, CLI) follows.
+learning, policy learning); a thin command line. Run folders, checkpoints and their checks live in runs.py,
+the benchmark in bench.py.
 
     python rpa.py train --phase xe --feedback sample --preset cpu --out runs/cpu/xe_sample
     python rpa.py train --phase rl --preset cpu --init runs/cpu/xe_sample/last.pt --out runs/cpu/rl
@@ -17,19 +18,12 @@ Shape legend: B batch, L words, H hidden, F state features, J look-ahead rollout
 A actions (6), T steps, K rows per episode (1 on the model-free path, J in imagination).
 """
 import argparse
-import ast
+import collections
 import dataclasses
-import fcntl
-import inspect
-import io
 import json
 import math
-import os
-import pickle
 import sys
-import textwrap
 import time
-import warnings
 
 import numpy as np
 import torch
@@ -37,6 +31,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 import env_r2r as E
+import runs as R
+import util as U
 
 A = E.N_ACTIONS
 START = A  # the <start> token of the previous-action embedding
@@ -115,6 +111,9 @@ class Config:
     predictor_residual: bool = False
     """the action predictor's logits add to the model-free head's, its last layer starting at zero so that RPA
     starts as its --init policy (True, our deviation), or they stand alone (False, the paper's)"""
+    imagination: str = "learned"
+    """the model-based path's input: learned (the environment model of phase 1, the paper's); the controls that
+    remove one thing: untrained (an environment model at its initial weights) or zeros (tau' = 0: no imagination)"""
     val_every: int = 1000
     """validate on val_seen and val_unseen every this many iterations (and at the end)"""
     val_max: int = 0
@@ -141,8 +140,21 @@ PRESETS = {
 # The model: one module per box of the paper's Figure 2
 
 
+def mlp(*sizes, act=nn.ReLU, out=None):
+    """Linear layers fc1, fc2, ... of the given sizes with `act` between them and `out` (a module class) after
+    the last, so that the state_dict keys name the layers (transition.fc1.weight)."""
+    layers = collections.OrderedDict()
+    for k in range(1, len(sizes)):
+        layers["fc%d" % k] = nn.Linear(sizes[k - 1], sizes[k])
+        if k + 1 < len(sizes):
+            layers["act%d" % k] = act()
+    if out is not None:
+        layers["out"] = out()
+    return nn.Sequential(layers)
+
+
 class LanguageEncoder(nn.Module):
-    """Sec. 3.2: word features w_i = tanh(W_proj LSTM(embed(x))_i)."""
+    """Sec. 3.2 and Appendix B: word features w_i = tanh(W_proj LSTM(embed(x))_i)."""
 
     def __init__(self, vocab_size, cfg):
         super().__init__()
@@ -150,156 +162,129 @@ class LanguageEncoder(nn.Module):
         self.lstm = nn.LSTM(cfg.word_emb, cfg.enc_hidden, batch_first=True)
         self.proj = nn.Linear(cfg.enc_hidden, cfg.hidden)
         self.drop = nn.Dropout(cfg.dropout)
+        self.fast = True  # the LSTM over length-sorted quarters of the batch: 0.78x of an xe iteration, same values
 
     def forward(self, instr, lengths):
-        """instr (B, L), lengths (B,) -> text: the word features w (B, L, H), w^T (B, H, L) and their mask (B, L)."""
+        """instr (B, L), lengths (B,) -> the word features w (B, L, H) and their mask (B, L). Padding follows
+        the words, so the LSTM's steps over it change no word's feature; attention masks it out."""
         x = self.drop(self.embedding(instr))  # (B, L, word_emb)
-        out = x.new_zeros(*instr.shape, self.lstm.hidden_size)  # (B, L, enc_hidden)
-        # Speed only: the LSTM reads length-sorted quarters of the batch, each cut to its longest instruction, so
-        # that less time goes into padding (the same values up to float rounding; padding follows the words).
-        for rows in torch.argsort(lengths, descending=True, stable=True).chunk(4):
-            n = int(lengths[rows].max())
-            out[rows, :n] = self.lstm(x[rows, :n])[0]
+        if self.fast:  # speed only: the quarters of the batch by length, each cut to its longest instruction
+            out = x.new_zeros(*instr.shape, self.lstm.hidden_size)  # (B, L, enc_hidden)
+            for rows in torch.argsort(lengths, descending=True, stable=True).chunk(4):
+                n = int(lengths[rows].max())
+                out[rows, :n] = self.lstm(x[rows, :n])[0]
+        else:
+            out = self.lstm(x)[0]  # (B, L, enc_hidden)
         words = torch.tanh(self.proj(out))  # (B, L, H)
         mask = torch.arange(instr.shape[1], device=instr.device)[None] < lengths[:, None]  # (B, L)
-        return words, words.transpose(1, 2).contiguous(), mask  # w^T makes attention a faster bmm; its gradient goes to w
+        return words, mask
 
 
-def attend(h, text):
-    """Sec. 3.2 attention (Eqs. 4-5): e_{t,i} = h_{t-1}^T w_i, alpha_t = softmax(e_t), c_t = sum_i alpha_{t,i} w_i.
-
-    h (B, K, H) attends over the words of text = (w (B, L, H), w^T (B, H, L), mask (B, L)), shared by its
-    K rows -> c (B, K, H).
-    """
-    return Attention.apply(h, *text)
-
-
-class Attention(torch.autograd.Function):
-    """Eqs. 4-5 with their backward written out (speed only; the same values and gradients to float rounding,
-    tested against autograd's). Autograd's backward of the two bmm forms the gradient of w as two outer products,
-    each a bmm of inner size 1 that MKL runs slowly, and accumulates it twice (into w and into w^T) per decision;
-    here it is one bmm of inner size 2K, returned to w alone (w^T is w's transposed copy)."""
-
-    @staticmethod
-    def forward(ctx, h, words, words_t, mask):
-        e = torch.bmm(h, words_t).masked_fill(~mask[:, None, :], float("-inf"))  # (B, K, L) Eq. 4
-        alpha = torch.softmax(e, -1)  # (B, K, L)
-        ctx.save_for_backward(h, words, words_t, alpha)
-        return torch.bmm(alpha, words)  # (B, K, H) Eq. 5
-
-    @staticmethod
-    def backward(ctx, grad_c):
-        h, words, words_t, alpha = ctx.saved_tensors
-        grad_alpha = torch.bmm(grad_c, words_t)  # (B, K, L)
-        grad_e = alpha * (grad_alpha - (grad_alpha * alpha).sum(-1, keepdim=True))  # (B, K, L) through the softmax
-        # dw = alpha^T dc + de^T h, the two outer products as one bmm over the 2K stacked rows
-        grad_words = torch.bmm(torch.cat([alpha, grad_e], 1).transpose(1, 2), torch.cat([grad_c, h], 1))  # (B, L, H)
-        return torch.bmm(grad_e, words), grad_words, None, None
+def attend(h, words, mask):
+    """Sec. 3.4, Eqs. 4-5: e_{t,i} = h_{t-1}^T w_i, alpha_t = softmax(e_t), c_t = sum_i alpha_{t,i} w_i.
+    h (B, K, H), the K rows of an episode attending over its words (B, L, H) -> c (B, K, H)."""
+    e = torch.bmm(h, words.transpose(1, 2)).masked_fill(~mask[:, None, :], float("-inf"))  # (B, K, L) Eq. 5
+    return torch.bmm(torch.softmax(e, -1), words)  # (B, K, H) Eq. 4
 
 
 class RecurrentPolicy(nn.Module):
-    """Sec. 3.2: h_t = LSTM(h_{t-1}, [c_t, s_t, a_{t-1}]) (Eq. 6), whose feature is [h_t; c_t], and its projection
-    to action logits when it acts alone (the model-free agent and the look-ahead policy)."""
+    """Sec. 3.4 and Appendix B: h_t = LSTM(h_{t-1}, [c_t, s_t, a_{t-1}]) (Eq. 6), whose feature is [h_t; c_t],
+    and its projection to action logits when it acts alone (the model-free agent and the look-ahead policy)."""
 
     def __init__(self, feature_dim, cfg):
         super().__init__()
         self.action_embedding = nn.Embedding(A + 1, cfg.action_emb)  # + <start>
         self.lstm = nn.LSTMCell(cfg.hidden + feature_dim + cfg.action_emb, cfg.hidden)
-        self.head = nn.Sequential(nn.Linear(2 * cfg.hidden, cfg.hidden), nn.Tanh(), nn.Linear(cfg.hidden, A))
+        self.head = mlp(2 * cfg.hidden, cfg.hidden, A, act=nn.Tanh)
 
-    def step(self, text, s, a_prev, h, m):
-        """text: the encoder's output, s (B, K, F), a_prev (B, K), h and m (B, K or 1, H) -> [h_t; c_t] (B, K, 2H),
-        h, m. Where the K rows share h (K = 1 here: the J rollouts' first step), c_t and W_hh h are computed once."""
-        B, K, _ = s.shape
-        c = attend(h, text)  # (B, K or 1, H)
-        x = torch.cat([c.expand(B, K, -1), s, self.action_embedding(a_prev)], -1)  # (B, K, H + F + action_emb)
-        cell = self.lstm  # nn.LSTMCell's weights and arithmetic, written out so that h may broadcast
-        gates = F.linear(x, cell.weight_ih, cell.bias_ih) + F.linear(h, cell.weight_hh, cell.bias_hh)  # (B, K, 4H)
-        i, f, g, o = gates.chunk(4, -1)
-        m = torch.sigmoid(f) * m + torch.sigmoid(i) * torch.tanh(g)  # (B, K, H)
-        h = torch.sigmoid(o) * torch.tanh(m)  # (B, K, H)
-        return torch.cat([h, c.expand(B, K, -1)], -1), h, m  # (B, K, 2H)
+    def step(self, words, mask, s, a_prev, h, cell):
+        """s (B, K, F), a_prev (B, K), h and cell (B, K, H) -> [h_t; c_t] (B, K, 2H), h, cell (B, K, H)."""
+        B, K, H = h.shape
+        c = attend(h, words, mask)  # (B, K, H) Eqs. 4-5 on h_{t-1}
+        x = torch.cat([c, s, self.action_embedding(a_prev)], -1)  # (B, K, H + F + action_emb)
+        h, cell = self.lstm(x.reshape(B * K, -1), (h.reshape(B * K, H), cell.reshape(B * K, H)))  # Eq. 6
+        h, cell = h.reshape(B, K, H), cell.reshape(B, K, H)
+        return torch.cat([h, c], -1), h, cell  # (B, K, 2H)
 
 
 class EnvironmentModel(nn.Module):
-    """Sec. 3.3: from (s_t, a_t), predict the next state s'_{t+1} and the reward r'_t (Eqs. 2-3).
+    """Sec. 3.4 (Eqs. 2-3) and Appendix B: from (s_t, a_t), the next state s'_{t+1} = f_transition(f_proj(s_t,
+    a_t)) and the reward r'_t = f_reward(f_proj(s_t, a_t)).
 
-    The paper's text gives the environment model a language encoder of its own, but its appendix lists no
-    language input for f_proj, f_transition or f_reward; we build what the appendix specifies (a model of
-    the environment, which does not depend on the instruction). With env_residual (our deviation, off in
-    the paper preset) f_transition's last layer is linear and predicts the change of the state, so that
-    "nothing changes" (stop, up at the top) is the easy prediction rather than a sigmoid's to learn.
+    Sec. 3.5 gives the environment model a language encoder of its own, but Appendix B lists no language input
+    for f_proj, f_transition or f_reward; we build what the appendix specifies (a model of the environment,
+    which does not depend on the instruction). With env_residual (our deviation, off in the paper preset)
+    f_transition's last layer is linear and predicts the change of the state, so that "nothing changes"
+    (stop, up at the top) is the easy prediction rather than a sigmoid's to learn.
     """
 
     def __init__(self, feature_dim, cfg):
         super().__init__()
         self.residual = cfg.env_residual
         self.action_embedding = nn.Embedding(A, cfg.env_action_emb)
-        self.proj = nn.Sequential(nn.Linear(feature_dim + cfg.env_action_emb, cfg.env_proj), nn.ReLU())  # f_proj
-        self.transition = nn.Sequential(  # f_transition
-            nn.Linear(cfg.env_proj, 256), nn.ReLU(), nn.Linear(256, 512), nn.ReLU(), nn.Linear(512, feature_dim),
-            nn.Identity() if cfg.env_residual else nn.Sigmoid())
-        self.reward = nn.Sequential(nn.Linear(cfg.env_proj, 256), nn.ReLU(), nn.Linear(256, 1))  # f_reward
+        self.proj = nn.Linear(feature_dim + cfg.env_action_emb, cfg.env_proj)  # f_proj, then a ReLU
+        self.transition = mlp(cfg.env_proj, 256, 512, feature_dim, out=None if cfg.env_residual else nn.Sigmoid)
+        self.reward = mlp(cfg.env_proj, 256, 1)  # f_reward
         self.drop = nn.Dropout(cfg.env_dropout)
 
     def forward(self, s, a):
         """s (..., F), a (...) -> s'_{t+1} (..., F), r'_t (...); s broadcasts against a."""
-        lin, n_s = self.proj[0], s.shape[-1]  # f_proj [s; embed(a)] = ReLU(W_s s + b + (W_a E)[a]): the action's share
-        # is a row of a table of A rows, and the state's share is computed once for the J actions tried from one state
-        z = self.drop(torch.relu(F.linear(s, lin.weight[:, :n_s], lin.bias)
-                                 + F.linear(self.action_embedding.weight, lin.weight[:, n_s:])[a]))  # (..., env_proj)
-        s_next = s + self.transition(z) if self.residual else self.transition(z)  # (..., F)
-        return s_next, self.reward(z)[..., 0]
+        s = s.expand(*a.shape, s.shape[-1])  # (..., F)
+        z = self.drop(torch.relu(self.proj(torch.cat([s, self.action_embedding(a)], -1))))  # (..., env_proj)
+        s_next = s + self.transition(z) if self.residual else self.transition(z)  # (..., F) Eq. 2
+        return s_next, self.reward(z)[..., 0]  # Eq. 3
 
 
 class LookAhead(nn.Module):
-    """Sec. 3.3, Figure 2(b), Algorithm 1 lines 10-16: the look-ahead module. J imagined rollouts of depth M
+    """Sec. 3.3, Figure 2(b), Algorithm 1 lines 11-12: the look-ahead module. J imagined rollouts of depth M
     from the state s_t, encoded by the trajectory encoder into [tau'_1 .. tau'_J].
 
-    The j-th rollout starts with action j; the look-ahead policy picks the following actions greedily (the
-    model-free path's recurrent policy, as in all the paper's experiments, passed in); the frozen environment
-    model imagines (s'_{t+1}, r'_t), (s'_{t+2}, r'_{t+1}), ... All B x J rollouts run as one batch, the J rows
-    of an episode sharing its word features. Discrete actions and a frozen model carry no gradient, so the
-    rollouts run without autograd; of this module only the trajectory encoder learns.
+    The j-th rollout starts with action j (Sec. 4.1); the look-ahead policy picks the following actions
+    greedily (the model-free path's recurrent policy, as in all the paper's experiments, passed in); the frozen
+    environment model imagines (s'_{t+1}, r'_t), (s'_{t+2}, r'_{t+1}), ... All B x J rollouts run as one batch,
+    the J rows of an episode sharing its word features. Discrete actions and a frozen model carry no gradient,
+    so the rollouts run without autograd; of this module only the trajectory encoder learns.
     """
 
     def __init__(self, feature_dim, cfg):
         super().__init__()
         self.J, self.M = cfg.J, cfg.depth
         self.env_model = EnvironmentModel(feature_dim, cfg).requires_grad_(False)  # trained in the first phase
-        self.traj_encoder = nn.LSTMCell(feature_dim + 1, cfg.traj_hidden)  # an LSTM unrolled over the M steps
+        self.traj_encoder = nn.LSTMCell(feature_dim + 1, cfg.traj_hidden)  # Appendix B: an LSTM over the M steps
 
     def train(self, mode=True):
         super().train(mode)
         self.env_model.eval()  # frozen: it never drops out
         return self
 
-    def forward(self, policy, text, s, h, m):
-        """s (B, F), h and m (B, H) the recurrent policy's state after reading s_t -> tau' (B, J traj_hidden)."""
+    def forward(self, policy, words, mask, s, h, cell):
+        """s (B, F), h and cell (B, H) the recurrent policy's state after reading s_t -> tau' (B, J traj_hidden)."""
         B, J = s.shape[0], self.J
         with torch.no_grad():
             a = torch.arange(J, device=s.device).expand(B, J)  # (B, J) a'_t = the j-th action
-            s_j, h, m = s[:, None], h[:, None], m[:, None]  # (B, 1, F), (B, 1, H): the J rollouts start alike
+            s_j = s[:, None]  # (B, 1, F): the J rollouts start alike
+            h, cell = (x[:, None].expand(B, J, -1) for x in (h, cell))  # (B, J, H)
             states, rewards = [], []
             for d in range(self.M):
                 s_j, r_j = self.env_model(s_j, a)  # (B, J, F), (B, J): s'_{t+d+1}, r'_{t+d}
                 states.append(s_j)
                 rewards.append(r_j)
                 if d + 1 < self.M:
-                    feat, h, m = policy.step(text, s_j, a, h, m)  # (B, J, 2H)
+                    feat, h, cell = policy.step(words, mask, s_j, a, h, cell)  # (B, J, 2H)
                     a = policy.head(feat).argmax(-1)  # (B, J) a'_{t+d+1}
             x = torch.cat([torch.stack(states, 2), torch.stack(rewards, 2)[..., None]], -1)  # (B, J, M, F + 1)
-        tau = m = x.new_zeros(B * J, self.traj_encoder.hidden_size)  # (B J, traj_hidden)
+        tau = c = x.new_zeros(B * J, self.traj_encoder.hidden_size)  # (B J, traj_hidden)
         for d in range(self.M):  # the trajectory encoder reads the imagined steps in time order
-            tau, m = self.traj_encoder(x[:, :, d].reshape(B * J, -1), (tau, m))
+            tau, c = self.traj_encoder(x[:, :, d].reshape(B * J, -1), (tau, c))
         return tau.reshape(B, -1)  # (B, J traj_hidden): [tau'_1 .. tau'_J], concatenated
 
 
 class Agent(nn.Module):
     """The model-free agent (language encoder + recurrent policy), and with rpa=True the full RPA agent of
-    Figure 2(a): the look-ahead module (model-based path) and the action predictor over [tau'_1 .. tau'_J, h_t, c_t].
+    Figure 2(a): the look-ahead module (model-based path) and the action predictor (Sec. 3.4, Appendix B)
+    over [tau'_1 .. tau'_J, h_t, c_t].
 
-    act(text, s, a_prev, h, m) is one decision: the action logits (B, A) and the policy's new state.
+    act(words, mask, s, a_prev, h, cell) is one decision: the action logits (B, A) and the policy's new state.
     """
 
     def __init__(self, vocab_size, feature_dim, cfg, rpa=False):
@@ -310,24 +295,25 @@ class Agent(nn.Module):
         self.drop = nn.Dropout(cfg.dropout)
         if rpa:
             self.lookahead = LookAhead(feature_dim, cfg)
-            self.predictor = nn.Sequential(  # the action predictor (Sec. 3.2): an MLP over both paths
-                nn.Linear(cfg.J * cfg.traj_hidden + 2 * cfg.hidden, 512), nn.ReLU(), nn.Linear(512, 256), nn.ReLU(),
-                nn.Linear(256, A))
+            self.predictor = mlp(cfg.J * cfg.traj_hidden + 2 * cfg.hidden, 512, 256, A)  # its softmax is in the loss
             if cfg.predictor_residual:  # RPA starts as the model-free policy; the look-ahead learns what to add
-                nn.init.zeros_(self.predictor[4].weight)
-                nn.init.zeros_(self.predictor[4].bias)
+                nn.init.zeros_(self.predictor.fc3.weight)
+                nn.init.zeros_(self.predictor.fc3.bias)
 
-    def act(self, text, s, a_prev, h, m):
-        """s (B, F), a_prev (B,), h and m (B, H) -> logits (B, A), h, m."""
-        feat, h, m = self.policy.step(text, s[:, None], a_prev[:, None], h[:, None], m[:, None])  # (B, 1, 2H)
-        feat, h, m = self.drop(feat[:, 0]), h[:, 0], m[:, 0]  # (B, 2H), (B, H), (B, H)
+    def act(self, words, mask, s, a_prev, h, cell):
+        """s (B, F), a_prev (B,), h and cell (B, H) -> logits (B, A), h, cell."""
+        feat, h, cell = self.policy.step(words, mask, s[:, None], a_prev[:, None], h[:, None], cell[:, None])
+        feat, h, cell = self.drop(feat[:, 0]), h[:, 0], cell[:, 0]  # (B, 2H), (B, H), (B, H)
         if not self.rpa:
-            return self.policy.head(feat), h, m  # the model-free agent
-        tau = self.lookahead(self.policy, text, s, h, m)  # (B, J traj_hidden)
-        logits = self.predictor(torch.cat([tau, feat], -1))  # (B, A) the action predictor; its softmax is in the loss
+            return self.policy.head(feat), h, cell  # the model-free agent
+        if self.cfg.imagination == "zeros":  # the control without imagination: tau' = 0, all else as RPA
+            tau = feat.new_zeros(len(s), self.cfg.J * self.cfg.traj_hidden)  # (B, J traj_hidden)
+        else:
+            tau = self.lookahead(self.policy, words, mask, s, h, cell)  # (B, J traj_hidden)
+        logits = self.predictor(torch.cat([tau, feat], -1))  # (B, A) the action predictor
         if self.cfg.predictor_residual:
             logits = logits + self.policy.head(feat)
-        return logits, h, m
+        return logits, h, cell
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -408,15 +394,15 @@ def rollout(model, env, obs, mode, device):
     def tensor(x, dtype=torch.float32):
         return torch.as_tensor(x, dtype=dtype, device=device)
 
-    text = model.encoder(tensor(obs["instr"], torch.long), tensor(obs["instr_len"], torch.long))  # w, w^T, mask
+    words, mask = model.encoder(tensor(obs["instr"], torch.long), tensor(obs["instr_len"], torch.long))  # (B, L, H)
     B = len(obs["ended"])
-    h = m = torch.zeros(B, model.cfg.hidden, device=device)  # (B, H)
+    h = cell = torch.zeros(B, model.cfg.hidden, device=device)  # (B, H)
     a_prev = torch.full((B,), START, dtype=torch.long, device=device)  # (B,)
     out = {k: [] for k in ("logits", "actions", "teacher", "active", "dist")}
     for t in range(model.cfg.max_steps):
         if obs["ended"].all():
             break
-        logits, h, m = model.act(text, tensor(obs["feature"]), a_prev, h, m)  # (B, A)
+        logits, h, cell = model.act(words, mask, tensor(obs["feature"]), a_prev, h, cell)  # (B, A)
         no_fwd = tensor(~obs["can_forward"], torch.bool)[:, None] & (torch.arange(A, device=device) == E.FORWARD)
         logits = logits.masked_fill(no_fwd, -1e9)  # (B, A) forward is masked where it is not available
         teacher, ended = tensor(obs["teacher"], torch.long), tensor(obs["ended"], torch.bool)  # (B,), (B,)
@@ -455,14 +441,14 @@ def evaluate(model, world, episodes, batch_size, device, limit=0):
 # Environment model learning (Algorithm 1, lines 3-6)
 
 
-def transitions(cfg, env, obs, gen):
+def teacher_transitions(cfg, env, obs, rng):
     """(s_t, a_t, s_{t+1}, r_t) of one batch of episodes under the randomized teacher (Algorithm 1 line 4):
     the teacher's action with probability p_human, else a uniform random action. (N, F), (N,), (N, F), (N,)."""
     S, Act, S1, R = [], [], [], []
     while not obs["ended"].all():
         live = ~obs["ended"]
         n = len(live)
-        a = np.where(gen.random(n) < cfg.p_human, obs["teacher"], gen.integers(0, A, n))
+        a = np.where(rng.random(n) < cfg.p_human, obs["teacher"], rng.integers(0, A, n))
         nxt = env.step(a)
         S.append(obs["feature"][live])
         Act.append(a[live])
@@ -488,9 +474,9 @@ def val_transition_losses(cfg, model, world, val_sets, device):
     res = {}
     with torch.no_grad():
         for name, ep in val_sets.items():
-            env, gen = E.R2RBatch(world, ep, cfg.batch_size, max_steps=cfg.max_steps), np.random.default_rng(12345)
+            env, rng = E.R2RBatch(world, ep, cfg.batch_size, max_steps=cfg.max_steps), np.random.default_rng(12345)
             n = len(ep) if cfg.val_max <= 0 else min(cfg.val_max, len(ep))
-            batches = [transitions(cfg, env, env.reset(np.arange(s, min(s + cfg.batch_size, n))), gen)
+            batches = [teacher_transitions(cfg, env, env.reset(np.arange(s, min(s + cfg.batch_size, n))), rng)
                        for s in range(0, n, cfg.batch_size)]
             s, a, s1, r = (np.concatenate(x) for x in zip(*batches))  # (N, F), (N,), (N, F), (N,)
             s_pred, r_pred = model(torch.as_tensor(s, device=device).float(), torch.as_tensor(a, device=device).long())
@@ -507,34 +493,33 @@ def val_transition_losses(cfg, model, world, val_sets, device):
 
 
 def train_envmodel(cfg, world, train_ep, val_sets, vocab, out, resume=False, quiet=False):
-    """Environment model learning, the first phase (Algorithm 1, lines 3-6):
-    l = 1 * l_transition + 0.001 * l_reward on the randomized teacher's transitions. Returns the last log row."""
-    device = pick_device(cfg)
+    """Environment model learning, the first phase (Algorithm 1, lines 3-6): l = 1 * l_transition + 0.001 *
+    l_reward on the randomized teacher's transitions. Returns the last log row."""
+    device = R.pick_device(cfg)
     env = E.R2RBatch(world, train_ep, cfg.batch_size, seed=cfg.seed, max_steps=cfg.max_steps)
-
-    def make():
-        model = EnvironmentModel(world.feature_dim, cfg).to(device)
-        return model, torch.optim.Adam(model.parameters(), lr=cfg.env_lr, weight_decay=cfg.weight_decay)
-
-    model, opt, gen, state, run = setup_run(cfg, "envmodel", out, resume, make, env, cfg.env_iters, quiet)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed + 1)  # the randomized teacher's draws
+    model = EnvironmentModel(world.feature_dim, cfg).to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.env_lr, weight_decay=cfg.weight_decay)
+    run = R.Run(out, "envmodel", cfg, model, opt, env, rng, vocab, world.feature_dim, cfg.env_iters, resume, quiet)
     model.train()
-    row = state.get("row", {})
+    row = run.notes.get("row", {})
     for it in range(run.start, cfg.env_iters):
-        l_t, l_r = envmodel_losses(model, transitions(cfg, env, env.reset(), gen), device)
-        loss = l_t + cfg.reward_loss_weight * l_r  # Algorithm 1 line 6, with the appendix's weights
+        l_t, l_r = envmodel_losses(model, teacher_transitions(cfg, env, env.reset(), rng), device)
+        loss = l_t + cfg.reward_loss_weight * l_r  # Algorithm 1 line 5, with the appendix's weights 1 and 0.001
         opt.zero_grad()
         loss.backward()
         nn.utils.clip_grad_norm_(model.parameters(), cfg.clip)
         opt.step()
-        check_finite(it + 1, {"l_transition": l_t.item(), "l_reward": l_r.item(), "loss": loss.item()}, model)
+        R.check_finite(it + 1, {"l_transition": l_t.item(), "l_reward": l_r.item(), "loss": loss.item()}, model)
         row = {"iteration": it + 1, "l_transition": l_t.item(), "l_reward": l_r.item()}
         if (it + 1) % cfg.val_every == 0 or it + 1 == cfg.env_iters:
             row["val"] = val_transition_losses(cfg, model, world, val_sets, device)
         run.log(row)
         run.progress(it + 1, "l_transition %.4f  l_reward %.3f" % (l_t.item(), l_r.item()))
         if (it + 1) % cfg.ckpt_every == 0 or it + 1 == cfg.env_iters:
-            state["row"] = row
-            save_run(out, "last.pt", "envmodel", model, opt, cfg, it + 1, env, gen, state, vocab, world)
+            run.notes["row"] = row
+            run.save("last.pt", it + 1)
     run.done()
     return row
 
@@ -544,18 +529,13 @@ def train_envmodel(cfg, world, train_ep, val_sets, vocab, out, resume=False, qui
 
 
 def make_agent(cfg, vocab, feature_dim, phase, init=None, envmodel=None):
-    """The agent of a policy phase; rpa starts from the model-free checkpoint init and the frozen envmodel."""
-    if phase == "rpa" and not envmodel:
-        raise E.DataError("--phase rpa needs --envmodel CKPT (a trained environment model)")
+    """The agent of a policy phase: rl and rpa start their model-free path (language encoder and recurrent
+    policy) from the checkpoint init; rpa's look-ahead takes the frozen environment model envmodel."""
     model = Agent(len(vocab), feature_dim, cfg, rpa=phase == "rpa")
-    for path, want in ((init, ("xe", "rl")), (envmodel, ("envmodel",))):
-        if not path:
-            continue
-        ckpt = load_checkpoint(path, want, vocab, feature_dim)
-        if want == ("envmodel",):
-            load_weights(model.lookahead.env_model, ckpt["model"], path)
-        else:  # the model-free path: its language encoder and recurrent policy
-            load_weights(model, ckpt["model"], path, strict=False)
+    if init:
+        R.load_into(model, init, Config, ("xe", "rl"), vocab, feature_dim, strict=False)
+    if envmodel:
+        R.load_into(model.lookahead.env_model, envmodel, Config, ("envmodel",), vocab, feature_dim)
     return model
 
 
@@ -565,15 +545,14 @@ def train_policy(cfg, phase, world, train_ep, val_sets, vocab, out, init=None, e
     rl: the mixed loss with REINFORCE on the model-free policy; rpa: the same mixed loss on the action
     predictor over the model-free and model-based paths, the environment model frozen.
     Keeps best.pt (by val_unseen SR) and last.pt; returns the last validation."""
-    device = pick_device(cfg)
+    device = R.pick_device(cfg)
     env = E.R2RBatch(world, train_ep, cfg.batch_size, seed=cfg.seed, max_steps=cfg.max_steps)
-
-    def make():
-        model = make_agent(cfg, vocab, world.feature_dim, phase, init, envmodel).to(device)
-        params = [p for p in model.parameters() if p.requires_grad]
-        return model, torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-
-    model, opt, gen, state, run = setup_run(cfg, phase, out, resume, make, env, cfg.iters, quiet)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed + 1)  # unused here; one run state for every phase
+    model = make_agent(cfg, vocab, world.feature_dim, phase, init, envmodel).to(device)
+    params = [p for p in model.parameters() if p.requires_grad]  # not the frozen environment model
+    opt = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    run = R.Run(out, phase, cfg, model, opt, env, rng, vocab, world.feature_dim, cfg.iters, resume, quiet)
     mode = cfg.feedback if phase == "xe" else "sample"
     for it in range(run.start, cfg.iters):
         model.train()
@@ -581,495 +560,40 @@ def train_policy(cfg, phase, world, train_ep, val_sets, vocab, out, init=None, e
         loss, terms = losses(cfg, roll, it, rl=phase != "xe")
         opt.zero_grad()
         loss.backward()
-        nn.utils.clip_grad_norm_([p for p in model.parameters() if p.requires_grad], cfg.clip)
+        nn.utils.clip_grad_norm_(params, cfg.clip)
         opt.step()
-        check_finite(it + 1, {**terms, "loss": loss.item()}, model)
+        R.check_finite(it + 1, {**terms, "loss": loss.item()}, model)
         row = {"iteration": it + 1, **terms}
         if (it + 1) % cfg.val_every == 0 or it + 1 == cfg.iters:
             row["val"] = {name: evaluate(model, world, ep, cfg.batch_size, device, cfg.val_max)[0]
                           for name, ep in val_sets.items()}
             sr = row["val"].get("val_unseen", next(iter(row["val"].values())))["SR"]
-            if sr > state.get("best_sr", -1.0):
-                state.update(best_sr=sr, best_iteration=it + 1)
-                save_run(out, "best.pt", phase, model, opt, cfg, it + 1, env, gen, state, vocab, world)
-            state["val"] = row["val"]
+            if sr > run.notes.get("best_sr", -1.0):
+                run.notes.update(best_sr=sr, best_iteration=it + 1)
+                run.save("best.pt", it + 1)
+            run.notes["val"] = row["val"]
         run.log(row)
         run.progress(it + 1, "loss %.3f%s" % (loss.item(), "  w_SL %.2f" % terms["w_sl"] if "w_sl" in terms else ""))
         if (it + 1) % cfg.ckpt_every == 0 or it + 1 == cfg.iters:
-            save_run(out, "last.pt", phase, model, opt, cfg, it + 1, env, gen, state, vocab, world)
+            run.save("last.pt", it + 1)
     run.done()
-    return state.get("val", {})
+    return run.notes.get("val", {})
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Plumbing: config checks, checkpoints, run directories, data, export, bench
-
-
-CHOICES = {"feedback": ("teacher", "sample"), "reward": ("global", "success", "discounted", "discounted_success"),
-           "device": ("auto", "cpu", "cuda")}
-
-
-def field_types():
-    """{Config field: its type (bool, int, float or str)}."""
-    return {f.name: f.type for f in dataclasses.fields(Config)}
-
-
-def validate(cfg):
-    """A config value out of range is a user's mistake: one line, before anything is written."""
-    for k, allowed in CHOICES.items():
-        if getattr(cfg, k) not in allowed:
-            raise E.DataError("--%s %s: choose from %s" % (k.replace("_", "-"), getattr(cfg, k), ", ".join(allowed)))
-    for name, kind in field_types().items():  # finite in float32, which the models compute in
-        if kind is float and not abs(getattr(cfg, name)) <= float(np.finfo(np.float32).max):
-            raise E.DataError("--%s %s: not a finite number" % (name.replace("_", "-"), getattr(cfg, name)))
-    checks = [("seed", 0 <= cfg.seed < 2 ** 32), ("J", 1 <= cfg.J <= A - 1), ("depth", cfg.depth >= 1),
-              ("lr", 0 < cfg.lr <= 1), ("env_lr", 0 < cfg.env_lr <= 1),  # Adam moves a weight by about lr a step
-              ("batch_size", cfg.batch_size >= 1), ("max_steps", cfg.max_steps >= 1), ("iters", cfg.iters >= 0),
-              ("env_iters", cfg.env_iters >= 0), ("gamma", 0 <= cfg.gamma <= 1), ("dropout", 0 <= cfg.dropout < 1),
-              ("p_human", 0 <= cfg.p_human <= 1), ("w_sl_floor", 0 <= cfg.w_sl_floor <= 1), ("w_sl_T", cfg.w_sl_T > 0),
-              ("weight_decay", cfg.weight_decay >= 0), ("clip", cfg.clip > 0), ("val_every", cfg.val_every >= 1),
-              ("ckpt_every", cfg.ckpt_every >= 1), ("val_max", cfg.val_max >= 0),
-              ("env_dropout", 0 <= cfg.env_dropout < 1), ("reward_loss_weight", cfg.reward_loss_weight >= 0)]
-    for name in ("word_emb", "enc_hidden", "hidden", "action_emb", "env_action_emb", "env_proj", "traj_hidden"):
-        checks.append((name, getattr(cfg, name) >= 1))
-    for name, ok in checks:
-        if not ok:
-            raise E.DataError("--%s %s is out of range" % (name.replace("_", "-"), getattr(cfg, name)))
-    return cfg
+# Command line: every Config field is a flag of `train`; the checks of what a user gives are in runs.py
 
 
 def make_config(preset="paper", **overrides):
-    if preset not in PRESETS:
-        raise E.DataError("unknown preset %r; choose from %s" % (preset, ", ".join(PRESETS)))
-    fields = {f.name for f in dataclasses.fields(Config)}
-    bad = set(overrides) - fields
-    if bad:
-        raise E.DataError("unknown config field %s" % ", ".join(sorted(bad)))
-    return validate(Config(**{**PRESETS[preset], **overrides}))
-
-
-def save_checkpoint(path, **ckpt):
-    buf = io.BytesIO()
-    torch.save(ckpt, buf)
-    E.atomic_save(path, lambda f: f.write(buf.getvalue()))
-
-
-PHASES = ("xe", "rl", "envmodel", "rpa")
-
-
-def load_checkpoint(path, phases=None, vocab=None, feature_dim=None):
-    """A checkpoint of rpa.py, loaded as plain data and tensors (weights_only: no pickled code runs) and checked
-    whole before use: phase, config, vocabulary, feature dimension and finite float weights, and where given
-    that it was trained with this vocab and feature_dim. Anything else is a DataError naming the file."""
-    if not os.path.isfile(path):
-        raise E.DataError("no checkpoint at %s" % path)
-    E.check_size(path, E.MAX_MODEL_BYTES)
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # a warning of torch's would come before our one line
-            ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError:
-        raise E.DataError("checkpoint %s cannot be loaded safely: it is damaged or holds pickled Python objects "
-                          "(refused, none of it run)" % path) from None
-    except Exception:  # empty, truncated or not a torch file: whatever torch raises, the file is bad
-        raise E.DataError("checkpoint %s cannot be loaded: it is empty, truncated or not a torch file" % path) from None
-    problem = checkpoint_problem(ckpt)
-    if problem:
-        raise E.DataError("%s is not a checkpoint of rpa.py: %s" % (path, problem))
-    if phases and ckpt["phase"] not in phases:
-        raise E.DataError("%s is a %s checkpoint; expected %s" % (path, ckpt["phase"], " or ".join(phases)))
-    config_from(ckpt, path)
-    if vocab is not None and (ckpt["vocab"] != vocab or ckpt["feature_dim"] != feature_dim):
-        raise E.DataError("%s was trained with another vocabulary or feature dimension (%d, here %d)"
-                          % (path, ckpt["feature_dim"], feature_dim))
-    return ckpt
-
-
-def checkpoint_problem(ckpt):
-    """What keeps a loaded object from being a checkpoint of rpa.py, in words; None when nothing does."""
-    if not isinstance(ckpt, dict) or ckpt.get("phase") not in PHASES:
-        return "no phase (%s)" % ", ".join(PHASES)
-    model = ckpt.get("model")
-    if not (isinstance(model, dict) and all(isinstance(v, torch.Tensor) and v.is_floating_point() for v in model.values())):
-        return "its model is not a dict of float tensors"
-    for key, ok in (("config", isinstance(ckpt.get("config"), dict)),
-                    ("vocab", E.is_list_of(ckpt.get("vocab"), str) and len(ckpt["vocab"]) > 0),
-                    ("feature_dim", isinstance(ckpt.get("feature_dim"), int) and ckpt["feature_dim"] >= 1),
-                    ("iteration", isinstance(ckpt.get("iteration"), int) and ckpt["iteration"] >= 0)):
-        if not ok:
-            return "its %s is missing or of the wrong kind" % key
-    bad = [k for k, v in model.items() if not torch.isfinite(v).all()]
-    if bad:
-        return "%d weight tensor(s) hold NaN or infinite values, e.g. %s" % (len(bad), bad[0])
-    return None
-
-
-def load_weights(module, weights, path, strict=True):
-    """module.load_state_dict(weights), weights that do not fit being a DataError naming the checkpoint."""
-    try:
-        module.load_state_dict(weights, strict=strict)
-    except RuntimeError as err:
-        lines = str(err).strip().splitlines()  # "Error(s) in loading state_dict for Agent:", then one line each
-        detail = textwrap.shorten(lines[1] if len(lines) > 1 else lines[0], 200, placeholder=" ...")
-        raise E.DataError("%s does not fit this config: %s" % (path, detail)) from None
-
-
-RETIRED = {"share_lookahead": True}  # the look-ahead policy is the model-free path's recurrent policy (Sec. 4.2)
-
-
-def config_from(ckpt, path="checkpoint"):
-    """The Config a checkpoint carries, each field checked for its name and type, then validated as the flags."""
-    types, config = field_types(), dict(ckpt["config"])
-    for k, v in RETIRED.items():  # a field of older checkpoints: accepted with the value now built in
-        if config.get(k, v) != v:
-            raise E.DataError("%s: its config has %s=%r, which this version no longer offers" % (path, k, config[k]))
-        config.pop(k, None)
-    for k, v in config.items():
-        kind = types.get(k)
-        if kind is None:
-            raise E.DataError("%s: its config has an unknown field %r" % (path, k))
-        ok = isinstance(v, (int, float)) if kind is float else isinstance(v, kind)
-        if not ok or (kind is not bool and isinstance(v, bool)):
-            raise E.DataError("%s: its config field %s is %r, not a%s %s" % (
-                path, k, v, "n" if kind is int else "", kind.__name__))
-    try:
-        return validate(Config(**config))
-    except E.DataError as err:
-        raise E.DataError("%s: its config is invalid: %s" % (path, err)) from None
-
-
-def rng_state(env, gen):
-    """The random states a run draws from: torch's (dropout, sampling), the data order's and the randomized teacher's."""
-    return {"torch": torch.get_rng_state(), "env": env.state_dict(), "numpy": gen.bit_generator.state}
-
-
-def set_rng_state(state, env, gen):
-    torch.set_rng_state(state["torch"])
-    env.load_state_dict(state["env"])
-    gen.bit_generator.state = state["numpy"]
-
-
-class Run:
-    """A run directory while one run owns it: its lock, log.jsonl (rows past a resumed checkpoint are dropped)
-    and a progress line."""
-
-    def __init__(self, out, lock, total, name, start, quiet=False):
-        self.path, self.lock, self.total, self.name, self.start, self.quiet = (
-            os.path.join(out, "log.jsonl"), lock, total, name, start, quiet)
-        rows = read_log(self.path, start) if start else []
-        E.atomic_save(self.path, lambda f: f.write("".join(rows).encode()))
-        self.t0 = time.time()
-
-    def log(self, row):
-        with open(self.path, "a") as f:
-            f.write(json.dumps(row) + "\n")
-
-    def progress(self, it, msg):
-        if self.quiet:
-            return
-        rate = (it - self.start) / max(time.time() - self.t0, 1e-9)
-        eta = (self.total - it) / rate if rate > 0 else 0
-        E.progress("\r[%s] %d/%d  %.2f it/s  ETA %dm%02ds  %s   "
-                   % (self.name, it, self.total, rate, eta // 60, eta % 60, msg))
-
-    def done(self):
-        if not self.quiet:
-            E.progress("\n")
-        self.lock.close()  # the directory is free for the next run
-
-
-def read_log(path, start):
-    """The lines of log.jsonl up to iteration start. A torn last line (a run killed while writing it, so past
-    its last checkpoint) is dropped; any other line that is not a row is a DataError."""
-    if not os.path.isfile(path):
-        return []
-    E.check_size(path, E.MAX_JSON_BYTES)
-    with open(path, errors="replace") as f:
-        lines = [x for x in f.read().splitlines() if x.strip()]
-    rows = []
-    for k, line in enumerate(lines):
-        try:
-            row = json.loads(line)
-        except ValueError:
-            row = None
-        if not (isinstance(row, dict) and isinstance(row.get("iteration"), int)):
-            if k == len(lines) - 1:
-                break
-            raise E.DataError("%s, line %d, is not a row of the log; repair or remove it to resume" % (path, k + 1))
-        if row["iteration"] <= start:
-            rows.append(line + "\n")
-    return rows
-
-
-def lock_run_dir(out):
-    """Create the run directory and lock it for this run: fcntl.flock on out/.lock, which the OS releases when
-    the process ends, killed or not. A second run into the same directory is refused. Returns the held lock."""
-    try:
-        os.makedirs(out, exist_ok=True)
-        lock = open(os.path.join(out, ".lock"), "a+")
-    except OSError as err:
-        raise E.DataError("cannot write the run directory %s: %s" % (out, err.strerror or err)) from None
-    try:
-        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        lock.seek(0)
-        owner = lock.read().strip() or "?"
-        lock.close()
-        raise E.DataError("%s is in use by another run (process %s); wait for it to end, or choose a new --out"
-                          % (out, owner)) from None
-    lock.truncate(0)
-    lock.write("%d\n" % os.getpid())
-    lock.flush()
-    return lock
-
-
-def check_finite(it, terms, model):
-    """After the optimizer step, before anything is saved: a non-finite loss or weight stops the run, so that no
-    checkpoint ever holds one (those on disk are of earlier iterations, all finite)."""
-    if not all(math.isfinite(v) for v in terms.values()):
-        raise E.DataError("iteration %d: non-finite loss (%s); stopped before saving anything of it"
-                          % (it, ", ".join("%s=%s" % kv for kv in terms.items())))
-    if not torch.stack([torch.isfinite(p).all() for p in model.parameters()]).all():
-        bad = [n for n, p in model.named_parameters() if not torch.isfinite(p).all()]
-        raise E.DataError("iteration %d: the optimizer step left %d weight tensor(s) non-finite, e.g. %s (a learning "
-                          "rate or loss weight too large?); stopped before saving anything of it"
-                          % (it, len(bad), bad[0]))
-
-
-def setup_run(cfg, phase, out, resume, make, env, total, quiet):
-    """Seed, build, take the run directory (refused while another run owns it) and resume where asked:
-    (model, optimizer, gen, state, run)."""
-    torch.manual_seed(cfg.seed)
-    gen = np.random.default_rng(cfg.seed + 1)
-    model, opt = make()
-    last = os.path.join(out, "last.pt")
-    if resume and not os.path.isfile(last):
-        raise E.DataError("--resume: there is no %s to continue; start without --resume" % last)
-    lock = lock_run_dir(out)
-    try:
-        start, state = resume_run(cfg, phase, last, model, opt, env, gen) if resume else (0, {})
-        if not resume and os.path.exists(last):
-            raise E.DataError("%s exists; pass --resume to continue it, or choose a new --out" % last)
-        run = Run(out, lock, total, phase, start, quiet)
-    except BaseException:
-        lock.close()
-        raise
-    return model, opt, gen, state, run
-
-
-def resume_run(cfg, phase, last, model, opt, env, gen):
-    """Load last.pt into the model, optimizer and random states, if it is a run of this phase and config:
-    (start iteration, state)."""
-    ckpt = load_checkpoint(last)
-    if ckpt["phase"] != phase:
-        raise E.DataError("%s is of a --phase %s run; resume it with --phase %s, or choose a new --out"
-                          % (last, ckpt["phase"], ckpt["phase"]))
-    if ckpt["config"] != dataclasses.asdict(cfg):
-        raise E.DataError("%s was written with another config; resume with the same flags or a new --out" % last)
-    load_weights(model, ckpt["model"], last)
-    try:
-        opt.load_state_dict(ckpt["optimizer"])
-        set_rng_state(ckpt["rng"], env, gen)
-        return ckpt["iteration"], dict(ckpt["state"])
-    except (KeyError, TypeError, ValueError, RuntimeError):
-        raise E.DataError("%s holds no resumable state (optimizer, random states): not a last.pt" % last) from None
-
-
-def pick_device(cfg):
-    if cfg.device == "cuda" and not torch.cuda.is_available():
-        raise E.DataError("--device cuda: no CUDA device here; use --device auto or cpu")
-    return torch.device("cuda" if cfg.device in ("auto", "cuda") and torch.cuda.is_available() else "cpu")
-
-
-def save_run(out, name, phase, model, opt, cfg, it, env, gen, state, vocab, world):
-    """last.pt (resumable: optimizer, RNG states, data order) or best.pt (weights only)."""
-    ckpt = dict(phase=phase, model=model.state_dict(), config=dataclasses.asdict(cfg), iteration=it, vocab=vocab,
-                feature_dim=world.feature_dim, state=json.loads(json.dumps(state)))  # plain data only
-    if name == "last.pt":
-        ckpt.update(optimizer=opt.state_dict(), rng=rng_state(env, gen))
-    save_checkpoint(os.path.join(out, name), **ckpt)
-
-
-def load_splits(cfg, splits, vocab=None, log=None):
-    """One world over the scans of all splits: (world, {split: Episodes}, vocab)."""
-    data_dir = E.resolve_data_dir(cfg.data_dir or None)
-    tasks = {s: E.load_tasks(data_dir, s) for s in splits}
-    vocab = vocab or E.build_vocab(E.load_tasks(data_dir, "train"))
-    world = E.World(data_dir, {t["scan"] for ts in tasks.values() for t in ts}, cfg.features, log=log)
-    return world, {s: E.Episodes(world, ts, vocab) for s, ts in tasks.items()}, vocab
-
-
-def agent_from_checkpoint(ckpt, path="checkpoint"):
-    model = Agent(len(ckpt["vocab"]), ckpt["feature_dim"], config_from(ckpt, path), rpa=ckpt["phase"] == "rpa")
-    load_weights(model, ckpt["model"], path)
-    return model
-
-
-EXPORT_FORMAT = 2  # 2: the look-ahead module's weights under lookahead.*, no share_lookahead
-
-
-def export(ckpt, path):
-    """An .npz of every parameter under its state_dict key, plus __meta__: format, phase, config, vocabulary."""
-    meta = {"format": EXPORT_FORMAT, "phase": ckpt["phase"], "config": ckpt["config"], "vocab": ckpt["vocab"],
-            "feature_dim": ckpt["feature_dim"], "iteration": ckpt["iteration"]}
-    arrays = {k: v.detach().cpu().numpy() for k, v in ckpt["model"].items()}
-    arrays["__meta__"] = np.array(json.dumps(meta))
-    E.atomic_save(path, lambda f: np.savez(f, **arrays))
-    return len(arrays) - 1
-
-
-def bench(cfg, iters=5, log=None):
-    """Seconds per training iteration of xe, rl and rpa on one preset, measured side by side (interleaved,
-    median of `iters` after a warm-up), on train episodes and random weights, with where the time goes (the
-    language encoder, the simulator, the rest of the forward pass: the decoder steps, the backward pass, the
-    optimizer step); the iteration's matmul work in GFLOP and its float32 floor, the seconds that work takes
-    at this machine's matmul rate; and greedy evaluation of val_unseen per phase. The environment model is
-    untrained: speed does not depend on its weights."""
-    device = pick_device(cfg)
-    world, eps, vocab = load_splits(cfg, ["train", "val_unseen"], log=log)
-    env = E.R2RBatch(world, eps["train"], cfg.batch_size, seed=cfg.seed, max_steps=cfg.max_steps)
-    torch.manual_seed(cfg.seed)
-    models = {p: Agent(len(vocab), world.feature_dim, cfg, rpa=p == "rpa").to(device) for p in ("xe", "rl", "rpa")}
-    opts = {p: torch.optim.Adam([q for q in m.parameters() if q.requires_grad], lr=cfg.lr) for p, m in models.items()}
-    spent = {}
-
-    def timed(name, f):
-        def call(*a):
-            t0 = time.perf_counter()
-            out = f(*a)
-            spent[name] = spent.get(name, 0.0) + time.perf_counter() - t0
-            return out
-        return call
-
-    def iteration(phase, it):
-        model = models[phase]
-        model.train()
-        spent.clear()
-        t0 = time.perf_counter()
-        roll = rollout(model, env, env.reset(), cfg.feedback if phase == "xe" else "sample", device)
-        loss, _ = losses(cfg, roll, it, rl=phase != "xe")
-        t1 = time.perf_counter()
-        opts[phase].zero_grad()
-        loss.backward()
-        t2 = time.perf_counter()
-        opts[phase].step()
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-        t3 = time.perf_counter()
-        return [t3 - t0, spent["encoder"], spent["simulator"],
-                t1 - t0 - spent["encoder"] - spent["simulator"], t2 - t1, t3 - t2]
-
-    env.reset, env.step = timed("simulator", env.reset), timed("simulator", env.step)
-    for model in models.values():
-        model.encoder.forward = timed("encoder", model.encoder.forward)
-    times = {p: [] for p in models}
-    for it in range(iters + 1):
-        for phase in models:
-            t = iteration(phase, it)
-            if it > 0:  # the first round warms up
-                times[phase].append(t)
-    out = {}
-    for phase, t in times.items():
-        med = np.median(t, 0)
-        out["s_per_iter_%s" % phase] = float(med[0])
-        out.update({"%s_%s" % (phase, k): float(v) for k, v in zip(BENCH_PARTS, med[1:])})
-    out["rpa_over_rl"] = out["s_per_iter_rpa"] / out["s_per_iter_rl"]
-    # The float32 floor: one more iteration per phase with its matmuls counted, at this machine's best float32
-    # matmul rate (of the look-ahead's largest shape, (B J, 2H) x (2H, H), and a square 1024 one): an iteration
-    # cannot run faster than its floor.
-    out["matmul_gflop_per_s"] = max(matmul_rate(cfg.batch_size * cfg.J, 2 * cfg.hidden, cfg.hidden, device),
-                                    matmul_rate(1024, 1024, 1024, device))
-    for phase, model in models.items():
-        out["gflop_%s" % phase] = iteration_flops(lambda: iteration(phase, iters + 1), model.encoder.lstm) / 1e9
-        out["floor_s_%s" % phase] = out["gflop_%s" % phase] / out["matmul_gflop_per_s"]
-    out["rpa_over_rl_gflop"] = out["gflop_rpa"] / out["gflop_rl"]
-    for phase in ("rl", "rpa"):
-        t0 = time.perf_counter()
-        evaluate(models[phase], world, eps["val_unseen"], 100, device)
-        out["eval_val_unseen_s_%s" % phase] = time.perf_counter() - t0
-    return out
-
-
-def iteration_flops(step, lstm):
-    """Floating-point operations of the matmuls in step(): torch's FlopCounterMode counts mm, addmm and bmm
-    (nn.LSTMCell runs as those); the language encoder's nn.LSTM runs as one oneDNN / cuDNN kernel that it does
-    not see, so that is added here: 2 x 4 H (E + H) per row and time step forward, twice that backward."""
-    from torch.utils.flop_counter import FlopCounterMode
-    lstm_flops = []
-
-    def count(module, inputs, _):
-        rows, steps, e = inputs[0].shape
-        lstm_flops.append(3 * 2 * rows * steps * 4 * module.hidden_size * (e + module.hidden_size))
-
-    hook = lstm.register_forward_hook(count)
-    with FlopCounterMode(display=False) as counter:
-        step()
-    hook.remove()
-    return counter.get_total_flops() + sum(lstm_flops)
-
-
-def matmul_rate(m, k, n, device, seconds=0.5):
-    """GFLOP/s of float32 (m, k) x (k, n) matmuls on device, run for about `seconds` after a warm-up."""
-    a, b = torch.randn(m, k, device=device), torch.randn(k, n, device=device)
-    for _ in range(3):
-        a @ b
-    reps, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        for _ in range(10):
-            a @ b
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-        reps += 10
-    return 2 * m * k * n * reps / (time.perf_counter() - t0) / 1e9
-
-
-BENCH_PARTS = ("encoder", "simulator", "decoder_steps", "backward", "optimizer")
-
-
-# ----------------------------------------------------------------------------------------------------------
-# CLI: every Config field is a flag
-
-
-def field_docs():
-    """The one-line docstring under each Config field, for --help."""
-    tree = ast.parse(inspect.getsource(Config))
-    body, docs = tree.body[0].body, {}
-    for a, b in zip(body, body[1:]):
-        if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant):
-            docs[a.target.id] = b.value.value
-    return docs
-
-
-def parse_bool(s):
-    if s.lower() in ("1", "true", "yes", "0", "false", "no"):
-        return s.lower() in ("1", "true", "yes")
-    raise argparse.ArgumentTypeError("%r is not a boolean (true or false)" % s)
-
-
-def add_config_flags(p):
-    docs, types = field_docs(), field_types()
-    for f in dataclasses.fields(Config):
-        kind = parse_bool if types[f.name] is bool else types[f.name]
-        p.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=kind, default=None,
-                       help="%s (paper: %s)" % (docs.get(f.name, ""), f.default))
-
-
-def eval_outputs(args, path, split):
-    """The (results, metrics) files that `rpa.py eval` writes for one checkpoint and split (None: not written)."""
-    if args.out:
-        return args.out, None
-    if not args.out_dir:
-        return None, None
-    run, name = os.path.basename(os.path.dirname(os.path.abspath(path))), os.path.splitext(os.path.basename(path))[0]
-    stem = os.path.join(args.out_dir, "%s_%s_%s%s" % (run, name, split, ".shuffled" if args.shuffle_instructions else ""))
-    return stem + ".results.json", stem + ".metrics.json"
+    """The preset's Config with the given fields changed, checked as the flags are."""
+    return R.checked_config(Config, PRESETS, preset, overrides)
 
 
 def main(argv=None):
-    p = E.ArgParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = p.add_subparsers(dest="cmd", required=True, parser_class=E.ArgParser)
+    p = U.ArgParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="cmd", required=True, parser_class=U.ArgParser)
     t = sub.add_parser("train", help="train one phase", formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    t.add_argument("--phase", required=True, choices=["xe", "rl", "envmodel", "rpa"])
+    t.add_argument("--phase", required=True, choices=R.PHASES)
     t.add_argument("--preset", default="cpu", help="paper | cpu | smoke: sizes and budget (flags override); "
                    "cpu, as train.sh, unless you name another")
     t.add_argument("--out", required=True, help="run directory: log.jsonl, last.pt, best.pt")
@@ -1077,42 +601,20 @@ def main(argv=None):
     t.add_argument("--envmodel", help="rpa: the trained environment model checkpoint (kept frozen)")
     t.add_argument("--resume", action="store_true", help="continue the run in --out from its last.pt")
     t.add_argument("--quiet", action="store_true", help="no progress line")
-    add_config_flags(t)
+    R.add_config_flags(t, Config)
     e = sub.add_parser("eval", help="greedy evaluation of checkpoints; last line: the metrics JSON")
-    e.add_argument("ckpt", nargs="+", help="one or more xe / rl / rpa checkpoints")
-    e.add_argument("--split", default="val_unseen", help="one split, or several: val_seen,val_unseen")
-    where = e.add_mutually_exclusive_group()
-    where.add_argument("--out", help="one checkpoint and split: write the results JSON (official format) here")
-    where.add_argument("--out-dir", help="write <run>_<ckpt>_<split>.results.json and .metrics.json here")
-    e.add_argument("--batch", type=E.bounded(int, 1), default=100)
-    e.add_argument("--limit", type=E.bounded(int, 0), default=0,
-                   help="only the first N instructions of each split (0: all)")
-    e.add_argument("--shuffle-instructions", action="store_true",
-                   help="permute the instructions across episodes (seed 0): SR falls to random if the agent reads them;"
-                        " --out-dir files end in .shuffled.metrics.json")
-    e.add_argument("--data-dir", default="")
-    e.add_argument("--features", help="override the checkpoints' feature source (e.g. resnet:PATH elsewhere)")
-    e.add_argument("--device", default="auto")
+    R.add_eval_flags(e)
     b = sub.add_parser("bench", help="seconds per xe / rl / rpa iteration side by side, and val_unseen eval time")
-    b.add_argument("--preset", default="cpu")
-    b.add_argument("--iters", type=E.bounded(int, 1), default=5, help="timed iterations per phase (after one warm-up)")
-    b.add_argument("--traj-hidden", type=E.bounded(int, 1), help="trajectory encoder size (default: the preset's)")
-    b.add_argument("--device", default="auto")
-    b.add_argument("--data-dir", default="")
-    b.add_argument("--against", metavar="TREE", help="also time TREE's rpa.py bench (e.g. a git worktree of an older "
-                   "commit), alternating with this one in subprocesses, and print this / TREE per figure")
-    b.add_argument("--rounds", type=E.bounded(int, 1), default=2, help="--against: runs of each tree (medians)")
+    R.add_bench_flags(b)
     x = sub.add_parser("export", help="write a checkpoint's weights as .npz for infer_numpy.py")
     x.add_argument("ckpt")
     x.add_argument("out")
     args = p.parse_args(argv)
     try:
         if args.cmd == "train":
-            over = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config) if getattr(args, f.name) is not None}
-            cfg = make_config(args.preset, **over)
-            for name in ("log.jsonl", "last.pt", "best.pt"):
-                E.check_output(os.path.join(args.out, name), [args.init, args.envmodel])
-            world, eps, vocab = load_splits(cfg, ["train", "val_seen", "val_unseen"], log=E.progress)
+            cfg = make_config(args.preset, **R.config_overrides(args, Config))
+            R.check_train_args(args, cfg)
+            world, eps, vocab = R.load_splits(cfg, ["train", "val_seen", "val_unseen"], log=U.progress)
             val = {k: eps[k] for k in ("val_seen", "val_unseen")}
             if args.phase == "envmodel":
                 res = train_envmodel(cfg, world, eps["train"], val, vocab, args.out, args.resume, args.quiet)
@@ -1121,80 +623,34 @@ def main(argv=None):
                                    args.envmodel, args.resume, args.quiet)
             print(json.dumps(res))
         elif args.cmd == "eval":
-            splits = args.split.split(",")
-            if args.out and (len(args.ckpt) > 1 or len(splits) > 1):
-                raise E.DataError("--out takes one checkpoint and one split; use --out-dir for several")
-            seen = set()
-            for out in (o for c in args.ckpt for s in splits for o in eval_outputs(args, c, s) if o):
-                if os.path.abspath(out) in seen:
-                    raise E.DataError("two of the checkpoints would write %s (same run folder and name); evaluate them "
-                                      "into separate --out-dir" % out)
-                seen.add(os.path.abspath(out))
-                E.check_output(out, args.ckpt)
-            ckpts = [load_checkpoint(c, ("xe", "rl", "rpa")) for c in args.ckpt]
-            worlds, table, last = {}, {}, {}
-            for path, ckpt in zip(args.ckpt, ckpts):
-                model = agent_from_checkpoint(ckpt, path)
-                cfg = model.cfg
-                cfg.data_dir, cfg.device, cfg.features = args.data_dir, args.device, args.features or cfg.features
-                key = (cfg.features, tuple(ckpt["vocab"]))
-                if key not in worlds:  # one world per feature source and vocabulary
-                    worlds[key] = load_splits(cfg, splits, ckpt["vocab"], log=E.progress)
-                world, eps, _ = worlds[key]
-                if world.feature_dim != ckpt["feature_dim"]:
-                    raise E.DataError("%s has feature dimension %d; %s gives %d"
-                                      % (path, ckpt["feature_dim"], cfg.features, world.feature_dim))
-                device = pick_device(validate(cfg))
-                for split in splits:
-                    t0 = time.time()
-                    ep = eps[split].shuffled() if args.shuffle_instructions else eps[split]
-                    m, results = evaluate(model.to(device), world, ep, args.batch, device, args.limit)
-                    name = "%s %s" % (path, split)
-                    print("%s: %d episodes in %.1f s (%.0f episodes/s)" % (name, len(results), time.time() - t0,
-                                                                          len(results) / (time.time() - t0)))
-                    results_path, metrics_path = eval_outputs(args, path, split)
-                    if results_path:
-                        E.write_json(results_path, results)
-                    if metrics_path:
-                        E.write_json(metrics_path, m)
-                    table[name], last.setdefault(path, {})[split] = m, m
+            table, last = {}, {}
+            for path, ckpt, cfg, split, ep, world, outputs in R.eval_jobs(args, Config):
+                model = Agent(len(ckpt["vocab"]), ckpt["feature_dim"], cfg, rpa=ckpt["phase"] == "rpa")
+                R.load_weights(model, ckpt["model"], path)
+                device, t0 = R.pick_device(cfg), time.time()
+                m, results = evaluate(model.to(device), world, ep, args.batch, device, args.limit)
+                print("%s %s: %d episodes in %.1f s" % (path, split, len(results), time.time() - t0))
+                R.write_eval(outputs, results, m)
+                table["%s %s" % (path, split)] = last.setdefault(path, {})[split] = m
             print(E.metrics_table(table))
-            only = len(args.ckpt) == 1 and len(splits) == 1
-            print(json.dumps(table[name] if only else last))
-        elif args.cmd == "bench" and args.against:
-            flags = ["bench", "--preset", args.preset, "--iters", str(args.iters), "--device", args.device]
-            flags += ["--data-dir", args.data_dir] * bool(args.data_dir)
-            flags += ["--traj-hidden", str(args.traj_hidden)] * (args.traj_hidden is not None)
-            print(json.dumps(E.bench_against("rpa.py", flags, args.against, args.rounds)))
+            print(json.dumps(next(iter(table.values())) if len(table) == 1 else last))
         elif args.cmd == "bench":
-            over = {} if args.traj_hidden is None else {"traj_hidden": args.traj_hidden}
-            cfg = make_config(args.preset, device=args.device, data_dir=args.data_dir, **over)
-            res = bench(cfg, args.iters, log=E.progress)
-            print("%s preset on %s (%d torch threads): s/iteration xe %.3f, rl %.3f, rpa %.3f; rpa / rl = %.2fx; "
-                  "val_unseen eval %.1f s (rl), %.1f s (rpa)" % (
-                      args.preset, pick_device(cfg), torch.get_num_threads(), res["s_per_iter_xe"],
-                      res["s_per_iter_rl"], res["s_per_iter_rpa"], res["rpa_over_rl"], res["eval_val_unseen_s_rl"],
-                      res["eval_val_unseen_s_rpa"]))
-            print("| phase | s/iteration | %s | GFLOP | float32 floor (s) |\n|---|%s" % (
-                " | ".join(BENCH_PARTS), "---:|" * (len(BENCH_PARTS) + 3)))
-            for phase in ("xe", "rl", "rpa"):
-                print("| %s | %.3f | %s | %.2f | %.3f |" % (phase, res["s_per_iter_" + phase], " | ".join(
-                    "%.3f" % res["%s_%s" % (phase, k)] for k in BENCH_PARTS), res["gflop_" + phase],
-                    res["floor_s_" + phase]))
-            print("float32 floor: the iteration's matmul work at this machine's best float32 matmul rate, %.0f GFLOP/s; "
-                  "rpa / rl in GFLOP = %.2fx" % (res["matmul_gflop_per_s"], res["rpa_over_rl_gflop"]))
-            print(json.dumps(res))
+            import bench
+            bench.main(args)
         elif args.cmd == "export":
-            E.check_output(args.out, [args.ckpt])
-            ckpt = load_checkpoint(args.ckpt, ("xe", "rl", "rpa"))
-            agent_from_checkpoint(ckpt, args.ckpt)  # its weights fit today's model: keys and shapes
-            n = export(ckpt, args.out)
-            print(json.dumps({"out": args.out, "arrays": n, "phase": ckpt["phase"]}))
+            U.check_output(args.out, [args.ckpt])
+            ckpt = R.load_checkpoint(args.ckpt, Config, ("xe", "rl", "rpa"))
+            model = Agent(len(ckpt["vocab"]), ckpt["feature_dim"], R.config_from(ckpt, Config, args.ckpt),
+                          rpa=ckpt["phase"] == "rpa")
+            R.load_weights(model, ckpt["model"], args.ckpt)  # its weights fit today's model: keys and shapes
+            print(json.dumps({"out": args.out, "arrays": R.export(ckpt, args.out), "phase": ckpt["phase"]}))
         sys.stdout.flush()  # here, not at exit: a reader that has gone (| head) is answered by cli_exit
-    except (E.DataError, KeyboardInterrupt, BrokenPipeError) as err:
-        return E.cli_exit(err)
+    except (U.DataError, KeyboardInterrupt, BrokenPipeError) as err:
+        return U.cli_exit(err)
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    import rpa  # this file, imported as the module that runs.py and bench.py see (one Config class)
+
+    sys.exit(rpa.main())

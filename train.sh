@@ -5,25 +5,64 @@
 # Settings (environment): PRESET=paper|cpu|smoke  FEATURES=geometry|none|resnet:PATH  SEEDS="0 1 2" (or SEED=0)
 #                         DEVICE=auto|cpu|cuda  R2R_DATA=path/to/r2r  RUNS=runs
 #                         ABLATION="rewards predictor" (Table 2's rewards; RPA with the paper's action predictor), 1: both
-# Each seed runs into $RUNS/<preset>-<features>-s<seed>; with several seeds the report over them goes to
-# $RUNS/<preset>-<features>. A killed run resumes where it stopped when started again with the same settings.
+#                         EVAL_LIMIT=N: evaluate the first N instructions of each split (0: all; smoke: 200)
+#                         CONT_ITERS=N: iterations of RPA, its two controls and "RL, continued" (0: the preset's; cpu: 1000)
+# Every setting is checked before any work: a mistake is one line "error: ..." on stderr and exit 2.
+# Per seed: the baselines; XE; model-free RL from it; the environment model; RPA from model-free RL; two controls
+# of RPA from the same start for as many iterations (rpa_zeros: the imagined trajectories tau' replaced by zeros;
+# rpa_untrained: the environment model at its initial weights); "model-free RL, continued" from the same start;
+# teacher forcing; evaluation; NumPy inference of RPA; the report. Each seed runs into
+# $RUNS/<preset>-<features>-s<seed>; with several seeds the report over them goes to $RUNS/<preset>-<features>.
+# A failing stage stops train.sh with its exit status and leaves no .tmp file. Started again with the same
+# settings, train.sh skips every finished stage and resumes a killed one from its last checkpoint.
 set -euo pipefail
+set -f  # no file name expansion: SEEDS and ABLATION are split into words, never matched against files
 cd "$(dirname "$0")"
 
 # --- settings, checked before any work --------------------------------------------------------------------
-PRESET=${PRESET:-cpu}; FEATURES=${FEATURES:-geometry}; SEEDS=${SEEDS:-${SEED:-0}}; DEVICE=${DEVICE:-auto}
-ABLATION=${ABLATION:-0}
 die() { echo "error: $*" >&2; exit 2; }
+integer() { [[ "$1" =~ ^[0-9]{1,10}$ ]] && (( 10#$1 <= $2 )); }  # integer VALUE MAX: a decimal from 0 to MAX
+PRESET=${PRESET:-cpu}; FEATURES=${FEATURES:-geometry}; DEVICE=${DEVICE:-auto}; ABLATION=${ABLATION:-0}
+if [ -z "${SEEDS+set}" ] && [ -n "${SEED+set}" ]; then SEEDS_NAME=SEED; else SEEDS_NAME=SEEDS; fi
+SEEDS=${SEEDS-${SEED:-0}}; RUNS=${RUNS-runs}
+# Evaluation on the first EVAL_LIMIT instructions of each split (0: all); the smoke preset only checks the plumbing.
+EVAL_LIMIT=${EVAL_LIMIT:-$([ "$PRESET" = smoke ] && echo 200 || echo 0)}
+# RPA, its two controls and "model-free RL, continued" train this many iterations from the model-free RL model
+# (0: the preset's).
+CONT_ITERS=${CONT_ITERS:-$([ "$PRESET" = cpu ] && echo 1000 || echo 0)}
+
 case "$PRESET" in paper|cpu|smoke) ;; *) die "PRESET=$PRESET: choose paper, cpu or smoke";; esac
 case "$FEATURES" in
   geometry|none) FTAG=$FEATURES;;
-  resnet:?*) FTAG=resnet-$(basename "${FEATURES#resnet:}" | sed 's/\.[^.]*$//; s/[^A-Za-z0-9_-]/_/g');;
+  resnet:?*) tsv=${FEATURES#resnet:}
+    [ -f "$tsv" ] && [ -r "$tsv" ] || die "FEATURES=$FEATURES: $tsv is not a readable file"
+    FTAG=resnet-$(basename "$tsv" | sed 's/\.[^.]*$//; s/[^A-Za-z0-9_-]/_/g');;
   *) die "FEATURES=$FEATURES: choose geometry, none or resnet:PATH";;
 esac
 case "$DEVICE" in auto|cpu|cuda) ;; *) die "DEVICE=$DEVICE: choose auto, cpu or cuda";; esac
-for a in $ABLATION; do case "$a" in 0|1|rewards|predictor) ;; *) die "ABLATION=$ABLATION: choose from 0, 1, rewards, predictor";; esac; done
-for s in $SEEDS; do [[ "$s" =~ ^[0-9]{1,9}$ ]] || die "seed $s: seeds are integers from 0 to 999999999"; done
-[ -n "${SEEDS// /}" ] || die "SEEDS is empty"
+for a in $ABLATION; do
+  case "$a" in 0|1|rewards|predictor) ;; *) die "ABLATION=$ABLATION: choose from 0, 1, rewards, predictor";; esac
+done
+seeds=()
+for s in $SEEDS; do
+  integer "$s" 999999999 || die "$SEEDS_NAME=$SEEDS: seed $s is not an integer from 0 to 999999999"
+  [[ " ${seeds[*]} " != *" $((10#$s)) "* ]] || die "$SEEDS_NAME=$SEEDS: seed $((10#$s)) is named twice"
+  seeds+=("$((10#$s))")
+done
+[ ${#seeds[@]} -gt 0 ] || die "$SEEDS_NAME is empty: name one seed or more, e.g. SEEDS=\"0 1 2\""
+integer "$EVAL_LIMIT" 10000000 || die "EVAL_LIMIT=$EVAL_LIMIT: choose an integer from 0 to 10000000 (0: every instruction)"
+integer "$CONT_ITERS" 10000000 || die "CONT_ITERS=$CONT_ITERS: choose an integer from 0 to 10000000 (0: the preset's)"
+EVAL_LIMIT=$((10#$EVAL_LIMIT)); CONT_ITERS=$((10#$CONT_ITERS))
+if [ -n "${R2R_DATA:-}" ]; then
+  scans=$R2R_DATA/connectivity/scans.txt
+  [ -f "$scans" ] && [ -r "$scans" ] || die "R2R_DATA=$R2R_DATA: not a folder holding connectivity/scans.txt (unset it to download the data)"
+fi
+[ -n "${RUNS//[[:space:]]/}" ] || die "RUNS is empty: name the folder for the runs, e.g. RUNS=runs"
+runs_at=$(realpath -m -- "$RUNS"); data_at=$(realpath -m -- "${R2R_DATA:-data/r2r}")
+case "$runs_at/" in "$data_at"/*) die "RUNS=$RUNS lies in the R2R data folder $data_at: choose a folder outside it";; esac
+up=$runs_at; while [ ! -e "$up" ]; do up=$(dirname "$up"); done  # the nearest part that exists: the rest goes in it
+[ -d "$up" ] && [ -w "$up" ] && [ -x "$up" ] || die "RUNS=$RUNS: $up is not a folder this user can write"
+CONT=(); [ "$CONT_ITERS" = 0 ] || CONT=(--iters "$CONT_ITERS")
 
 # --- set-up: use the current Python when it has everything, else a .venv -----------------------------
 PY=${PYTHON:-python3}
@@ -41,9 +80,9 @@ if ! "$PY" -c "import numpy, scipy, torch, pytest, hypothesis, matplotlib" 2>/de
 fi
 
 # --- data ------------------------------------------------------------------------------------------------
-if [ -z "${R2R_DATA:-}" ]; then
-  if [ -f data/r2r/connectivity/scans.txt ]; then export R2R_DATA=data/r2r
-  else "$PY" env_r2r.py download --dest data/r2r && export R2R_DATA=data/r2r; fi
+if [ -z "${R2R_DATA:-}" ]; then  # (a failed download stops train.sh: not `download && export`, which set -e ignores)
+  [ -f data/r2r/connectivity/scans.txt ] || "$PY" env_r2r.py download --dest data/r2r
+  export R2R_DATA=data/r2r
 fi
 
 if [ "${1:-}" = "test" ]; then
@@ -51,30 +90,47 @@ if [ "${1:-}" = "test" ]; then
   exec "$PY" -m pytest -q tests "$@"
 fi
 
-# Evaluation on the first EVAL_LIMIT instructions of each split (0: all); the smoke preset only checks the plumbing.
-EVAL_LIMIT=${EVAL_LIMIT:-$([ "$PRESET" = smoke ] && echo 200 || echo 0)}
-# RPA and "model-free RL, continued" both train this many iterations from the model-free RL model (0: the preset's).
-CONT_ITERS=${CONT_ITERS:-$(case $PRESET in cpu) echo 1000;; *) echo 0;; esac)}
-CONT=(); [ "$CONT_ITERS" != 0 ] && CONT=(--iters "$CONT_ITERS")
 say() { echo "[$(date +%H:%M:%S)] $*" >&2; }
 
-# train NAME ARGS...: one phase into $RUN/NAME; done when NAME/done.json exists; resumes a killed run.
+# stage OUT CMD...: one step that writes the file OUT from the standard output of CMD; skipped when OUT exists.
+# CMD writes OUT.tmp, renamed to OUT once CMD has succeeded; a failing CMD stops train.sh with its exit status,
+# OUT.tmp removed. (Not `[ -f OUT ] || { CMD > OUT.tmp && mv ...; }`: set -e is off inside such a list.)
+stage() {
+  local out=$1 rc=0; shift
+  [ -f "$out" ] && return
+  "$@" > "$out.tmp" || rc=$?
+  if [ $rc != 0 ]; then rm -f -- "$out.tmp"; say "stopped: ${out#"$RUN/"} failed with exit status $rc"; exit $rc; fi
+  mv -- "$out.tmp" "$out"
+}
+
+last_line() { "$@" | tail -n 1; }  # last_line CMD...: the last line of CMD's output (its metrics); CMD's status
+
+# train NAME ARGS...: one phase into $RUN/NAME, a stage whose file is NAME/done.json; resumes a killed run.
 train() {
   local name=$1; shift
-  local dir=$RUN/$name
-  if [ -f "$dir/done.json" ]; then say "$name: done, skipped"; return; fi
-  local resume=(); [ -f "$dir/last.pt" ] && resume=(--resume)
+  if [ -f "$RUN/$name/done.json" ]; then say "$name: done, skipped"; return; fi
   say "$name: training ($*)"
-  local t0; t0=$(date +%s)
-  "$PY" rpa.py train "${COMMON[@]}" --out "$dir" "${resume[@]}" "$@" > "$dir.out.tmp" || { rm -f "$dir.out.tmp"; exit 1; }
-  local prev=0; [ -f "$dir/wall_s" ] && prev=$(cat "$dir/wall_s")
-  echo $(( prev + $(date +%s) - t0 )) > "$dir/wall_s"
-  "$PY" -c "import json,sys; json.dump({'seconds': int(open(sys.argv[1]+'/wall_s').read()), 'final': json.loads(open(sys.argv[2]).read().splitlines()[-1])}, open(sys.argv[1]+'/done.json.tmp','w'))" "$dir" "$dir.out.tmp"
-  mv "$dir/done.json.tmp" "$dir/done.json"; rm -f "$dir.out.tmp"
+  mkdir -p "$RUN/$name"
+  stage "$RUN/$name/done.json" run_phase "$RUN/$name" "$@"
+}
+
+# run_phase DIR ARGS...: `rpa.py train` into DIR, with --resume when DIR/last.pt exists (a killed run); prints
+# done.json: the seconds it took, summed over the runs that resumed it, and its last log row.
+run_phase() {
+  local dir=$1; shift
+  local resume=() t0 final prev=0
+  [ ! -f "$dir/last.pt" ] || resume=(--resume)
+  t0=$(date +%s)
+  final=$("$PY" rpa.py train "${COMMON[@]}" --out "$dir" "${resume[@]}" "$@" | tail -n 1) || return
+  [ ! -f "$dir/wall_s" ] || prev=$(cat "$dir/wall_s")
+  echo $(( prev + $(date +%s) - t0 )) > "$dir/wall_s" || return
+  "$PY" -c 'import json, sys; print(json.dumps({"seconds": int(sys.argv[1]), "final": json.loads(sys.argv[2])}))' \
+    "$(cat "$dir/wall_s")" "$final"
 }
 
 # evaluate NAME...: greedy val_seen / val_unseen metrics of each run's best and last checkpoints, in one
-# process; then the last checkpoints again with the instructions shuffled across episodes.
+# process; then the last checkpoints again with the instructions shuffled across episodes. rpa.py eval writes
+# each metrics file through a temporary file itself.
 evaluate() {
   local todo=() shuf=() name which
   for name in "$@"; do
@@ -85,42 +141,45 @@ evaluate() {
   done
   mkdir -p "$RUN/eval"
   local ev=("$PY" rpa.py eval --split val_seen,val_unseen --limit "$EVAL_LIMIT" --device "$DEVICE" --out-dir "$RUN/eval")
-  [ ${#todo[@]} -eq 0 ] || "${ev[@]}" "${todo[@]}" > "$RUN/eval/log.txt"
-  [ ${#shuf[@]} -eq 0 ] || "${ev[@]}" --shuffle-instructions "${shuf[@]}" > "$RUN/eval/log_shuffled.txt"
+  if [ ${#todo[@]} -gt 0 ]; then "${ev[@]}" "${todo[@]}" > "$RUN/eval/log.txt"; fi
+  if [ ${#shuf[@]} -gt 0 ]; then "${ev[@]}" --shuffle-instructions "${shuf[@]}" > "$RUN/eval/log_shuffled.txt"; fi
 }
 
 # pipeline SEED: every stage of one seed into $RUN.
 pipeline() {
-  RUN=${RUNS:-runs}/$PRESET-$FTAG-s$1
+  RUN=$RUNS/$PRESET-$FTAG-s$1
   COMMON=(--preset "$PRESET" --features "$FEATURES" --seed "$1" --device "$DEVICE")
   mkdir -p "$RUN"
   local t_seed; t_seed=$(date +%s)
   say "seed $1 into $RUN: baselines (shortest, random, stop) on val_seen and val_unseen"
-  local split agent out
+  local split agent
   for split in val_seen val_unseen; do
     for agent in shortest random stop; do
-      out=$RUN/baseline_${agent}_$split.json
-      [ -f "$out" ] || { "$PY" env_r2r.py eval --agent "$agent" --split "$split" --seed "$1" | tail -n 1 > "$out.tmp" && mv "$out.tmp" "$out"; }
+      stage "$RUN/baseline_${agent}_$split.json" last_line "$PY" env_r2r.py eval --agent "$agent" --split "$split" --seed "$1"
     done
   done
 
   # The paper's chain (Sec. 4.2): XE (student forcing), then model-free RL from it, then RPA from that
-  # model-free policy, each with w_SL restarting at 1. "Model-free RL, continued" trains the same model-free
-  # policy for as many further iterations as RPA, so that RPA is compared with more training of its start.
-  # Each link starts from the previous phase's last checkpoint: no choice made on a validation split.
+  # model-free policy, each with w_SL restarting at 1. Each link starts from the previous phase's last
+  # checkpoint: no choice made on a validation split. Three controls start where RPA starts and train as many
+  # iterations with the same reward: RPA with its imagined trajectories tau' replaced by zeros (the same agent,
+  # predictor and training, only the model-based input removed), RPA with an untrained environment model, and
+  # "model-free RL, continued" (more training of RPA's start).
+  local rpa=(--phase rpa --reward discounted_success --init "$RUN/rl/last.pt")
   train xe_sample --phase xe --feedback sample
   train rl --phase rl --reward discounted_success --init "$RUN/xe_sample/last.pt"
   train envmodel --phase envmodel
-  train rpa --phase rpa --reward discounted_success --init "$RUN/rl/last.pt" --envmodel "$RUN/envmodel/last.pt" "${CONT[@]}"
+  train rpa "${rpa[@]}" --envmodel "$RUN/envmodel/last.pt" "${CONT[@]}"
+  train rpa_zeros "${rpa[@]}" --imagination zeros --envmodel "$RUN/envmodel/last.pt" "${CONT[@]}"
+  train rpa_untrained "${rpa[@]}" --imagination untrained "${CONT[@]}"
   train rl_cont --phase rl --reward discounted_success --init "$RUN/rl/last.pt" "${CONT[@]}"
   train xe_teacher --phase xe --feedback teacher
-  local names=(xe_teacher xe_sample rl rl_cont rpa) r
+  local names=(xe_teacher xe_sample rl rl_cont rpa rpa_zeros rpa_untrained) r
   if [[ " $ABLATION " =~ " "(1|rewards)" " ]]; then  # Table 2: the other three rewards, from the same XE model
     for r in global success discounted; do train "rl_$r" --phase rl --reward "$r" --init "$RUN/xe_sample/last.pt"; names+=("rl_$r"); done
   fi
   if [[ " $ABLATION " =~ " "(1|predictor)" " ]]; then  # RPA with the paper's stand-alone action predictor
-    train rpa_plain --phase rpa --reward discounted_success --init "$RUN/rl/last.pt" --envmodel "$RUN/envmodel/last.pt" \
-      --predictor-residual false "${CONT[@]}"
+    train rpa_plain "${rpa[@]}" --envmodel "$RUN/envmodel/last.pt" --predictor-residual false "${CONT[@]}"
     names+=(rpa_plain)
   fi
   say "evaluation of ${names[*]} (best and last checkpoints; last with shuffled instructions)"
@@ -129,11 +188,8 @@ pipeline() {
   say "NumPy inference of the RPA model (must equal PyTorch)"
   "$PY" rpa.py export "$RUN/rpa/best.pt" "$RUN/rpa/best.npz" > /dev/null
   for split in val_seen val_unseen; do
-    out=$RUN/eval/numpy_rpa_best_$split.metrics.json
-    if [ ! -f "$out" ]; then
-      "$PY" infer_numpy.py "$RUN/rpa/best.npz" --split "$split" --limit "$EVAL_LIMIT" --out "$RUN/eval/numpy_rpa_best_$split.results.json" > "$out.log"
-      tail -n 1 "$out.log" > "$out.tmp" && mv "$out.tmp" "$out"
-    fi
+    stage "$RUN/eval/numpy_rpa_best_$split.metrics.json" last_line "$PY" infer_numpy.py "$RUN/rpa/best.npz" \
+      --split "$split" --limit "$EVAL_LIMIT" --out "$RUN/eval/numpy_rpa_best_$split.results.json"
   done
   say "report of seed $1"
   "$PY" report.py "$RUN" --wall "$(( $(date +%s) - t_seed ))"
@@ -141,9 +197,8 @@ pipeline() {
 }
 
 dirs=()
-for seed in $SEEDS; do pipeline "$seed"; dirs+=("$RUN"); done
+for seed in "${seeds[@]}"; do pipeline "$seed"; dirs+=("$RUN"); done
 if [ ${#dirs[@]} -gt 1 ]; then
-  out=${RUNS:-runs}/$PRESET-$FTAG
-  "$PY" report.py "${dirs[@]}" --out "$out"
-  say "done: $out/results.md (mean and standard deviation over seeds $SEEDS)"
+  "$PY" report.py "${dirs[@]}" --out "$RUNS/$PRESET-$FTAG"
+  say "done: $RUNS/$PRESET-$FTAG/results.md (mean and standard deviation over seeds ${seeds[*]})"
 fi

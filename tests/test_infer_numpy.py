@@ -1,10 +1,12 @@
 """Tests of infer_numpy.py: the NumPy agent against rpa.py's PyTorch agent on the same exported weights.
 
-Random weights of the smoke preset, for the model-free agent and RPA (also with the cpu preset's residual
-environment model and action predictor, and with other J and M): per-step logits agree to 1e-4 and the
-greedy actions and trajectories are identical, on the synthetic episodes of conftest.py and on 200 real
-val_unseen episodes; the CLI without torch equals rpa.evaluate; then every refusal of the loader.
+On the smoke preset, for xe, rl, RPA (with the cpu preset's residual environment model and action predictor),
+RPA as the paper (no residuals) and RPA with imagination zeros, with random weights and with weights trained for
+a few iterations by rpa.py's own phases: per-step logits allclose (rtol = atol = 1e-5, float32) and identical greedy
+actions and trajectories, on the synthetic episodes of conftest.py and (random weights) on 200 real val_unseen
+episodes; other J and M; the CLI without torch equals rpa.evaluate; then every refusal of the loader.
 """
+import dataclasses
 import io
 import json
 import os
@@ -21,14 +23,20 @@ import torch
 import bench_infer
 import conftest
 import env_r2r as E
+import export_format as X
 import infer_numpy as N
 import rpa
+import runs
+import util as U
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-# name: (phase, seed). The seeds give agents that take several different actions and stop some episodes
-# early on the real episodes (test_parity_real checks that, so the test cannot go weak).
-VARIANTS = {"model_free": ("rl", 0), "rpa": ("rpa", 2), "rpa_residual": ("rpa", 2)}  # + the cpu preset's residuals
-RESIDUAL = dict(env_residual=True, predictor_residual=True)
+RESIDUAL = dict(env_residual=True, predictor_residual=True)  # the cpu preset's deviations
+# name: (phase, config overrides, seed of the random weights). The seeds give random agents that take several
+# different actions and stop some episodes early on the real episodes (test_parity_real checks that).
+VARIANTS = {"xe": ("xe", {}, 0), "rl": ("rl", {}, 0), "rpa": ("rpa", RESIDUAL, 2),
+            "rpa_paper": ("rpa", dict(env_residual=False, predictor_residual=False), 2),
+            "rpa_zeros": ("rpa", dict(RESIDUAL, imagination="zeros"), 2)}
+TOL = dict(rtol=1e-5, atol=1e-5)
 # python -c NO_TORCH SCRIPT ARGS...: runs SCRIPT with `import torch` failing
 NO_TORCH = ("import sys, runpy; sys.modules['torch'] = None; sys.argv = sys.argv[1:]; "
             "runpy.run_path(sys.argv[0], run_name='__main__')")
@@ -38,10 +46,10 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def make(variant, vocab, feature_dim, path):
-    """(torch model, NumPy params, meta) of one variant, through rpa.export."""
-    phase, seed = VARIANTS[variant]
+    """(torch model, NumPy params, meta) of one variant with random weights, through runs.export."""
+    phase, overrides, seed = VARIANTS[variant]
     model, ckpt = bench_infer.random_agent(vocab, feature_dim, "smoke", phase, seed, spread=3.0, stop_bias=1.0,
-                                           **(RESIDUAL if variant == "rpa_residual" else {}))
+                                           **overrides)
     params, meta = bench_infer.exported(ckpt, str(path))
     return model, params, meta
 
@@ -52,6 +60,38 @@ def synth(tmp_path_factory):
     vocab = E.build_vocab(E.load_tasks(d, "train"))
     world, episodes, _ = E.load(d, "val_seen,val_unseen", vocab=vocab)
     return d, world, episodes, vocab
+
+
+@pytest.fixture(scope="module")
+def trained(synth, tmp_path_factory):
+    """{variant: (torch model, params, meta)} of agents trained by rpa.py's phases for the smoke preset's 4
+    iterations on the synthetic train split: xe, rl from it, environment models (with and without env_residual),
+    then each RPA variant from rl and its environment model. Their world is the synthetic val splits'."""
+    d, world, episodes, vocab = synth
+    out = tmp_path_factory.mktemp("runs")
+    cfg = lambda **kw: rpa.make_config("smoke", data_dir=d, **kw)  # noqa: E731
+    w, eps, _ = runs.load_splits(cfg(), ["train", "val_seen", "val_unseen"], vocab)
+    val = {k: eps[k] for k in ("val_seen", "val_unseen")}
+    path = lambda name: str(out / name / "last.pt")  # noqa: E731
+    rpa.train_policy(cfg(), "xe", w, eps["train"], val, vocab, str(out / "xe"), quiet=True)
+    rpa.train_policy(cfg(), "rl", w, eps["train"], val, vocab, str(out / "rl"), init=path("xe"), quiet=True)
+    for residual in (False, True):
+        rpa.train_envmodel(cfg(env_residual=residual), w, eps["train"], val, vocab, str(out / ("env%d" % residual)),
+                           quiet=True)
+    models = {}
+    for variant, (phase, overrides, _) in VARIANTS.items():
+        if phase == "rpa":
+            c = cfg(**overrides)
+            rpa.train_policy(c, "rpa", w, eps["train"], val, vocab, str(out / variant), init=path("rl"),
+                             envmodel=path("env%d" % c.env_residual), quiet=True)
+        ckpt = runs.load_checkpoint(path(variant), rpa.Config, ("xe", "rl", "rpa"), vocab, world.feature_dim)
+        model = rpa.Agent(len(ckpt["vocab"]), ckpt["feature_dim"], runs.config_from(ckpt, rpa.Config),
+                          rpa=ckpt["phase"] == "rpa")
+        runs.load_weights(model, ckpt["model"], path(variant))
+        params, meta = bench_infer.exported(ckpt, str(out / (variant + ".npz")))
+        assert meta["iteration"] == 4 and meta["config"] == dataclasses.asdict(model.cfg)
+        models[variant] = model.eval(), params, meta
+    return models
 
 
 @pytest.fixture(scope="module")
@@ -69,7 +109,7 @@ def real(real_dir):
 def check_parity(pairs, summary):
     for lt, ln, at, an, active in pairs:  # (T, B, A), (T, B, A), (T, B), (T, B), (T, B)
         assert ln.dtype == np.float32 and lt.shape == ln.shape
-        np.testing.assert_allclose(ln[active], lt[active], rtol=0, atol=1e-4)  # NumPy computes running episodes only
+        np.testing.assert_allclose(ln[active], lt[active], **TOL)  # NumPy computes running episodes only
         np.testing.assert_array_equal(an, at)
     assert summary["same_actions"] == summary["episodes"] and summary["same_results"]
 
@@ -79,23 +119,23 @@ def check_parity(pairs, summary):
 
 
 def test_no_torch_in_the_import_chain():
-    code = "import sys, infer_numpy; print(sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'rpa')))"
-    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "[]"
+    code = "import sys, infer_numpy; assert 'torch' not in sys.modules, 'torch imported'; print(sorted(sys.modules))"
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert not [m for m in eval(out.stdout) if m.split(".")[0] in ("torch", "rpa", "runs")]
 
 
-def test_the_export_format_is_rpa_py_s():
-    assert N.EXPORT_FORMAT == rpa.EXPORT_FORMAT
+def test_the_export_format_is_one_number():
+    assert runs.EXPORT_FORMAT is X.EXPORT_FORMAT == 3
 
 
 @pytest.mark.parametrize("variant", VARIANTS)
 def test_the_layout_is_the_state_dict(variant, synth, tmp_path):
-    """The keys and shapes the loader asks of an export are exactly those of the torch model's state_dict."""
+    """The shapes the loader asks of an export are exactly those of the torch model's state_dict."""
     _, world, _, vocab = synth
-    model, _, meta = make(variant, vocab, world.feature_dim, tmp_path / "m.npz")
-    with np.load(tmp_path / "m.npz") as f:
-        arrays = {k: f[k] for k in f.files if k != "__meta__"}
-    assert N.layout(meta, arrays) == {k: tuple(v.shape) for k, v in model.state_dict().items()}
+    model, params, meta = make(variant, vocab, world.feature_dim, tmp_path / "m.npz")
+    assert X.shapes(meta["phase"], meta["config"], len(vocab), world.feature_dim) == \
+        {k: tuple(v.shape) for k, v in model.state_dict().items()}
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -103,7 +143,7 @@ def test_the_layout_is_the_state_dict(variant, synth, tmp_path):
 
 
 @pytest.mark.parametrize("variant", VARIANTS)
-def test_parity_synthetic(variant, synth, tmp_path):
+def test_parity_synthetic_random_weights(variant, synth, tmp_path):
     _, world, episodes, vocab = synth
     model, params, meta = make(variant, vocab, world.feature_dim, tmp_path / "m.npz")
     pairs, summary = bench_infer.compare(model, params, meta, world, episodes, batch_size=8)
@@ -111,18 +151,29 @@ def test_parity_synthetic(variant, synth, tmp_path):
     assert summary["same_metrics"] and summary["episodes"] == len(episodes) == 13
 
 
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_parity_synthetic_trained_weights(variant, synth, trained):
+    _, world, episodes, _ = synth
+    model, params, meta = trained[variant]
+    pairs, summary = bench_infer.compare(model, params, meta, world, episodes, batch_size=8)
+    check_parity(pairs, summary)
+    assert summary["same_metrics"] and summary["episodes"] == len(episodes) == 13
+    if meta["config"]["predictor_residual"]:  # training moved the predictor's last layer off its zero start
+        assert np.abs(params["predictor"]["fc3"]["weight"]).max() > 0
+
+
 @pytest.mark.parametrize("J, depth", [(3, 3), (2, 1)])
 def test_parity_other_look_ahead_sizes(J, depth, synth, tmp_path):
     """M = 3: the look-ahead policy steps twice in imagination, carrying its state; M = 1: not at all."""
     _, world, episodes, vocab = synth
     model, ckpt = bench_infer.random_agent(vocab, world.feature_dim, "smoke", "rpa", 1, spread=3.0, J=J, depth=depth,
-                                           traj_hidden=8)
+                                           traj_hidden=8, **RESIDUAL)
     params, meta = bench_infer.exported(ckpt, str(tmp_path / "m.npz"))
     assert meta["config"]["J"] == J and meta["config"]["depth"] == depth
     check_parity(*bench_infer.compare(model, params, meta, world, episodes, batch_size=8))
 
 
-@pytest.mark.parametrize("variant", VARIANTS)
+@pytest.mark.parametrize("variant", ["rl", "rpa", "rpa_paper", "rpa_zeros"])  # xe's random agent is rl's
 def test_parity_real(variant, real, tmp_path):
     world, episodes, vocab = real
     model, params, meta = make(variant, vocab, world.feature_dim, tmp_path / "m.npz")
@@ -137,9 +188,9 @@ def test_parity_real(variant, real, tmp_path):
 def test_float32_throughout(synth, tmp_path, monkeypatch):
     """No silent upcast to float64: every array that a layer function takes or returns in a rollout is float32."""
     _, world, episodes, vocab = synth
-    _, params, meta = make("rpa_residual", vocab, world.feature_dim, tmp_path / "m.npz")
+    _, params, meta = make("rpa", vocab, world.feature_dim, tmp_path / "m.npz")
     seen = set()
-    for name in ("linear", "lstm_cell", "sigmoid", "softmax", "attend", "environment_model", "predictor"):
+    for name in ("linear", "mlp", "lstm_cell", "sigmoid", "attend", "environment_model", "look_ahead", "act"):
         def spy(*args, _f=getattr(N, name), **kw):
             out = _f(*args, **kw)
             seen.update(x.dtype for x in (*args, *kw.values(), *(out if isinstance(out, tuple) else (out,)))
@@ -151,13 +202,14 @@ def test_float32_throughout(synth, tmp_path, monkeypatch):
     assert seen == {np.dtype(np.float32)} and logits.dtype == np.float32
 
 
-def test_cli_without_torch_equals_rpa_evaluate(synth, tmp_path):
+def test_cli_without_torch_equals_rpa_evaluate(synth, trained, tmp_path):
     d, world, _, vocab = synth
-    model, _, _ = make("rpa_residual", vocab, world.feature_dim, tmp_path / "m.npz")
+    model, _, meta = trained["rpa"]
     _, episodes, _ = E.load(d, "val_seen", vocab=vocab)
     metrics, results = rpa.evaluate(model, world, episodes, 100, torch.device("cpu"))
-    out = tmp_path / "results.json"
-    cli = subprocess.run([sys.executable, "-c", NO_TORCH, "infer_numpy.py", str(tmp_path / "m.npz"), "--split",
+    npz, out = tmp_path / "m.npz", tmp_path / "results.json"
+    runs.export({**meta, "model": model.state_dict()}, str(npz))
+    cli = subprocess.run([sys.executable, "-c", NO_TORCH, "infer_numpy.py", str(npz), "--split",
                           "val_seen", "--data-dir", d, "--out", str(out)], cwd=ROOT, capture_output=True, text=True)
     assert cli.returncode == 0, cli.stderr
     assert json.loads(cli.stdout.splitlines()[-1]) == metrics
@@ -168,7 +220,7 @@ def test_cli_without_torch_equals_rpa_evaluate(synth, tmp_path):
 def test_cli_limit_equals_rpa_eval_limit(synth, tmp_path):
     """--limit N: the first N instructions, as `rpa.py eval --limit N` (train.sh passes both the same EVAL_LIMIT)."""
     d, world, _, vocab = synth
-    model, _, _ = make("model_free", vocab, world.feature_dim, tmp_path / "m.npz")
+    model, _, _ = make("rl", vocab, world.feature_dim, tmp_path / "m.npz")
     _, episodes, _ = E.load(d, "val_seen", vocab=vocab)
     metrics, results = rpa.evaluate(model, world, episodes, 100, torch.device("cpu"), limit=4)
     out = tmp_path / "results.json"
@@ -177,6 +229,11 @@ def test_cli_limit_equals_rpa_eval_limit(synth, tmp_path):
     assert cli.returncode == 0, cli.stderr
     assert len(results) == 4 and json.loads(out.read_text()) == results
     assert json.loads(cli.stdout.splitlines()[-1]) == metrics
+
+
+def test_bench_infer_help():
+    out = subprocess.run([sys.executable, os.path.join(ROOT, "bench_infer.py"), "--help"], capture_output=True, text=True)
+    assert out.returncode == 0 and "--parity" in out.stdout and "--ckpt" in out.stdout
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -208,30 +265,47 @@ def _cut(a, key):  # the last output of a layer: its weight's last row and its b
     a[key + ".weight"], a[key + ".bias"] = a[key + ".weight"][:-1], a[key + ".bias"][:-1]
 
 
+def _nan(a, key, value=np.nan):
+    a[key] = a[key].copy()
+    a[key].flat[0] = value
+
+
 LA = "lookahead.traj_encoder.weight_hh"
 BAD = {  # case: (edit, what the one line says)
-    "format": (lambda a, m: _set(m, "format", 1), "export format 1; this infer_numpy.py reads format 2"),
-    "no meta": (lambda a, m: a.pop("__meta__"), "no __meta__"),
-    "meta not JSON": (lambda a, m: _set(a, "__meta__", np.array("{")), "__meta__ is not a JSON string"),
-    "meta config": (lambda a, m: m["config"].pop("depth"), "__meta__ lacks or has a bad config.depth"),
-    "missing key": (lambda a, m: a.pop("predictor.4.bias"),
-                    "1 missing and 0 unexpected key(s) for a rpa model, e.g. predictor.4.bias"),
+    "format": (lambda a, m: _set(m, "format", 2), "export format 2; this infer_numpy.py reads format 3"),
+    "no meta": (lambda a, m: a.pop("__meta__"), "no __meta__ JSON, not an export of rpa.py"),
+    "meta not JSON": (lambda a, m: _set(a, "__meta__", np.array("{")), "no __meta__ JSON"),
+    "meta phase": (lambda a, m: _set(m, "phase", "envmodel"), "__meta__ lacks or has a bad phase"),
+    "meta vocab": (lambda a, m: _set(m, "vocab", [1, 2]), "__meta__ lacks or has a bad vocab"),
+    "meta config": (lambda a, m: _set(m, "config", [1]), "__meta__ lacks or has a bad config"),
+    "meta J": (lambda a, m: _set(m["config"], "J", 6), "__meta__ lacks or has a bad config"),
+    "meta imagination": (lambda a, m: _set(m["config"], "imagination", "dreams"), "__meta__ lacks or has a bad config"),
+    "meta size": (lambda a, m: _set(m["config"], "hidden", 1.5), "__meta__ lacks or has a bad config"),
+    "missing key": (lambda a, m: a.pop("predictor.fc3.bias"),
+                    "1 missing and 0 unexpected key(s) for a rpa model, e.g. predictor.fc3.bias"),
     "unexpected key": (lambda a, m: _set(a, "policy.extra", np.zeros(3, np.float32)),
                        "0 missing and 1 unexpected key(s) for a rpa model, e.g. policy.extra"),
     "look-ahead keys of a model-free phase": (lambda a, m: _set(m, "phase", "rl"),
                                               "0 missing and 23 unexpected key(s) for a rl model, e.g. lookahead."),
-    "keys of format 1": (lambda a, m: _rename(a, "lookahead.", ""),
-                         "17 missing and 17 unexpected key(s) for a rpa model, e.g. lookahead.env_model."),
+    "keys of format 2": (lambda a, m: _rename(a, "predictor.fc", "predictor."),
+                         "6 missing and 6 unexpected key(s) for a rpa model, e.g. predictor.fc1.bias"),
     "shape": (lambda a, m: _set(a, LA, a[LA][:, :-1]), LA + " is float32 (64, 15); "
-              "the arrays it joins, the vocabulary, feature_dim and J need float (64, 16)"),
-    "layers that do not chain": (lambda a, m: _cut(a, "predictor.2"), "predictor.4.weight is float32 (6, 256);"),
+              "its config, vocabulary and feature_dim need float (64, 16)"),
+    "layers that do not chain": (lambda a, m: _cut(a, "predictor.fc2"), "predictor.fc2.weight is float32 (255, 512);"),
     "a 1-D embedding": (lambda a, m: _set(a, "policy.action_embedding.weight", a["policy.action_embedding.weight"][0]),
                         "policy.action_embedding.weight is float32 (8,);"),
+    "a bias of one": (lambda a, m: _set(a, "policy.head.fc1.bias", a["policy.head.fc1.bias"][:1]),
+                      "policy.head.fc1.bias is float32 (1,);"),
     "vocabulary": (lambda a, m: m["vocab"].pop(), "encoder.embedding.weight is float32 ("),
-    "config J": (lambda a, m: _set(m["config"], "J", 3), "predictor.0.weight is float32 (512, 112);"),
-    "dtype": (lambda a, m: _set(a, "policy.head.2.bias", np.zeros(6, np.int64)),
-              "policy.head.2.bias is int64 (6,);"),
-    "object array": (lambda a, m: _set(a, "policy.head.2.bias", np.array([None] * 6, dtype=object)),
+    "config J": (lambda a, m: _set(m["config"], "J", 3), "predictor.fc1.weight is float32 (512, 112);"),
+    "dtype": (lambda a, m: _set(a, "policy.head.fc2.bias", np.zeros(6, np.int64)),
+              "policy.head.fc2.bias is int64 (6,);"),
+    "NaN weight": (lambda a, m: _nan(a, "policy.lstm.weight_hh"), "policy.lstm.weight_hh holds NaN or infinite values"),
+    "infinite bias": (lambda a, m: _nan(a, "predictor.fc3.bias", np.inf),
+                      "predictor.fc3.bias holds NaN or infinite values"),
+    "NaN in the environment model": (lambda a, m: _nan(a, "lookahead.env_model.transition.fc2.weight"),
+                                     "lookahead.env_model.transition.fc2.weight holds NaN or infinite values"),
+    "object array": (lambda a, m: _set(a, "policy.head.fc2.bias", np.array([None] * 6, dtype=object)),
                      "not an export of rpa.py (Object arrays cannot be loaded when allow_pickle=False)"),
 }
 
@@ -268,7 +342,7 @@ def refusals(good, tmp_path):
     data = tmp_path / "truncated.npz"
     data.write_bytes(good.read_bytes())
     with zipfile.ZipFile(data) as z:
-        info = z.getinfo("predictor.0.weight.npy")  # (512, 112): its headers come whole in the first 4 kB read
+        info = z.getinfo("predictor.fc1.weight.npy")  # (512, 112): its headers come whole in the first 4 kB read
     raw = bytearray(data.read_bytes())
     name_len, extra_len = struct.unpack("<HH", raw[info.header_offset + 26: info.header_offset + 30])
     raw[info.header_offset + 30 + name_len + extra_len + 100000] ^= 0xFF  # a weight's byte flipped: a bad CRC
@@ -278,19 +352,19 @@ def refusals(good, tmp_path):
 
 
 def test_refusals_in_process(good_export, tmp_path):
-    N.load(str(good_export))  # the unedited export loads
+    X.load(str(good_export))  # the unedited export loads
     for case, path, msg in refusals(good_export, tmp_path):
-        with pytest.raises(E.DataError) as err:
-            N.load(str(path))
+        with pytest.raises(U.DataError) as err:
+            X.load(str(path))
         assert msg in str(err.value), case
 
 
 def test_a_zip_bomb_is_refused_unread(tmp_path, monkeypatch):
     """An .npz whose zip directory claims more than any export (compressed zeros): refused before np.load."""
     np.savez_compressed(tmp_path / "bomb.npz", x=np.zeros(10 ** 6, np.float32))
-    monkeypatch.setattr(E, "MAX_MODEL_BYTES", 10 ** 5)  # the real limit, 4 GB, scaled down: the file is 1 kB
-    with pytest.raises(E.DataError, match="claims 0.0 GB of arrays, more than any file of this kind"):
-        N.load(str(tmp_path / "bomb.npz"))
+    monkeypatch.setattr(U, "MAX_MODEL_BYTES", 10 ** 5)  # the real limit, 4 GB, scaled down: the file is 1 kB
+    with pytest.raises(U.DataError, match="claims 0.0 GB of arrays, more than any file of this kind"):
+        X.load(str(tmp_path / "bomb.npz"))
 
 
 def test_refusals_from_the_cli(good_export, synth, tmp_path):

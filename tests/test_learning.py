@@ -14,7 +14,6 @@ import os
 import stat
 import subprocess
 import sys
-import textwrap
 
 import numpy as np
 import pytest
@@ -22,8 +21,10 @@ import torch
 
 import conftest
 import env_r2r as E
+import export_format as X
 import infer_numpy as N
 import rpa
+import runs as R
 
 ROOT = conftest.ROOT
 CPU = torch.device("cpu")
@@ -38,7 +39,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 def synth(tmp_path_factory):
     """The synthetic data of conftest.py, loaded as rpa.py loads it: (data_dir, world, episodes, vocab)."""
     d = conftest.write_synthetic(tmp_path_factory.mktemp("r2r"))
-    world, eps, vocab = rpa.load_splits(rpa.make_config("smoke", data_dir=d), ["train", "val_seen", "val_unseen"])
+    world, eps, vocab = R.load_splits(rpa.make_config("smoke", data_dir=d), ["train", "val_seen", "val_unseen"])
     return d, world, eps, vocab
 
 
@@ -188,7 +189,7 @@ def agent(vocab, cfg, rpa_=False, seed=0):
 def forward_loving(model):
     """The agent's last layer gets +50 on forward: it takes forward wherever it is allowed to."""
     with torch.no_grad():
-        last = model.predictor[4] if model.rpa and not model.cfg.predictor_residual else model.policy.head[2]
+        last = model.predictor.fc3 if model.rpa and not model.cfg.predictor_residual else model.policy.head.fc2
         last.bias[E.FORWARD] += 50.0
     return model
 
@@ -225,8 +226,8 @@ def test_forward_is_never_taken_where_it_is_not_available_in_numpy(synth, tmp_pa
         model = forward_loving(agent(vocab, cfg, kind == "rpa"))
         ckpt = dict(phase=kind, model=model.state_dict(), config=dataclasses.asdict(cfg), vocab=vocab,
                     feature_dim=E.GEOMETRY_DIM, iteration=0)
-        rpa.export(ckpt, str(tmp_path / (kind + ".npz")))
-        params, meta = N.load(str(tmp_path / (kind + ".npz")))
+        R.export(ckpt, str(tmp_path / (kind + ".npz")))
+        params, meta = X.load(str(tmp_path / (kind + ".npz")))
         env = E.R2RBatch(world, eps["val_seen"], 9, max_steps=cfg.max_steps)
         obs, seen = recorded(env, np.arange(len(eps["val_seen"])))
         logits, actions = N.rollout(params, meta["config"], env, obs)
@@ -249,7 +250,7 @@ def test_rollout_stop_handling_a_prev_and_the_teacher_mode(synth):
     model = agent(vocab, cfg).eval()
     fed = []
     step = model.policy.step
-    model.policy.step = lambda text, s, a_prev, h, m: fed.append(a_prev[:, 0].clone()) or step(text, s, a_prev, h, m)
+    model.policy.step = lambda words, mask, s, a_prev, h, m: fed.append(a_prev[:, 0].clone()) or step(words, mask, s, a_prev, h, m)
     env = E.R2RBatch(world, eps["val_seen"], 9, max_steps=cfg.max_steps)
     obs, seen = recorded(env, np.arange(9))
     with torch.no_grad():
@@ -278,7 +279,7 @@ def test_rollout_ends_at_max_steps_and_greedy_takes_the_argmax(synth):
         for name, p in model.named_parameters():  # spread out: default init acts nearly the same everywhere
             if name.endswith("weight"):
                 p.mul_(3.0)
-        model.policy.head[2].bias[E.STOP] -= 50.0  # never stops by itself
+        model.policy.head.fc2.bias[E.STOP] -= 50.0  # never stops by itself
         env = E.R2RBatch(world, eps["val_seen"], 9, max_steps=cfg.max_steps)
         roll = rpa.rollout(model, env, env.reset(np.arange(9)), "greedy", CPU)
     assert roll["actions"].shape == (3, 9) and (roll["active"] == 1).all() and env.ended.all()
@@ -294,8 +295,8 @@ def test_sample_mode_samples_and_greedy_does_not(synth):
     cfg = smoke(d, max_steps=8)
     model = agent(vocab, cfg).eval()
     with torch.no_grad():
-        model.policy.head[2].weight.zero_()
-        model.policy.head[2].bias.zero_()
+        model.policy.head.fc2.weight.zero_()
+        model.policy.head.fc2.bias.zero_()
     acts = {}
     for mode in ("sample", "greedy"):
         env = E.R2RBatch(world, eps["val_seen"], 9, max_steps=cfg.max_steps)
@@ -317,7 +318,7 @@ def test_the_policy_feature_drops_out_in_training_only(kind, synth):
     model = agent(vocab, cfg, kind == "rpa")
     if kind == "rpa":
         with torch.no_grad():
-            torch.nn.init.normal_(model.predictor[4].weight, std=0.5)
+            torch.nn.init.normal_(model.predictor.fc3.weight, std=0.5)
     model.encoder.drop.p = 0.0
     env = E.R2RBatch(world, eps["val_seen"], 9, max_steps=cfg.max_steps)
     logits = {}
@@ -328,31 +329,28 @@ def test_the_policy_feature_drops_out_in_training_only(kind, synth):
     assert not torch.equal(*logits["train"]) and torch.equal(*logits["eval"])
 
 
-def plain_encoder(enc, instr, lengths):
-    """LanguageEncoder.forward as the paper writes it: one LSTM over the whole padded batch."""
-    words = torch.tanh(enc.proj(enc.lstm(enc.drop(enc.embedding(instr)))[0]))
-    return words, words.transpose(1, 2).contiguous(), torch.arange(instr.shape[1])[None] < lengths[:, None]
-
-
 def test_length_sorted_encoder_equals_one_lstm_over_the_padded_batch():
-    """A speed change that claims the same computation: the encoder's LSTM over length-sorted chunks of the
-    batch gives the plain LSTM's word features and weight gradients, to float rounding. Planted bugs caught:
-    a chunk cut one word short; the rows of a chunk put back in the wrong order. (The sort only saves time.)"""
+    """The one speed-only form of rpa.py against its plain form (LanguageEncoder.fast off: one LSTM over the
+    padded batch): the same word features and weight gradients, to float rounding. Planted bugs caught: a
+    quarter cut one word short; the rows of a quarter put back in the wrong order."""
     torch.manual_seed(0)
     enc = rpa.LanguageEncoder(40, rpa.make_config("smoke")).eval()
     lengths = torch.tensor([7, 3, 9, 1, 9, 4, 6, 2, 8])
     instr = torch.randint(3, 40, (9, 9)) * (torch.arange(9)[None] < lengths[:, None])  # PAD (0) after the words
     weight = torch.randn(9, 9, enc.proj.out_features)
-    fast, slow = enc(instr, lengths), plain_encoder(enc, instr, lengths)
-    mask = slow[2]
-    assert torch.equal(fast[2], mask)
-    torch.testing.assert_close(fast[0][mask], slow[0][mask], rtol=1e-6, atol=1e-6)
-    grads = [torch.autograd.grad((out[0] * weight)[mask].sum(), list(enc.parameters())) for out in (fast, slow)]
-    for g_fast, g_slow in zip(*grads):
-        torch.testing.assert_close(g_fast, g_slow, rtol=1e-5, atol=1e-6)
+    outs = []
+    for fast in (True, False):
+        enc.fast = fast
+        outs.append(enc(instr, lengths))
+    (w_fast, m_fast), (w_plain, mask) = outs
+    assert torch.equal(m_fast, mask)
+    torch.testing.assert_close(w_fast[mask], w_plain[mask], rtol=1e-6, atol=1e-6)
+    grads = [torch.autograd.grad((w * weight)[mask].sum(), list(enc.parameters())) for w in (w_fast, w_plain)]
+    for g_fast, g_plain in zip(*grads):
+        torch.testing.assert_close(g_fast, g_plain, rtol=1e-5, atol=1e-6)
 
 
-def test_length_sorted_encoder_keeps_every_greedy_action(synth, monkeypatch):
+def test_length_sorted_encoder_keeps_every_greedy_action(synth):
     """Greedy rollouts of an RPA agent take the same actions with the length-sorted encoder and the plain one."""
     d, world, eps, vocab = synth
     torch.manual_seed(1)
@@ -366,96 +364,13 @@ def test_length_sorted_encoder_keeps_every_greedy_action(synth, monkeypatch):
     ep.instr_len = np.minimum(ep.instr_len, np.arange(n) % 7 * 3 + 1)  # instructions of 1 to 19 words
     ep.instr = ep.instr * (np.arange(ep.instr.shape[1])[None] < ep.instr_len[:, None])
     env = E.R2RBatch(world, ep, n)
+    rolls = []
     with torch.no_grad():
-        fast = rpa.rollout(model, env, env.reset(np.arange(n)), "greedy", CPU)
-        monkeypatch.setattr(model.encoder, "forward", lambda instr, lengths: plain_encoder(model.encoder, instr, lengths))
-        slow = rpa.rollout(model, env, env.reset(np.arange(n)), "greedy", CPU)
-    assert torch.equal(fast["actions"], slow["actions"]) and len(set(fast["actions"].flatten().tolist())) > 2
-    torch.testing.assert_close(fast["logits"], slow["logits"], rtol=1e-5, atol=1e-5)
-
-
-def plain_attend(h, text):
-    """Eqs. 4-5 left to autograd: rpa.Attention without its written-out backward."""
-    words, words_t, mask = text
-    e = torch.bmm(h, words_t).masked_fill(~mask[:, None, :], float("-inf"))
-    return torch.bmm(torch.softmax(e, -1), words)
-
-
-@pytest.mark.parametrize("K", [1, 3])
-def test_attention_backward_equals_autograds(K):
-    """rpa.Attention's written-out backward against autograd's (in float64, to 1e-10), and torch's gradcheck.
-    Planted bugs caught: the softmax's backward without its mean term; the gradient of w without the outer
-    product through e (de^T h); the stacked rows paired in the wrong order."""
-    torch.manual_seed(0)
-    B, L, H = 3, 4, 5
-    h = torch.randn(B, K, H, dtype=torch.float64, requires_grad=True)
-    words = torch.randn(B, L, H, dtype=torch.float64, requires_grad=True)
-    mask = torch.arange(L)[None] < torch.tensor([4, 2, 1])[:, None]  # (B, L): padding in two rows
-    weight = torch.randn(B, K, H, dtype=torch.float64)
-    grads = []
-    for attend in (rpa.attend, plain_attend):
-        c = attend(h, (words, words.transpose(1, 2).contiguous(), mask))
-        grads.append((c,) + torch.autograd.grad((c * weight).sum(), (h, words)))
-    for x, y in zip(*grads):
-        torch.testing.assert_close(x, y, rtol=1e-10, atol=1e-10)
-    assert grads[0][2][2, 1:].abs().sum() == 0 and grads[0][2][0].abs().min() > 0  # no gradient into padding
-    assert torch.autograd.gradcheck(lambda h, w: rpa.attend(h, (w, w.transpose(1, 2).contiguous(), mask)), (h, words))
-
-
-def plain_step(policy, text, s, a_prev, h, m):
-    """RecurrentPolicy.step the straightforward way: every row its own h, one nn.LSTMCell on [c_t; s_t; a_{t-1}]."""
-    B, K, F = s.shape
-    h, m = h.expand(B, K, -1), m.expand(B, K, -1)
-    c = plain_attend(h, text)
-    x = torch.cat([c, s, policy.action_embedding(a_prev)], -1)
-    h, m = policy.lstm(x.reshape(B * K, -1), (h.reshape(B * K, -1), m.reshape(B * K, -1)))
-    return torch.cat([h.view(B, K, -1), c], -1), h.view(B, K, -1), m.view(B, K, -1)
-
-
-def plain_env_model(env, s, a):
-    """EnvironmentModel.forward the straightforward way: f_proj on the concatenated [s; embed(a)]."""
-    z = env.drop(env.proj(torch.cat([s.expand(*a.shape, -1), env.action_embedding(a)], -1)))
-    return (s + env.transition(z) if env.residual else env.transition(z)), env.reward(z)[..., 0]
-
-
-def test_shared_first_step_equals_the_plain_modules(synth, monkeypatch):
-    """Speed changes that claim the same computation: the policy step with nn.LSTMCell's arithmetic written out
-    (c_t and W_hh h once where the J rollouts share h), the attention with its backward written out
-    (rpa.Attention) and f_proj by weight blocks (the action's share a table row, W_s s once per state) give the
-    plain nn.LSTMCell on [c; s; a], autograd's attention and f_proj on [s; embed(a)]: the same logits, greedy
-    actions and weight gradients (the language encoder's included), to float rounding. Planted bugs caught: the
-    LSTM's gates in the wrong order (i and f swapped); f_proj's action table indexed by another rollout's
-    action (a rolled by one); the attention's gradient of w without its outer product through e."""
-    d, world, eps, vocab = synth
-    torch.manual_seed(2)
-    cfg = dataclasses.replace(smoke(d), env_residual=True)
-    model = rpa.Agent(len(vocab), world.feature_dim, cfg, rpa=True).eval()
-    with torch.no_grad():
-        for name, p in model.named_parameters():  # spread out, so that the greedy actions vary
-            if name.endswith("weight"):
-                p.mul_(3.0)
-    env = E.R2RBatch(world, eps["train"], 8)
-    runs = []
-    for plain in (False, True):
-        with monkeypatch.context() as mp:
-            if plain:
-                mp.setattr(model.policy, "step", lambda *x: plain_step(model.policy, *x))
-                mp.setattr(model.lookahead.env_model, "forward", lambda s, a: plain_env_model(model.lookahead.env_model, s, a))
-            roll = rpa.rollout(model, env, env.reset(np.arange(8)), "greedy", CPU)
-            loss = torch.log_softmax(roll["logits"], -1).gather(-1, roll["teacher"][..., None]).sum()
-            params = [p for p in model.parameters() if p.requires_grad]
-            runs.append((roll, torch.autograd.grad(loss, params, allow_unused=True)))  # policy.head: imagination only
-    (fast, g_fast), (slow, g_slow) = runs
-    assert torch.equal(fast["actions"], slow["actions"]) and len(set(fast["actions"].flatten().tolist())) > 2
-    torch.testing.assert_close(fast["logits"], slow["logits"], rtol=1e-5, atol=1e-5)
-    assert sum(g is not None for g in g_fast) > 10
-    for a, b in zip(g_fast, g_slow):
-        assert (a is None) == (b is None)
-        if a is not None:
-            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4 * float(b.abs().max()))
-    s, a = torch.rand(4, 1, world.feature_dim), torch.randint(0, rpa.A, (4, 5))  # one state, five actions each
-    for x, y in zip(model.lookahead.env_model(s, a), plain_env_model(model.lookahead.env_model, s, a)):
-        torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-5)
+        for fast in (True, False):
+            model.encoder.fast = fast
+            rolls.append(rpa.rollout(model, env, env.reset(np.arange(n)), "greedy", CPU))
+    assert torch.equal(rolls[0]["actions"], rolls[1]["actions"]) and len(set(rolls[0]["actions"].flatten().tolist())) > 2
+    torch.testing.assert_close(rolls[0]["logits"], rolls[1]["logits"], rtol=1e-5, atol=1e-5)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -471,7 +386,7 @@ def test_look_ahead_carries_gradient_only_into_the_trajectory_encoder():
     model = rpa.Agent(30, 128, cfg, rpa=True).train()
     text = model.encoder(torch.randint(3, 30, (2, 5)), torch.tensor([5, 3]))
     text = tuple(x.detach() for x in text)
-    tau = model.lookahead(model.policy, text, torch.rand(2, 128), torch.randn(2, cfg.hidden), torch.randn(2, cfg.hidden))
+    tau = model.lookahead(model.policy, *text, torch.rand(2, 128), torch.randn(2, cfg.hidden), torch.randn(2, cfg.hidden))
     tau.sum().backward()
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.lookahead.traj_encoder.parameters())
     assert all(p.grad is None for p in model.policy.parameters())
@@ -512,7 +427,7 @@ def test_look_ahead_imagines_action_j_then_the_policy_s_greedy_actions():
     text = tuple(x.detach() for x in model.encoder(torch.randint(3, 30, (B, 5)), torch.tensor([5, 2])))
     s, h, m = torch.rand(B, F), torch.randn(B, cfg.hidden), torch.randn(B, cfg.hidden)
     with torch.no_grad():
-        tau = model.lookahead(model.policy, text, s, h, m)
+        tau = model.lookahead(model.policy, *text, s, h, m)
     assert tau.shape == (B, cfg.J * cfg.traj_hidden) and len(reads) == cfg.depth
     x = [r.view(B, cfg.J, F + 1) for r in reads]  # (B, J, F + 1) per imagined step
     a = torch.arange(cfg.J).expand(B, cfg.J)  # the first actions: 0 .. J-1
@@ -524,7 +439,7 @@ def test_look_ahead_imagines_action_j_then_the_policy_s_greedy_actions():
         torch.testing.assert_close(x[d][..., F], 100 + a.float())
         taken.append(a)
         with torch.no_grad():
-            feat, hj, mj = model.policy.step(text, s_j, a, hj, mj)
+            feat, hj, mj = model.policy.step(*text, s_j, a, hj, mj)
             a = model.policy.head(feat).argmax(-1)
     assert not torch.equal(taken[1], taken[2])  # the policy acts again at each imagined step
 
@@ -539,10 +454,10 @@ def test_environment_model_forward_and_losses_by_hand(residual):
     torch.manual_seed(0)
     em = rpa.EnvironmentModel(4, cfg).eval()
     with torch.no_grad():
-        em.transition[4].weight.zero_()
-        em.transition[4].bias.zero_()
-        em.reward[2].weight.zero_()
-        em.reward[2].bias.fill_(0.25)
+        em.transition.fc3.weight.zero_()
+        em.transition.fc3.bias.zero_()
+        em.reward.fc2.weight.zero_()
+        em.reward.fc2.bias.fill_(0.25)
     s = np.array([[0.0, 0.2, 0.4, 1.0], [1.0, 1.0, 0.0, 0.5]], dtype=np.float32)
     a = np.array([E.FORWARD, E.STOP])
     s_pred, r_pred = em(torch.as_tensor(s), torch.as_tensor(a))
@@ -564,7 +479,7 @@ def test_randomized_teacher_transitions(synth):
     d, world, eps, vocab = synth
     cfg = smoke(d, p_human=1.0, max_steps=20)
     env = E.R2RBatch(world, eps["val_seen"], 9, max_steps=cfg.max_steps)
-    S, A, S1, R = rpa.transitions(cfg, env, env.reset(np.arange(9)), np.random.default_rng(0))
+    S, A, S1, R = rpa.teacher_transitions(cfg, env, env.reset(np.arange(9)), np.random.default_rng(0))
     ref = E.R2RBatch(world, eps["val_seen"], 9, max_steps=cfg.max_steps)
     obs, rows = ref.reset(np.arange(9)), []
     while not obs["ended"].all():
@@ -579,13 +494,13 @@ def test_randomized_teacher_transitions(synth):
     np.testing.assert_allclose(R, np.array([r[3] for r in rows]))
     assert R.sum() == pytest.approx(env.world.distance(env.episodes.start[:9], env.episodes.goal[:9]).sum())
     big = E.R2RBatch(world, eps["train"], 64, max_steps=cfg.max_steps)
-    _, A0, _, _ = rpa.transitions(dataclasses.replace(cfg, p_human=0.0, max_steps=5), big, big.reset(),
+    _, A0, _, _ = rpa.teacher_transitions(dataclasses.replace(cfg, p_human=0.0, max_steps=5), big, big.reset(),
                                   np.random.default_rng(1))
     assert set(A0.tolist()) == set(range(E.N_ACTIONS))  # uniform over the six (A0 holds ~150 actions)
     # p_human = 0.5: a coin per episode, not one per step (then a whole step follows the teacher, or none of it)
     obs = big.reset()
     first = obs["teacher"].copy()
-    _, A5, _, _ = rpa.transitions(dataclasses.replace(cfg, p_human=0.5, max_steps=3), big, obs, np.random.default_rng(2))
+    _, A5, _, _ = rpa.teacher_transitions(dataclasses.replace(cfg, p_human=0.5, max_steps=3), big, obs, np.random.default_rng(2))
     assert 0.35 < (A5[:64] == first).mean() < 0.9  # about 0.5 + 0.5 / 6 of the 64 first actions
 
 
@@ -606,8 +521,8 @@ def test_rpa_training_trains_predictor_and_trajectory_encoder_not_the_environmen
     cfg = smoke(d, iters=3, batch_size=4, val_every=100, val_max=4, ckpt_every=100, predictor_residual=residual)
     assert cfg.env_dropout > 0
     em = rpa.EnvironmentModel(world.feature_dim, cfg)
-    rpa.save_checkpoint(str(tmp_path / "em.pt"), phase="envmodel", model=em.state_dict(), config=dataclasses.asdict(cfg),
-                        iteration=0, vocab=vocab, feature_dim=world.feature_dim, state={})
+    R.save_checkpoint(str(tmp_path / "em.pt"), phase="envmodel", model=em.state_dict(), config=dataclasses.asdict(cfg),
+                        iteration=0, vocab=vocab, feature_dim=world.feature_dim, notes={})
     made, modes, opts = {}, [], []
     make_agent, adam = rpa.make_agent, torch.optim.Adam
 
@@ -626,7 +541,7 @@ def test_rpa_training_trains_predictor_and_trajectory_encoder_not_the_environmen
     rpa.train_policy(cfg, "rpa", world, eps["train"], {"val_unseen": eps["val_unseen"]}, vocab, str(tmp_path / "rpa"),
                      envmodel=str(tmp_path / "em.pt"), quiet=True)
     model, init = made["model"], made["init"]
-    after = rpa.load_checkpoint(str(tmp_path / "rpa" / "last.pt"))["model"]
+    after = R.load_checkpoint(str(tmp_path / "rpa" / "last.pt"), rpa.Config)["model"]
     assert modes and not any(m or dm for m, dm in modes)  # every call of the environment model: eval, no dropout
     trained = {id(p) for g in opts[0].param_groups for p in g["params"]}
     names = {id(p): n for n, p in model.named_parameters()}
@@ -635,9 +550,57 @@ def test_rpa_training_trains_predictor_and_trajectory_encoder_not_the_environmen
     for k, v in init.items():
         if k.startswith("lookahead.env_model."):
             assert torch.equal(after[k], v), k
-        elif k.startswith(("predictor.", "lookahead.traj_encoder.", "policy.lstm.")) or (residual and k == "policy.head.2.weight"):
+        elif k.startswith(("predictor.", "lookahead.traj_encoder.", "policy.lstm.")) or (residual and k == "policy.head.fc2.weight"):
             assert not torch.equal(after[k], v), k  # every tensor of them learned
-    np.testing.assert_array_equal(after["lookahead.env_model.proj.0.weight"].numpy(), em.proj[0].weight.detach().numpy())
+    np.testing.assert_array_equal(after["lookahead.env_model.proj.weight"].numpy(), em.proj.weight.detach().numpy())
+
+
+def test_the_rl_term_of_rpa_reaches_the_action_predictor_and_the_trajectory_encoder(synth, monkeypatch):
+    """With w_SL = 0 the loss is the RL term alone: it equals the REINFORCE surrogate (Eq. 13, baseline b_t)
+    computed here from the rollout's final logits, those of the action predictor over both paths, and it
+    gives the predictor and the trajectory encoder non-zero gradients. Planted bug caught: Agent.act returning
+    the model-free head's logits in RPA (the predictor and the trajectory encoder get no gradient)."""
+    d, world, eps, vocab = synth
+    cfg = smoke(d, max_steps=10)  # predictor_residual false: the predictor's logits stand alone
+    model = agent(vocab, cfg, rpa_=True).train()
+    env = E.R2RBatch(world, eps["train"], 8, seed=0, max_steps=cfg.max_steps)
+    torch.manual_seed(3)
+    roll = rpa.rollout(model, env, env.reset(), "sample", CPU)
+    monkeypatch.setattr(rpa, "w_sl", lambda cfg, it: 0.0)
+    loss, terms = rpa.losses(cfg, roll, 0, rl=True)
+    active, logp = roll["active"], torch.log_softmax(roll["logits"].detach(), -1)  # (T, B), (T, B, A)
+    R = rpa.returns(cfg, roll["dist"], active)  # (T, B)
+    n = active.sum(1).clamp(min=1)  # (T,)
+    b = (R * active).sum(1, keepdim=True) / n[:, None]  # (T, 1)
+    hand = -sum(((logp[t].gather(-1, roll["actions"][t][:, None])[:, 0] * (R[t] - b[t]) * active[t]).sum() / n[t])
+                for t in range(len(active)))
+    assert terms["rl"] == pytest.approx(hand.item(), rel=1e-5) and loss.item() == pytest.approx(hand.item(), rel=1e-5)
+    loss.backward()
+    for part in (model.predictor, model.lookahead.traj_encoder):
+        assert sum(p.grad.abs().sum() for p in part.parameters()) > 0
+
+
+def test_the_control_without_imagination_feeds_zeros_as_tau_and_trains_what_rpa_trains(synth):
+    """--imagination zeros: the look-ahead never runs, the predictor reads tau' = 0 beside [h_t; c_t], and the
+    parameters that learn are RPA's (the trajectory encoder, which reads nothing, gets no gradient). Planted
+    bugs caught: the look-ahead still run; tau' left out of the predictor's input instead of zeroed."""
+    d, world, eps, vocab = synth
+    cfg = smoke(d, max_steps=10, imagination="zeros")
+    model, full = agent(vocab, cfg, rpa_=True).train(), agent(vocab, smoke(d, max_steps=10), rpa_=True)
+    assert [n for n, p in model.named_parameters() if p.requires_grad] == \
+        [n for n, p in full.named_parameters() if p.requires_grad]  # the same parameters learn as in RPA
+    seen = []
+    model.lookahead.register_forward_hook(lambda *a: seen.append("look-ahead ran"))
+    model.predictor.fc1.register_forward_pre_hook(lambda mod, x: seen.append(x[0].detach().clone()))
+    env = E.R2RBatch(world, eps["train"], 8, seed=0, max_steps=cfg.max_steps)
+    roll = rpa.rollout(model, env, env.reset(), "sample", CPU)
+    rpa.losses(cfg, roll, 0, rl=True)[0].backward()
+    assert seen and all(torch.is_tensor(x) for x in seen)  # the look-ahead never ran
+    tau_width = cfg.J * cfg.traj_hidden
+    assert all(x.shape[1] == tau_width + 2 * cfg.hidden and not x[:, :tau_width].any() and x[:, tau_width:].any()
+               for x in seen)
+    assert all(p.grad is None for p in model.lookahead.parameters())
+    assert all(p.grad is not None for p in model.predictor.parameters())
 
 
 def test_frozen_environment_model_stays_in_eval_mode_and_deterministic():
@@ -649,7 +612,7 @@ def test_frozen_environment_model_stays_in_eval_mode_and_deterministic():
     assert model.training and model.policy.training and model.predictor.training and model.lookahead.training
     assert not model.lookahead.env_model.training
     text = tuple(x.detach() for x in model.encoder(torch.randint(3, 30, (2, 5)), torch.tensor([5, 3])))
-    args = (model.policy, text, torch.rand(2, 128), torch.randn(2, cfg.hidden), torch.randn(2, cfg.hidden))
+    args = (model.policy, *text, torch.rand(2, 128), torch.randn(2, cfg.hidden), torch.randn(2, cfg.hidden))
     torch.testing.assert_close(model.lookahead(*args), model.lookahead(*args), rtol=0, atol=0)
     model.lookahead.env_model.train()  # what dropout would do: the two differ
     assert not torch.equal(model.lookahead(*args), model.lookahead(*args))
@@ -880,7 +843,7 @@ def test_cpu_preset_weight_decay_does_not_swamp_the_word_embedding(real_dir):
     the paper's 5e-4 gives about 0.3 (measured), which is why the cpu preset has none.
     Planted bug caught: weight_decay 5e-4 back in PRESETS["cpu"] (ratio 0.29)."""
     cfg = rpa.make_config("cpu", data_dir=real_dir, features="none")
-    world, eps, vocab = rpa.load_splits(cfg, ["train"])
+    world, eps, vocab = R.load_splits(cfg, ["train"])
     torch.manual_seed(0)
     model = rpa.Agent(len(vocab), world.feature_dim, cfg).train()
     env = E.R2RBatch(world, eps["train"], cfg.batch_size, max_steps=cfg.max_steps)
@@ -913,13 +876,13 @@ if args[:2] == ["rpa.py", "train"]:
         open({mark!r}, "w").close()
         sys.path.insert(0, os.getcwd())
         sys.argv = args
-        import rpa
-        save = rpa.save_checkpoint
+        import rpa, runs
+        save = runs.save_checkpoint
         def save_then_die(path, **ckpt):
             save(path, **ckpt)
             if path.endswith("last.pt") and ckpt["iteration"] >= 2:
                 os.kill(os.getpid(), signal.SIGKILL)
-        rpa.save_checkpoint = save_then_die
+        runs.save_checkpoint = save_then_die
         sys.exit(rpa.main(args[1:]))
 os.execv({python!r}, [{python!r}] + args)
 '''
@@ -941,7 +904,7 @@ def killed_and_resumed(tmp_path_factory, synth):
                                  text=True, timeout=900)
     first = run()
     rl = tmp / "runs" / "smoke-geometry-s0" / "rl"
-    state = {"rc": first.returncode, "iteration": rpa.load_checkpoint(str(rl / "last.pt"))["iteration"]
+    state = {"rc": first.returncode, "iteration": R.load_checkpoint(str(rl / "last.pt"), rpa.Config)["iteration"]
              if (rl / "last.pt").exists() else None, "done": (rl / "done.json").exists()}
     second = run()
     return {"env": env, "first": first, "first_state": state, "second": second, "run": rl.parent,
@@ -968,8 +931,8 @@ def test_train_sh_resumes_a_killed_stage(killed_and_resumed, tmp_path):
     p = subprocess.run([sys.executable, "rpa.py"] + args, cwd=ROOT, env=k["env"], capture_output=True, text=True,
                        timeout=300)
     assert p.returncode == 0, p.stderr[-2000:]
-    a = rpa.load_checkpoint(str(k["run"] / "rl" / "last.pt"))
-    b = rpa.load_checkpoint(str(tmp_path / "rl_whole" / "last.pt"))
+    a = R.load_checkpoint(str(k["run"] / "rl" / "last.pt"), rpa.Config)
+    b = R.load_checkpoint(str(tmp_path / "rl_whole" / "last.pt"), rpa.Config)
     assert a["iteration"] == b["iteration"] == 4 and a["model"].keys() == b["model"].keys()
     for key in a["model"]:
         assert torch.equal(a["model"][key], b["model"][key]), (key, float((a["model"][key] - b["model"][key]).abs().max()))

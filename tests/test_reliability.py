@@ -27,6 +27,8 @@ import conftest
 import env_r2r as E
 import infer_numpy as N
 import rpa
+import runs as R
+import util as U
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -76,16 +78,16 @@ def smoke(synth_dir, **kw):
 
 
 def same_checkpoint(a, b):
-    ca, cb = rpa.load_checkpoint(a), rpa.load_checkpoint(b)
+    ca, cb = R.load_checkpoint(a, rpa.Config), R.load_checkpoint(b, rpa.Config)
     assert ca["model"].keys() == cb["model"].keys()
     for k in ca["model"]:
         assert torch.equal(ca["model"][k], cb["model"][k]), k
-    assert ca["iteration"] == cb["iteration"] and ca["state"] == cb["state"]
+    assert ca["iteration"] == cb["iteration"] and ca["notes"] == cb["notes"]
     return ca
 
 
 def run_phase(cfg, phase, out, init=None, envmodel=None):
-    world, eps, vocab = rpa.load_splits(cfg, ["train", "val_seen", "val_unseen"])
+    world, eps, vocab = R.load_splits(cfg, ["train", "val_seen", "val_unseen"])
     val = {k: eps[k] for k in ("val_seen", "val_unseen")}
     if phase == "envmodel":
         return rpa.train_envmodel(cfg, world, eps["train"], val, vocab, out, quiet=True)
@@ -111,9 +113,9 @@ def test_every_phase_reruns_bit_identically(synth_dir, tmp_path):
 def test_another_seed_gives_another_run(synth_dir, tmp_path):
     run_phase(smoke(synth_dir, seed=0), "xe", str(tmp_path / "s0"))
     run_phase(smoke(synth_dir, seed=1), "xe", str(tmp_path / "s1"))
-    a = rpa.load_checkpoint(str(tmp_path / "s0" / "last.pt"))["model"]
-    b = rpa.load_checkpoint(str(tmp_path / "s1" / "last.pt"))["model"]
-    assert not torch.equal(a["policy.head.2.weight"], b["policy.head.2.weight"])
+    a = R.load_checkpoint(str(tmp_path / "s0" / "last.pt"), rpa.Config)["model"]
+    b = R.load_checkpoint(str(tmp_path / "s1" / "last.pt"), rpa.Config)["model"]
+    assert not torch.equal(a["policy.head.fc2.weight"], b["policy.head.fc2.weight"])
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -129,17 +131,17 @@ def test_resume_after_sigkill_ends_as_an_uninterrupted_run(synth_dir, tmp_path):
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     last, deadline = os.path.join(killed, "last.pt"), time.time() + 120
     while time.time() < deadline and proc.poll() is None:
-        if os.path.isfile(last) and rpa.load_checkpoint(last)["iteration"] >= 10:
+        if os.path.isfile(last) and R.load_checkpoint(last, rpa.Config)["iteration"] >= 10:
             break
         time.sleep(0.05)
     assert proc.poll() is None, "the run ended before it could be killed"
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
-    it = rpa.load_checkpoint(last)["iteration"]
+    it = R.load_checkpoint(last, rpa.Config)["iteration"]
     assert 10 <= it < 80
     p = cli(*flags, "--out", killed)  # without --resume: refused, nothing lost
     assert_one_line_error(p)
-    assert rpa.load_checkpoint(last)["iteration"] == it
+    assert R.load_checkpoint(last, rpa.Config)["iteration"] == it
     done = cli(*flags, "--out", killed, "--resume", check=0)
     whole = same_checkpoint(os.path.join(killed, "last.pt"), str(tmp_path / "whole" / "last.pt"))
     assert whole["iteration"] == 80
@@ -158,20 +160,20 @@ def test_a_truncated_checkpoint_is_refused_with_one_line(synth_dir, tmp_path):
     bad = tmp_path / "bad.pt"
     bad.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
     with pytest.raises(E.DataError, match="bad.pt"):
-        rpa.load_checkpoint(str(bad))
+        R.load_checkpoint(str(bad), rpa.Config)
     assert_one_line_error(cli("eval", str(bad), "--data-dir", synth_dir))
 
 
 def test_a_failed_write_keeps_the_previous_checkpoint(tmp_path):
     path = str(tmp_path / "last.pt")
-    rpa.save_checkpoint(path, phase="xe", model={"w": torch.ones(2)})
+    R.save_checkpoint(path, phase="xe", model={"w": torch.ones(2)})
 
     def boom(f):
         f.write(b"half")
         raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        E.atomic_save(path, boom)
+        U.atomic_save(path, boom)
     assert torch.equal(torch.load(path, weights_only=True)["model"]["w"], torch.ones(2))
     assert os.listdir(tmp_path) == ["last.pt"]  # no temp file left behind
 
@@ -187,7 +189,7 @@ def test_a_checkpoint_carrying_a_pickled_object_is_refused_not_executed(tmp_path
     path = str(tmp_path / "evil.pt")
     torch.save({"phase": "xe", "model": {}, "payload": Evil()}, path)
     with pytest.raises(E.DataError, match="cannot be loaded safely"):
-        rpa.load_checkpoint(path)
+        R.load_checkpoint(path, rpa.Config)
     assert not mark.exists()
 
 
@@ -202,9 +204,9 @@ def test_checkpoints_of_another_phase_vocabulary_or_feature_dimension_are_refuse
     p = cli(*base, "--phase", "rpa", "--init", xe, "--out", str(tmp_path / "r2"))
     assert_one_line_error(p)
     assert "--envmodel" in p.stderr
-    ckpt = rpa.load_checkpoint(xe)
+    ckpt = R.load_checkpoint(xe, rpa.Config)
     other = str(tmp_path / "other_vocab.pt")
-    rpa.save_checkpoint(other, **{**ckpt, "vocab": ckpt["vocab"] + ["zebra"]})
+    R.save_checkpoint(other, **{**ckpt, "vocab": ckpt["vocab"] + ["zebra"]})
     p = cli(*base, "--phase", "rl", "--init", other, "--out", str(tmp_path / "r3"))
     assert_one_line_error(p)
     assert "vocabulary" in p.stderr and not (tmp_path / "r3").exists()
@@ -237,18 +239,6 @@ def test_bad_config_values_get_one_line_and_exit_2(flags, says, synth_dir, tmp_p
     assert not out.exists()
 
 
-@pytest.mark.parametrize("setting, says", [
-    ({"PRESET": "huge"}, "PRESET=huge"), ({"FEATURES": "pixels"}, "FEATURES=pixels"), ({"SEED": "-1"}, "seed -1"),
-    ({"SEEDS": "0 x"}, "seed x"), ({"SEEDS": " "}, "SEEDS is empty"), ({"DEVICE": "tpu"}, "DEVICE=tpu"),
-])
-def test_train_sh_refuses_bad_settings_before_any_work(setting, says, tmp_path):
-    env = {k: v for k, v in os.environ.items() if k not in ("PRESET", "FEATURES", "SEED", "SEEDS", "DEVICE")}
-    p = subprocess.run(["bash", os.path.join(ROOT, "train.sh")], env={**env, "RUNS": str(tmp_path / "runs"), **setting},
-                       capture_output=True, text=True, cwd=ROOT)
-    assert p.returncode == 2 and says in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr
-    assert not (tmp_path / "runs").exists()
-
-
 def test_an_empty_split_is_refused(synth_dir, tmp_path):
     with open(os.path.join(synth_dir, "R2R_val_unseen.json"), "w") as f:
         json.dump([], f)
@@ -273,7 +263,7 @@ def test_a_non_finite_loss_stops_the_run_and_keeps_the_last_good_checkpoint(synt
     monkeypatch.setattr(rpa, "losses", poisoned)
     with pytest.raises(E.DataError, match=r"iteration 5: non-finite loss \(xe=nan"):
         run_phase(cfg, "xe", str(tmp_path / "xe"))
-    assert rpa.load_checkpoint(str(tmp_path / "xe" / "last.pt"))["iteration"] == 4
+    assert R.load_checkpoint(str(tmp_path / "xe" / "last.pt"), rpa.Config)["iteration"] == 4
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -435,7 +425,7 @@ def test_a_second_training_into_a_busy_folder_is_refused_and_ctrl_c_leaves_it_re
     assert err.startswith("error: interrupted") and len(err.splitlines()) == 1, err
     rows = log_iterations(out)
     assert rows == list(range(1, len(rows) + 1))  # one run's rows, in order
-    last = rpa.load_checkpoint(os.path.join(out, "last.pt"))["iteration"]
+    last = R.load_checkpoint(os.path.join(out, "last.pt"), rpa.Config)["iteration"]
     assert last >= 40 and last % 20 == 0
     again = start("--resume")  # the lock went with the interrupted process; the run continues from last.pt
     try:
@@ -465,17 +455,12 @@ def test_non_finite_numbers_are_refused_and_never_saved(runs, tmp_path, capsys):
     assert_one_line_error(p)
     assert "--lr inf: not a finite number" in p.stderr and files_of(run) == before
     out = tmp_path / "inf"
-    for flags, says in ((["--lr", "1e39"], "--lr 1e+39: not a finite number"),
+    for flags, says in ((["--lr", "1e39"], "--lr 1e+39 is out of range (1e-12 to 1)"),
                         (["--lr", "2"], "--lr 2.0 is out of range"),
-                        (["--reward-loss-weight", "nan"], "--reward-loss-weight nan: not a finite number")):
+                        (["--reward-loss-weight", "nan"], "--reward-loss-weight nan: not a finite number"),
+                        (["--reward-loss-weight", "3.4e38"], "--reward-loss-weight 3.4e+38 is out of range (0 to")):
         assert says in main_error(rpa.main, ["train", "--phase", "rl", "--out", out, *runs["flags"], *flags], capsys)
         assert not out.exists()
-    # A loss weight that overflows the environment model's loss in float32: stopped before anything is saved.
-    out = tmp_path / "envmodel"
-    p = cli("train", "--phase", "envmodel", "--out", out, *runs["flags"], "--reward-loss-weight", "3.4e38")
-    assert_one_line_error(p)
-    assert "iteration 1: non-finite loss" in p.stderr and "loss=inf" in p.stderr
-    assert sorted(os.listdir(out)) == [".lock", "log.jsonl"] and (out / "log.jsonl").read_text() == ""
 
 
 def test_non_finite_weights_after_a_step_are_never_saved(synth_dir, tmp_path, monkeypatch):
@@ -491,7 +476,7 @@ def test_non_finite_weights_after_a_step_are_never_saved(synth_dir, tmp_path, mo
     monkeypatch.setattr(torch.optim.Adam, "step", step)
     with pytest.raises(E.DataError, match="iteration 5: the optimizer step left 1 weight tensor"):
         run_phase(smoke(synth_dir), "xe", str(tmp_path / "xe"))
-    assert rpa.load_checkpoint(str(tmp_path / "xe" / "last.pt"))["iteration"] == 4  # loads: every weight finite
+    assert R.load_checkpoint(str(tmp_path / "xe" / "last.pt"), rpa.Config)["iteration"] == 4  # loads: every weight finite
 
 
 def test_a_torn_last_log_line_is_dropped_on_resume_and_a_damaged_one_refused(runs, tmp_path, capsys):
@@ -539,13 +524,12 @@ def edited_checkpoint(runs, tmp_path, edit):
     (lambda c: c.pop("config"), "its config is missing"),
     (lambda c: c["config"].update(hidden="16"), "config field hidden is '16', not an int"),
     (lambda c: c["config"].update(env_residual=1), "config field env_residual is 1, not a bool"),
-    (lambda c: c["config"].update(share_lookahead=False), "share_lookahead=False, which this version no longer offers"),
     (lambda c: c["config"].update(colour="red"), "unknown field 'colour'"),
     (lambda c: c["config"].update(lr=float("nan")), "config is invalid: --lr nan"),
     (lambda c: c["config"].update(hidden=32), "does not fit this config: size mismatch"),
     (lambda c: c.update(vocab="walk the hall"), "its vocab is missing"),
     (lambda c: c.update(phase="dance"), "no phase"),
-    (lambda c: c["model"]["policy.head.2.weight"].fill_(float("nan")), "hold NaN or infinite values"),
+    (lambda c: c["model"]["policy.head.fc2.weight"].fill_(float("nan")), "hold NaN or infinite values"),
     (lambda c: c["model"].update(extra=torch.ones(1)), "does not fit this config: Unexpected key"),
 ])
 def test_a_checkpoint_that_is_not_what_it_claims_is_refused(edit, says, runs, tmp_path, capsys):
@@ -561,7 +545,7 @@ def test_an_empty_or_huge_checkpoint_is_refused(runs, tmp_path, capsys):
     assert "it is empty, truncated" in main_error(rpa.main, ["eval", empty, "--data-dir", runs["data"]], capsys)
     huge = tmp_path / "huge.pt"
     with open(huge, "wb") as f:
-        f.truncate(E.MAX_MODEL_BYTES + 1)  # sparse: no disk used, nothing read
+        f.truncate(U.MAX_MODEL_BYTES + 1)  # sparse: no disk used, nothing read
     assert "far larger" in main_error(rpa.main, ["export", huge, tmp_path / "x.npz"], capsys)
     assert not (tmp_path / "x.npz").exists()
 
@@ -631,13 +615,13 @@ def test_an_output_that_cannot_be_written_is_refused_before_any_work(where, runs
 def test_writes_that_fail_are_one_line_too(tmp_path, capsys):
     """The writers' own answer, for what the check before the work cannot foresee (such as a full disk)."""
     with pytest.raises(E.DataError, match="cannot write /proc/rpa-test/x.json"):
-        E.write_json("/proc/rpa-test/x.json", [])
+        U.write_json("/proc/rpa-test/x.json", [])
 
     def full(f):
         raise OSError(28, "No space left on device")
 
     with pytest.raises(E.DataError, match="No space left on device"):
-        E.atomic_save(str(tmp_path / "x.json"), full)
+        U.atomic_save(str(tmp_path / "x.json"), full)
     assert os.listdir(tmp_path) == []
 
 
@@ -681,7 +665,7 @@ def test_absurd_files_are_refused_unread(runs, tmp_path, capsys):
                                              capsys)
     big = tmp_path / "big.json"
     with open(big, "wb") as f:
-        f.truncate(E.MAX_JSON_BYTES + 1)
+        f.truncate(U.MAX_JSON_BYTES + 1)
     assert "far larger" in main_error(E.main, ["--data-dir", runs["data"], "score", big, "--split", "val_seen"], capsys)
     # An .npz whose array header claims terabytes that the file does not hold: refused before NumPy allocates it.
     header = io.BytesIO()
@@ -739,8 +723,8 @@ def test_an_edited_graph_never_reuses_stale_features(synth_dir, tmp_path):
 def test_written_files_follow_the_umask(runs, tmp_path):
     old = os.umask(0o027)
     try:
-        E.write_json(str(tmp_path / "r.json"), [])
-        rpa.save_checkpoint(str(tmp_path / "c.pt"), phase="xe", model={})
+        U.write_json(str(tmp_path / "r.json"), [])
+        R.save_checkpoint(str(tmp_path / "c.pt"), phase="xe", model={})
         assert rpa.main(["export", os.path.join(runs["xe"], "last.pt"), str(tmp_path / "m.npz")]) == 0
     finally:
         os.umask(old)

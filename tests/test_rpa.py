@@ -8,7 +8,9 @@ import pytest
 import torch
 
 import env_r2r as E
+import bench
 import rpa
+import runs as R
 
 DATA = os.environ.get("R2R_DATA", "")
 needs_data = pytest.mark.skipif(not os.path.isfile(os.path.join(DATA, "connectivity", "scans.txt")),
@@ -19,7 +21,7 @@ needs_data = pytest.mark.skipif(not os.path.isfile(os.path.join(DATA, "connectiv
 def data():
     """A world over val_seen and val_unseen (the smoke phases train on val_seen to stay fast)."""
     cfg = rpa.make_config("smoke")
-    world, eps, vocab = rpa.load_splits(cfg, ["val_seen", "val_unseen"])
+    world, eps, vocab = R.load_splits(cfg, ["val_seen", "val_unseen"])
     return cfg, world, eps, vocab
 
 
@@ -47,14 +49,14 @@ def test_module_shapes():
     cfg, V, F, B, L = rpa.make_config("smoke"), 50, 128, 3, 7
     agent = rpa.Agent(V, F, cfg, rpa=True).eval()
     text = agent.encoder(torch.randint(3, V, (B, L)), torch.tensor([7, 4, 1]))
-    assert text[0].shape == (B, L, cfg.hidden) and text[1].shape == (B, cfg.hidden, L) and text[2].shape == (B, L)
+    assert text[0].shape == (B, L, cfg.hidden) and text[1].shape == (B, L)
     h = torch.zeros(B, 1, cfg.hidden)
-    feat, h1, m1 = agent.policy.step(text, torch.rand(B, 1, F), torch.full((B, 1), rpa.START), h, h)
+    feat, h1, m1 = agent.policy.step(*text, torch.rand(B, 1, F), torch.full((B, 1), rpa.START), h, h)
     assert feat.shape == (B, 1, 2 * cfg.hidden) and h1.shape == (B, 1, cfg.hidden)
     s1, r = agent.lookahead.env_model(torch.rand(B, F), torch.tensor([0, 3, 5]))
     assert s1.shape == (B, F) and r.shape == (B,)
     assert ((s1 > 0) & (s1 < 1)).all()  # the sigmoid keeps predicted states in (0, 1), like the features
-    tau = agent.lookahead(agent.policy, text, torch.rand(B, F), h1[:, 0], m1[:, 0])
+    tau = agent.lookahead(agent.policy, *text, torch.rand(B, F), h1[:, 0], m1[:, 0])
     assert tau.shape == (B, cfg.J * cfg.traj_hidden)
 
 
@@ -66,7 +68,7 @@ def test_batched_look_ahead_equals_one_rollout_at_a_time():
     with torch.no_grad():
         text = agent.encoder(torch.randint(3, V, (B, L)), torch.tensor([6, 5, 3, 1]))
         s, h, m = torch.rand(B, F), torch.randn(B, cfg.hidden), torch.randn(B, cfg.hidden)
-        tau = agent.lookahead(agent.policy, text, s, h, m).view(B, cfg.J, -1)
+        tau = agent.lookahead(agent.policy, *text, s, h, m).view(B, cfg.J, -1)
         for b in range(B):
             tb = tuple(x[b: b + 1] for x in text)
             for j in range(cfg.J):
@@ -75,7 +77,7 @@ def test_batched_look_ahead_equals_one_rollout_at_a_time():
                     s_j, r_j = agent.lookahead.env_model(s_j, a)
                     xs.append(torch.cat([s_j, r_j[..., None]], -1)[:, 0])
                     if d + 1 < cfg.depth:
-                        feat, hj, mj = agent.policy.step(tb, s_j, a, hj, mj)
+                        feat, hj, mj = agent.policy.step(*tb, s_j, a, hj, mj)
                         a = agent.policy.head(feat).argmax(-1)
                 hh = cc = torch.zeros(1, cfg.traj_hidden)
                 for x in xs:
@@ -164,9 +166,11 @@ def test_checkpoint_round_trip_gives_identical_greedy_actions(data, tmp_path):
     torch.manual_seed(1)
     agent = rpa.Agent(len(vocab), world.feature_dim, cfg, rpa=True)
     path = str(tmp_path / "ckpt.pt")
-    rpa.save_checkpoint(path, phase="rpa", model=agent.state_dict(), config=rpa.dataclasses.asdict(cfg), iteration=0,
-                        vocab=vocab, feature_dim=world.feature_dim, state={})
-    again = rpa.agent_from_checkpoint(rpa.load_checkpoint(path))
+    R.save_checkpoint(path, phase="rpa", model=agent.state_dict(), config=rpa.dataclasses.asdict(cfg), iteration=0,
+                        vocab=vocab, feature_dim=world.feature_dim, notes={})
+    ckpt = R.load_checkpoint(path, rpa.Config)
+    again = rpa.Agent(len(vocab), world.feature_dim, R.config_from(ckpt, rpa.Config), rpa=True)
+    R.load_weights(again, ckpt["model"], path)
     m1, r1 = rpa.evaluate(agent, world, eps["val_unseen"], 50, torch.device("cpu"), limit=100)
     m2, r2 = rpa.evaluate(again, world, eps["val_unseen"], 50, torch.device("cpu"), limit=100)
     assert r1 == r2 and m1 == m2
@@ -193,13 +197,13 @@ def test_iteration_flops_counts_the_matmuls_and_the_encoder_lstm():
     x = torch.rand(rows, steps, E_, requires_grad=True)
     lstm_flops = 3 * 2 * rows * steps * 4 * H * (E_ + H)  # forward, and twice that backward (data and weights)
     lin_flops = 3 * 2 * rows * steps * H * out
-    assert rpa.iteration_flops(lambda: lin(lstm(x)[0]).sum().backward(), lstm) == lstm_flops + lin_flops
+    assert bench.iteration_flops(lambda: lin(lstm(x)[0]).sum().backward(), lstm) == lstm_flops + lin_flops
 
 
 @needs_data
 def test_bench_gives_each_phase_its_float32_floor():
     cfg = rpa.make_config("smoke")
-    res = rpa.bench(cfg, iters=1)
+    res = bench.bench(cfg, iters=1)
     for phase in ("xe", "rl", "rpa"):
         assert res["floor_s_" + phase] == pytest.approx(res["gflop_" + phase] / res["matmul_gflop_per_s"])
         assert 0 < res["floor_s_" + phase] < res["s_per_iter_" + phase]  # a floor, not an estimate

@@ -1,0 +1,419 @@
+"""The plumbing of rpa.py's runs: config checks and flags, checkpoints and their checks, run folders with their
+lock, log, progress line and random states, the data a run loads, evaluation jobs and the export.
+
+Every check of what a user gives (flags, checkpoints, folders) is here, at the edge, so that rpa.py holds the
+method alone. A user's mistake is a util.DataError: one line and exit 2 from every command.
+"""
+import argparse
+import ast
+import dataclasses
+import fcntl
+import inspect
+import io
+import json
+import math
+import os
+import pickle
+import textwrap
+import time
+import warnings
+
+import numpy as np
+import torch
+
+import env_r2r as E
+import util as U
+from export_format import EXPORT_FORMAT
+
+PHASES = ("xe", "rl", "envmodel", "rpa")
+POLICY_PHASES = ("xe", "rl", "rpa")
+CHOICES = {"feedback": ("teacher", "sample"), "reward": ("global", "success", "discounted", "discounted_success"),
+           "device": ("auto", "cpu", "cuda"), "imagination": ("learned", "untrained", "zeros")}
+MAX_ITERS, MAX_SIZE = 10 ** 7, 1 << 14
+# (low, high) of each number a user may set: sensible bounds, said in the message
+BOUNDS = {"seed": (0, 2 ** 32 - 1), "batch_size": (1, 10 ** 4), "max_steps": (1, 1000), "iters": (1, MAX_ITERS),
+          "env_iters": (1, MAX_ITERS), "val_every": (1, MAX_ITERS), "ckpt_every": (1, MAX_ITERS),
+          "val_max": (0, MAX_ITERS), "J": (1, E.N_ACTIONS - 1), "depth": (1, 20), "lr": (1e-12, 1),
+          "env_lr": (1e-12, 1), "weight_decay": (0, 1), "clip": (1e-6, 1e6), "gamma": (0, 1), "p_human": (0, 1),
+          "dropout": (0, 0.99), "env_dropout": (0, 0.99), "w_sl_floor": (0, 1), "w_sl_T": (1e-6, 1e9),
+          "success_reward": (-1e6, 1e6), "reward_loss_weight": (0, 1e6),
+          **{k: (1, MAX_SIZE) for k in ("word_emb", "enc_hidden", "hidden", "action_emb", "env_action_emb",
+                                        "env_proj", "traj_hidden")}}
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Config: one check, for flags and checkpoints alike
+
+
+def field_types(cfg):
+    """{Config field: its type (bool, int, float or str)} of a Config class or instance."""
+    return {f.name: f.type for f in dataclasses.fields(cfg)}
+
+
+def validate(cfg):
+    """A config value out of range is a user's mistake: one line, before anything is written."""
+    for k, allowed in CHOICES.items():
+        if getattr(cfg, k) not in allowed:
+            raise U.DataError("--%s %s: choose from %s" % (k.replace("_", "-"), getattr(cfg, k), ", ".join(allowed)))
+    for name, (lo, hi) in BOUNDS.items():
+        x = getattr(cfg, name)
+        if not math.isfinite(x):
+            raise U.DataError("--%s %s: not a finite number" % (name.replace("_", "-"), x))
+        if not lo <= x <= hi:
+            raise U.DataError("--%s %s is out of range (%s to %s)" % (name.replace("_", "-"), x, lo, hi))
+    return cfg
+
+
+def checked_config(config_cls, presets, preset, overrides):
+    """The preset's Config with the overrides, validated."""
+    if preset not in presets:
+        raise U.DataError("unknown preset %r; choose from %s" % (preset, ", ".join(presets)))
+    bad = set(overrides) - set(field_types(config_cls))
+    if bad:
+        raise U.DataError("unknown config field %s" % ", ".join(sorted(bad)))
+    return validate(config_cls(**{**presets[preset], **overrides}))
+
+
+def config_from(ckpt, config_cls, path="checkpoint"):
+    """The Config a checkpoint carries, each field checked for its name and type, then validated as the flags."""
+    types = field_types(config_cls)
+    for k, v in ckpt["config"].items():
+        kind = types.get(k)
+        if kind is None:
+            raise U.DataError("%s: its config has an unknown field %r" % (path, k))
+        ok = isinstance(v, (int, float)) if kind is float else isinstance(v, kind)
+        if not ok or (kind is not bool and isinstance(v, bool)):
+            raise U.DataError("%s: its config field %s is %r, not a%s %s" % (
+                path, k, v, "n" if kind is int else "", kind.__name__))
+    try:
+        return validate(config_cls(**ckpt["config"]))
+    except U.DataError as err:
+        raise U.DataError("%s: its config is invalid: %s" % (path, err)) from None
+
+
+def field_docs(config_cls):
+    """The one-line docstring under each Config field, for --help."""
+    body, docs = ast.parse(textwrap.dedent(inspect.getsource(config_cls))).body[0].body, {}
+    for a, b in zip(body, body[1:]):
+        if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant):
+            docs[a.target.id] = b.value.value
+    return docs
+
+
+def parse_bool(s):
+    if s.lower() in ("1", "true", "yes", "0", "false", "no"):
+        return s.lower() in ("1", "true", "yes")
+    raise argparse.ArgumentTypeError("%r is not a boolean (true or false)" % s)
+
+
+def add_config_flags(p, config_cls):
+    docs = field_docs(config_cls)
+    for f in dataclasses.fields(config_cls):
+        p.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=parse_bool if f.type is bool else f.type,
+                       default=None, help="%s (paper: %s)" % (docs.get(f.name, ""), f.default))
+
+
+def config_overrides(args, config_cls):
+    return {f.name: getattr(args, f.name) for f in dataclasses.fields(config_cls) if getattr(args, f.name) is not None}
+
+
+def check_train_args(args, cfg):
+    """What `rpa.py train` is given, beside its config: the checkpoints a phase needs, and outputs that are
+    none of its inputs."""
+    if args.phase == "rpa" and cfg.imagination == "learned" and not args.envmodel:
+        raise U.DataError("--phase rpa needs --envmodel CKPT (a trained environment model), or --imagination "
+                          "untrained / zeros for the controls")
+    if args.envmodel and (args.phase != "rpa" or cfg.imagination == "untrained"):
+        raise U.DataError("--envmodel is for --phase rpa with --imagination learned or zeros")
+    if args.init and args.phase not in ("rl", "rpa"):
+        raise U.DataError("--init is for --phase rl or rpa")
+    for name in ("log.jsonl", "last.pt", "best.pt"):
+        U.check_output(os.path.join(args.out, name), [args.init, args.envmodel])
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Checkpoints
+
+
+def save_checkpoint(path, **ckpt):
+    buf = io.BytesIO()
+    torch.save(ckpt, buf)
+    U.atomic_save(path, lambda f: f.write(buf.getvalue()))
+
+
+def load_checkpoint(path, config_cls, phases=None, vocab=None, feature_dim=None):
+    """A checkpoint of rpa.py, loaded as plain data and tensors (weights_only: no pickled code runs) and checked
+    whole before use: phase, config, vocabulary, feature dimension and finite float weights, and where given
+    that it was trained with this vocab and feature_dim. Anything else is a DataError naming the file."""
+    if not os.path.isfile(path):
+        raise U.DataError("no checkpoint at %s" % path)
+    U.check_size(path, U.MAX_MODEL_BYTES)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # a warning of torch's would come before our one line
+            ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        raise U.DataError("checkpoint %s cannot be loaded safely: it is damaged or holds pickled Python objects "
+                          "(refused, none of it run)" % path) from None
+    except Exception:  # empty, truncated or not a torch file: whatever torch raises, the file is bad
+        raise U.DataError("checkpoint %s cannot be loaded: it is empty, truncated or not a torch file" % path) from None
+    problem = checkpoint_problem(ckpt)
+    if problem:
+        raise U.DataError("%s is not a checkpoint of rpa.py: %s" % (path, problem))
+    if phases and ckpt["phase"] not in phases:
+        raise U.DataError("%s is a %s checkpoint; expected %s" % (path, ckpt["phase"], " or ".join(phases)))
+    config_from(ckpt, config_cls, path)
+    if vocab is not None and (ckpt["vocab"] != vocab or ckpt["feature_dim"] != feature_dim):
+        raise U.DataError("%s was trained with another vocabulary or feature dimension (%d, here %d)"
+                          % (path, ckpt["feature_dim"], feature_dim))
+    return ckpt
+
+
+def checkpoint_problem(ckpt):
+    """What keeps a loaded object from being a checkpoint of rpa.py, in words; None when nothing does."""
+    if not isinstance(ckpt, dict) or ckpt.get("phase") not in PHASES:
+        return "no phase (%s)" % ", ".join(PHASES)
+    model = ckpt.get("model")
+    if not (isinstance(model, dict) and all(isinstance(v, torch.Tensor) and v.is_floating_point() for v in model.values())):
+        return "its model is not a dict of float tensors"
+    for key, ok in (("config", isinstance(ckpt.get("config"), dict)),
+                    ("vocab", U.is_list_of(ckpt.get("vocab"), str) and len(ckpt["vocab"]) > 0),
+                    ("feature_dim", isinstance(ckpt.get("feature_dim"), int) and ckpt["feature_dim"] >= 1),
+                    ("iteration", isinstance(ckpt.get("iteration"), int) and ckpt["iteration"] >= 0)):
+        if not ok:
+            return "its %s is missing or of the wrong kind" % key
+    bad = [k for k, v in model.items() if not torch.isfinite(v).all()]
+    if bad:
+        return "%d weight tensor(s) hold NaN or infinite values, e.g. %s" % (len(bad), bad[0])
+    return None
+
+
+def load_weights(module, weights, path, strict=True):
+    """module.load_state_dict(weights), weights that do not fit being a DataError naming the checkpoint."""
+    try:
+        module.load_state_dict(weights, strict=strict)
+    except RuntimeError as err:
+        lines = str(err).strip().splitlines()  # "Error(s) in loading state_dict for Agent:", then one line each
+        detail = textwrap.shorten(lines[1] if len(lines) > 1 else lines[0], 200, placeholder=" ...")
+        raise U.DataError("%s does not fit this config: %s" % (path, detail)) from None
+
+
+def load_into(module, path, config_cls, phases, vocab, feature_dim, strict=True):
+    """The weights of the checkpoint at path, checked, into module."""
+    load_weights(module, load_checkpoint(path, config_cls, phases, vocab, feature_dim)["model"], path, strict)
+    return module
+
+
+def export(ckpt, path):
+    """An .npz of every parameter under its state_dict key, plus __meta__: format, phase, config, vocabulary."""
+    meta = {"format": EXPORT_FORMAT, "phase": ckpt["phase"], "config": ckpt["config"], "vocab": ckpt["vocab"],
+            "feature_dim": ckpt["feature_dim"], "iteration": ckpt["iteration"]}
+    arrays = {k: v.detach().cpu().numpy() for k, v in ckpt["model"].items()}
+    arrays["__meta__"] = np.array(json.dumps(meta))
+    U.atomic_save(path, lambda f: np.savez(f, **arrays))
+    return len(arrays) - 1
+
+
+# ----------------------------------------------------------------------------------------------------------
+# A run folder while one run owns it
+
+
+class Run:
+    """A run directory while one run owns it: its lock; resuming from last.pt (model, optimizer, random states,
+    notes) when asked; log.jsonl (rows past a resumed checkpoint dropped); the progress line; and checkpoints.
+    `notes` is the run's bookkeeping kept in its checkpoints (best SR so far, the last validation)."""
+
+    def __init__(self, out, phase, cfg, model, opt, env, rng, vocab, feature_dim, total, resume=False, quiet=False):
+        self.out, self.phase, self.cfg, self.model, self.opt, self.env, self.rng = out, phase, cfg, model, opt, env, rng
+        self.vocab, self.feature_dim, self.total, self.quiet = vocab, feature_dim, total, quiet
+        last = os.path.join(out, "last.pt")
+        if resume and not os.path.isfile(last):
+            raise U.DataError("--resume: there is no %s to continue; start without --resume" % last)
+        self.lock = lock_run_dir(out)
+        try:
+            if not resume and os.path.exists(last):
+                raise U.DataError("%s exists; pass --resume to continue it, or choose a new --out" % last)
+            self.start, self.notes = self.resume(last) if resume else (0, {})
+            self.log_path = os.path.join(out, "log.jsonl")
+            rows = U.read_log(self.log_path, self.start) if self.start else []
+            U.atomic_save(self.log_path, lambda f: f.write("".join(json.dumps(r) + "\n" for r in rows).encode()))
+        except BaseException:
+            self.lock.close()
+            raise
+        self.t0 = time.time()
+
+    def resume(self, last):
+        """Load last.pt into the model, optimizer and random states, if it is a run of this phase and config:
+        (start iteration, notes)."""
+        ckpt = load_checkpoint(last, type(self.cfg))
+        if ckpt["phase"] != self.phase:
+            raise U.DataError("%s is of a --phase %s run; resume it with --phase %s, or choose a new --out"
+                              % (last, ckpt["phase"], ckpt["phase"]))
+        if ckpt["config"] != dataclasses.asdict(self.cfg):
+            raise U.DataError("%s was written with another config; resume with the same flags or a new --out" % last)
+        load_weights(self.model, ckpt["model"], last)
+        try:
+            self.opt.load_state_dict(ckpt["optimizer"])
+            torch.set_rng_state(ckpt["rng"]["torch"])
+            self.env.load_state_dict(ckpt["rng"]["env"])
+            self.rng.bit_generator.state = ckpt["rng"]["numpy"]
+            return ckpt["iteration"], dict(ckpt["notes"])
+        except (KeyError, TypeError, ValueError, RuntimeError):
+            raise U.DataError("%s holds no resumable state (optimizer, random states): not a last.pt" % last) from None
+
+    def save(self, name, it):
+        """last.pt (resumable: optimizer, the random states of torch, the data order and the randomized
+        teacher) or best.pt (weights only)."""
+        ckpt = dict(phase=self.phase, model=self.model.state_dict(), config=dataclasses.asdict(self.cfg), iteration=it,
+                    vocab=self.vocab, feature_dim=self.feature_dim, notes=json.loads(json.dumps(self.notes)))
+        if name == "last.pt":
+            ckpt.update(optimizer=self.opt.state_dict(), rng={"torch": torch.get_rng_state(),
+                        "env": self.env.state_dict(), "numpy": self.rng.bit_generator.state})
+        save_checkpoint(os.path.join(self.out, name), **ckpt)
+
+    def log(self, row):
+        with open(self.log_path, "a") as f:
+            f.write(json.dumps(row) + "\n")
+
+    def progress(self, it, msg):
+        if self.quiet:
+            return
+        rate = (it - self.start) / max(time.time() - self.t0, 1e-9)
+        eta = (self.total - it) / rate if rate > 0 else 0
+        U.progress("\r[%s] %d/%d  %.2f it/s  ETA %dm%02ds  %s   "
+                   % (self.phase, it, self.total, rate, eta // 60, eta % 60, msg))
+
+    def done(self):
+        if not self.quiet:
+            U.progress("\n")
+        self.lock.close()  # the directory is free for the next run
+
+
+def lock_run_dir(out):
+    """Create the run directory and lock it for this run: fcntl.flock on out/.lock, which the OS releases when
+    the process ends, killed or not. A second run into the same directory is refused. Returns the held lock."""
+    try:
+        os.makedirs(out, exist_ok=True)
+        lock = open(os.path.join(out, ".lock"), "a+")
+    except OSError as err:
+        raise U.DataError("cannot write the run directory %s: %s" % (out, err.strerror or err)) from None
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        lock.seek(0)
+        owner = lock.read().strip() or "?"
+        lock.close()
+        raise U.DataError("%s is in use by another run (process %s); wait for it to end, or choose a new --out"
+                          % (out, owner)) from None
+    lock.truncate(0)
+    lock.write("%d\n" % os.getpid())
+    lock.flush()
+    return lock
+
+
+def check_finite(it, terms, model):
+    """After the optimizer step, before anything is saved: a non-finite loss or weight stops the run, so that no
+    checkpoint ever holds one (those on disk are of earlier iterations, all finite)."""
+    if not all(math.isfinite(v) for v in terms.values()):
+        raise U.DataError("iteration %d: non-finite loss (%s); stopped before saving anything of it"
+                          % (it, ", ".join("%s=%s" % kv for kv in terms.items())))
+    if not torch.stack([torch.isfinite(p).all() for p in model.parameters()]).all():
+        bad = [n for n, p in model.named_parameters() if not torch.isfinite(p).all()]
+        raise U.DataError("iteration %d: the optimizer step left %d weight tensor(s) non-finite, e.g. %s (a learning "
+                          "rate or loss weight too large?); stopped before saving anything of it"
+                          % (it, len(bad), bad[0]))
+
+
+def pick_device(cfg):
+    if cfg.device == "cuda" and not torch.cuda.is_available():
+        raise U.DataError("--device cuda: no CUDA device here; use --device auto or cpu")
+    return torch.device("cuda" if cfg.device in ("auto", "cuda") and torch.cuda.is_available() else "cpu")
+
+
+def load_splits(cfg, splits, vocab=None, log=None):
+    """One world over the scans of all splits: (world, {split: Episodes}, vocab)."""
+    data_dir = E.resolve_data_dir(cfg.data_dir or None)
+    tasks = {s: E.load_tasks(data_dir, s) for s in splits}
+    vocab = vocab or E.build_vocab(E.load_tasks(data_dir, "train"))
+    world = E.World(data_dir, {t["scan"] for ts in tasks.values() for t in ts}, cfg.features, log=log)
+    return world, {s: E.Episodes(world, ts, vocab) for s, ts in tasks.items()}, vocab
+
+
+# ----------------------------------------------------------------------------------------------------------
+# rpa.py eval and bench: flags, outputs, jobs
+
+
+def add_eval_flags(e):
+    e.add_argument("ckpt", nargs="+", help="one or more xe / rl / rpa checkpoints")
+    e.add_argument("--split", default="val_unseen", help="one split, or several: val_seen,val_unseen")
+    where = e.add_mutually_exclusive_group()
+    where.add_argument("--out", help="one checkpoint and split: write the results JSON (official format) here")
+    where.add_argument("--out-dir", help="write <run>_<ckpt>_<split>.results.json and .metrics.json here")
+    e.add_argument("--batch", type=U.bounded(int, 1), default=100)
+    e.add_argument("--limit", type=U.bounded(int, 0), default=0,
+                   help="only the first N instructions of each split (0: all)")
+    e.add_argument("--shuffle-instructions", action="store_true",
+                   help="permute the instructions across episodes (seed 0): SR falls to random if the agent reads them;"
+                        " --out-dir files end in .shuffled.metrics.json")
+    e.add_argument("--data-dir", default="")
+    e.add_argument("--features", help="override the checkpoints' feature source (e.g. resnet:PATH elsewhere)")
+    e.add_argument("--device", default="auto")
+
+
+def add_bench_flags(b):
+    b.add_argument("--preset", default="cpu")
+    b.add_argument("--iters", type=U.bounded(int, 1), default=5, help="timed iterations per phase (after one warm-up)")
+    b.add_argument("--traj-hidden", type=U.bounded(int, 1), help="trajectory encoder size (default: the preset's)")
+    b.add_argument("--device", default="auto")
+    b.add_argument("--data-dir", default="")
+    b.add_argument("--against", metavar="TREE", help="also time TREE's rpa.py bench (e.g. a git worktree of an older "
+                   "commit), alternating with this one in subprocesses, and print this / TREE per figure")
+    b.add_argument("--rounds", type=U.bounded(int, 1), default=2, help="--against: runs of each tree (medians)")
+
+
+def eval_outputs(args, path, split):
+    """The (results, metrics) files that `rpa.py eval` writes for one checkpoint and split (None: not written)."""
+    if args.out:
+        return args.out, None
+    if not args.out_dir:
+        return None, None
+    run, name = os.path.basename(os.path.dirname(os.path.abspath(path))), os.path.splitext(os.path.basename(path))[0]
+    stem = os.path.join(args.out_dir, "%s_%s_%s%s" % (run, name, split, ".shuffled" if args.shuffle_instructions else ""))
+    return stem + ".results.json", stem + ".metrics.json"
+
+
+def eval_jobs(args, config_cls):
+    """Every (path, checkpoint, config, split, episodes, world, outputs) that `rpa.py eval` runs, all of its
+    inputs and outputs checked before the first: one world per feature source and vocabulary."""
+    splits = args.split.split(",")
+    if args.out and (len(args.ckpt) > 1 or len(splits) > 1):
+        raise U.DataError("--out takes one checkpoint and one split; use --out-dir for several")
+    seen = set()
+    for out in (o for c in args.ckpt for s in splits for o in eval_outputs(args, c, s) if o):
+        if os.path.abspath(out) in seen:
+            raise U.DataError("two of the checkpoints would write %s (same run folder and name); evaluate them "
+                              "into separate --out-dir" % out)
+        seen.add(os.path.abspath(out))
+        U.check_output(out, args.ckpt)
+    ckpts = [load_checkpoint(c, config_cls, POLICY_PHASES) for c in args.ckpt]
+    worlds = {}
+    for path, ckpt in zip(args.ckpt, ckpts):
+        cfg = config_from(ckpt, config_cls, path)
+        cfg.data_dir, cfg.device, cfg.features = args.data_dir, args.device, args.features or cfg.features
+        validate(cfg)
+        key = (cfg.features, tuple(ckpt["vocab"]))
+        if key not in worlds:
+            worlds[key] = load_splits(cfg, splits, ckpt["vocab"], log=U.progress)
+        world, eps, _ = worlds[key]
+        if world.feature_dim != ckpt["feature_dim"]:
+            raise U.DataError("%s has feature dimension %d; %s gives %d"
+                              % (path, ckpt["feature_dim"], cfg.features, world.feature_dim))
+        for split in splits:
+            ep = eps[split].shuffled() if args.shuffle_instructions else eps[split]
+            yield path, ckpt, cfg, split, ep, world, eval_outputs(args, path, split)
+
+
+def write_eval(outputs, results, metrics):
+    for path, obj in zip(outputs, (results, metrics)):
+        if path:
+            U.write_json(path, obj)

@@ -1,0 +1,349 @@
+"""train.sh as a user runs it, in real processes, in seconds: every bad setting is refused before any work (one
+line, exit 2); a failing stage stops it with that stage's exit status and leaves no .tmp file; a rerun skips what
+is done and resumes what was killed; RPA's two controls train from RPA's start for as many iterations.
+
+Most tests run train.sh with PYTHON=<a fake python> (FAKE below), which logs every call and fakes each step in a
+moment, so they check train.sh's own logic; one runs the real env_r2r.py on data that names a missing scan.
+The end-to-end run on the real code is tests/test_pipeline.py (slow)."""
+import json
+import os
+import pathlib
+import re
+import stat
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SETTINGS = ("PRESET", "FEATURES", "SEED", "SEEDS", "DEVICE", "ABLATION", "CONT_ITERS", "EVAL_LIMIT", "RUNS",
+            "R2R_DATA", "PYTHON", "FAKE_LOG", "FAKE_FAIL")
+TRAINED = ["xe_sample", "rl", "envmodel", "rpa", "rpa_zeros", "rpa_untrained", "rl_cont", "xe_teacher"]
+EVALUATED = {"xe_teacher", "xe_sample", "rl", "rl_cont", "rpa", "rpa_zeros", "rpa_untrained"}
+
+FAKE = '''#!{python}
+"""PYTHON for train.sh: appends each call's arguments to $FAKE_LOG and fakes the step in a moment; the set-up's
+import check passes, other `-c` code runs for real. The call whose arguments, joined by spaces, match the regular
+expression $FAKE_FAIL prints a line and fails with exit status 7 (a training run leaves its last.pt first, as
+a killed one does)."""
+import json, os, re, sys
+args = sys.argv[1:]
+if args[0] == "-c" and args[1].startswith("import numpy"):
+    sys.exit(0)
+if args[0] == "-c":
+    os.execv({python!r}, [{python!r}] + args)
+with open(os.environ["FAKE_LOG"], "a") as f:
+    f.write(json.dumps(args) + "\\n")
+opt = lambda name: args[args.index(name) + 1]
+touch = lambda path: open(path, "w").close()
+if args[:2] == ["rpa.py", "train"]:
+    out = opt("--out")
+    if ("--resume" in args) != os.path.exists(os.path.join(out, "last.pt")):
+        sys.exit("error: --resume given for a run with no last.pt, or missing for one with it")
+    os.makedirs(out, exist_ok=True)
+    touch(os.path.join(out, "last.pt"))
+if os.environ.get("FAKE_FAIL") and re.search(os.environ["FAKE_FAIL"], " ".join(args)):
+    print('{{"partial": 1}}')
+    sys.stderr.write("error: a fake failure\\n")
+    sys.exit(7)
+if args[:2] == ["rpa.py", "train"]:
+    touch(os.path.join(out, "best.pt"))
+elif args[:2] == ["rpa.py", "eval"]:
+    shuffled = ".shuffled" if "--shuffle-instructions" in args else ""
+    for ckpt in (a for a in args if a.endswith(".pt")):
+        name, which = os.path.basename(os.path.dirname(ckpt)), os.path.basename(ckpt)[:-3]
+        for split in opt("--split").split(","):
+            touch(os.path.join(opt("--out-dir"), "%s_%s_%s%s.metrics.json" % (name, which, split, shuffled)))
+elif args[:2] == ["rpa.py", "export"]:
+    touch(args[3])
+elif args[0] == "report.py":
+    out = opt("--out") if "--out" in args else args[1]
+    os.makedirs(out, exist_ok=True)
+    touch(os.path.join(out, "results.md"))
+print('{{"iteration": 4, "sr": 0.5}}')
+'''
+
+
+@pytest.fixture
+def fake(tmp_path):
+    """(path of the fake python, path of its call log)."""
+    path = tmp_path / "fake_python"
+    path.write_text(FAKE.format(python=sys.executable))
+    path.chmod(path.stat().st_mode | stat.S_IEXEC)
+    return str(path), tmp_path / "calls.jsonl"
+
+
+def train_sh(env, **settings):
+    env = {**{k: v for k, v in os.environ.items() if k not in SETTINGS}, **env, **settings}
+    return subprocess.run(["bash", os.path.join(ROOT, "train.sh")], cwd=ROOT, env=env, capture_output=True,
+                          text=True, timeout=300)
+
+
+def calls(log):
+    return [json.loads(line) for line in open(log)] if log.exists() else []
+
+
+def trainings(log):
+    """{run name: its `rpa.py train` arguments after the fixed ones}, in the order of the calls."""
+    out = {}
+    for c in calls(log):
+        if c[:2] == ["rpa.py", "train"]:
+            out.setdefault(os.path.basename(c[c.index("--out") + 1]), []).append(c)
+    return out
+
+
+def leftovers(*folders):
+    """Every .tmp file (and folder) under the folders."""
+    return [str(p) for f in folders if os.path.exists(f) for p in pathlib.Path(f).rglob("*.tmp")]
+
+
+def without(args, *drop):
+    """args without the flags in drop and the value after each."""
+    out, skip = [], False
+    for a in args:
+        if skip:
+            skip = False
+        elif a in drop:
+            skip = True
+        else:
+            out.append(a)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Every bad setting: one line, exit 2, before the set-up, the data, the baselines or any training
+
+BAD = [
+    ({"PRESET": "huge"}, "PRESET=huge"),
+    ({"FEATURES": "pixels"}, "FEATURES=pixels"),
+    ({"FEATURES": "resnet:"}, "FEATURES=resnet:"),
+    ({"FEATURES": "resnet:{tmp}/missing.tsv"}, "FEATURES=resnet:{tmp}/missing.tsv"),
+    ({"FEATURES": "resnet:{tmp}/folder"}, "FEATURES=resnet:{tmp}/folder"),
+    ({"SEED": "-1"}, "SEED=-1"),
+    ({"SEEDS": "0 x"}, "seed x"),
+    ({"SEEDS": "*"}, "seed *"),
+    ({"SEEDS": "1000000000"}, "SEEDS=1000000000"),
+    ({"SEEDS": " "}, "SEEDS is empty"),
+    ({"SEEDS": ""}, "SEEDS is empty"),
+    ({"SEED": " "}, "SEED is empty"),
+    ({"SEEDS": "1 1"}, "seed 1 is named twice"),
+    ({"SEEDS": "2 1 02"}, "seed 2 is named twice"),
+    ({"DEVICE": "tpu"}, "DEVICE=tpu"),
+    ({"ABLATION": "all"}, "ABLATION=all"),
+    ({"ABLATION": "rewards x"}, "ABLATION=rewards x"),
+    ({"CONT_ITERS": "abc"}, "CONT_ITERS=abc"),
+    ({"CONT_ITERS": "-1"}, "CONT_ITERS=-1"),
+    ({"CONT_ITERS": "1e3"}, "CONT_ITERS=1e3"),
+    ({"CONT_ITERS": "10000001"}, "CONT_ITERS=10000001"),
+    ({"EVAL_LIMIT": "abc"}, "EVAL_LIMIT=abc"),
+    ({"EVAL_LIMIT": "-5"}, "EVAL_LIMIT=-5"),
+    ({"EVAL_LIMIT": "99999999999999999999"}, "EVAL_LIMIT=99999999999999999999"),
+    ({"PRESET": "smoke", "EVAL_LIMIT": " 5"}, "EVAL_LIMIT= 5"),
+    ({"RUNS": ""}, "RUNS is empty"),
+    ({"RUNS": "  "}, "RUNS is empty"),
+    ({"RUNS": "{tmp}/file"}, "RUNS={tmp}/file"),
+    ({"RUNS": "{tmp}/file/runs"}, "RUNS={tmp}/file/runs"),
+    ({"RUNS": "{data}"}, "RUNS={data} lies in the R2R data folder"),
+    ({"RUNS": "{data}/connectivity/runs"}, "lies in the R2R data folder"),
+    ({"R2R_DATA": "/nonexistent"}, "R2R_DATA=/nonexistent"),
+    ({"R2R_DATA": "{tmp}/folder"}, "R2R_DATA={tmp}/folder"),
+    ({"R2R_DATA": "{tmp}/file"}, "R2R_DATA={tmp}/file"),
+]
+
+
+def refused(p, says):
+    lines = p.stderr.splitlines()
+    assert p.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: ") and says in lines[0], \
+        (p.returncode, p.stderr)
+
+
+def tree(folder):
+    return sorted(str(p.relative_to(folder)) for p in pathlib.Path(folder).rglob("*"))
+
+
+def assert_no_work(tmp_path, before, log):
+    """Nothing was written under tmp_path (the RUNS folder, the data, the fake's call log: no python was
+    started, so no set-up, download, baseline or training)."""
+    assert not log.exists(), "python was started: %s" % calls(log)
+    assert tree(tmp_path) == before
+
+
+@pytest.mark.parametrize("setting, says", BAD, ids=["%s=%s" % kv for s, _ in BAD for kv in list(s.items())[-1:]])
+def test_a_bad_setting_is_refused_before_any_work(setting, says, fake, synth_dir, tmp_path):
+    """Planted bugs caught, one at a time: each check of train.sh's settings block removed (FEATURES' file,
+    repeated seeds, CONT_ITERS, EVAL_LIMIT, an empty RUNS, RUNS in the data folder, RUNS' writable folder,
+    R2R_DATA): that setting's cases reach the fake python, or a later error that is not one line of exit 2;
+    `set -f` removed: SEEDS="*" became the file names of the checkout."""
+    (tmp_path / "file").write_text("not a folder")
+    (tmp_path / "folder").mkdir()
+    fill = lambda s: s.format(tmp=tmp_path, data=synth_dir)  # noqa: E731
+    env = {"RUNS": str(tmp_path / "runs"), "R2R_DATA": synth_dir, "PYTHON": fake[0], "FAKE_LOG": str(fake[1]),
+           "PRESET": "smoke"}
+    before = tree(tmp_path)
+    p = train_sh(env, **{k: fill(v) for k, v in setting.items()})
+    refused(p, fill(says))
+    assert_no_work(tmp_path, before, fake[1])
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root reads and writes every file whatever its mode")
+@pytest.mark.parametrize("what", ["features", "runs"])
+def test_an_unreadable_feature_file_or_unwritable_runs_folder_is_refused(what, fake, synth_dir, tmp_path):
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    (locked / "feat.tsv").write_text("x")
+    env = {"RUNS": str(tmp_path / "runs"), "R2R_DATA": synth_dir, "PYTHON": fake[0], "FAKE_LOG": str(fake[1])}
+    if what == "features":
+        (locked / "feat.tsv").chmod(0)
+        env["FEATURES"] = "resnet:%s" % (locked / "feat.tsv")
+    else:
+        locked.chmod(0o500)
+        env["RUNS"] = str(locked / "runs")
+    before = tree(tmp_path)
+    try:
+        refused(train_sh(env), "FEATURES=" if what == "features" else "RUNS=")
+    finally:
+        locked.chmod(0o700)
+        (locked / "feat.tsv").chmod(0o600)
+    assert_no_work(tmp_path, before, fake[1])
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The stages, on the fake python
+
+
+def test_the_stages_their_arguments_and_a_rerun_that_skips_them(fake, synth_dir, tmp_path):
+    """The cpu preset's chain; rpa_zeros and rpa_untrained train from RPA's start with RPA's arguments and
+    iterations (rpa_zeros: --imagination zeros, rpa_untrained: --imagination untrained and no --envmodel), and
+    are evaluated; a rerun starts no stage again. Planted bugs caught: rpa_untrained given --envmodel; a control
+    without "${CONT[@]}"; a control left out of the evaluated names; a stage no longer skipped when done."""
+    runs = tmp_path / "runs" / "new" / "nested"
+    env = {"RUNS": str(runs), "R2R_DATA": synth_dir, "PYTHON": fake[0], "FAKE_LOG": str(fake[1]), "PRESET": "cpu",
+           "SEED": "3"}
+    p = train_sh(env)
+    assert p.returncode == 0, p.stderr[-3000:]
+    run = runs / "cpu-geometry-s3"
+    t = trainings(fake[1])
+    assert list(t) == TRAINED and all(len(c) == 1 for c in t.values())
+    args = {name: without(c[0][2:], "--out") for name, c in t.items()}
+    for name in ("rpa", "rpa_zeros", "rpa_untrained", "rl_cont"):
+        assert " ".join(args[name]).count("--iters 1000") == 1, args[name]
+        assert "--init %s" % (run / "rl" / "last.pt") in " ".join(args[name])
+    assert without(args["rpa_zeros"], "--imagination") == args["rpa"]
+    assert "--imagination zeros" in " ".join(args["rpa_zeros"])
+    assert without(args["rpa_untrained"], "--imagination") == without(args["rpa"], "--envmodel")
+    assert "--imagination untrained" in " ".join(args["rpa_untrained"])
+    assert "--imagination" not in args["rpa"] and "--envmodel" in args["rpa"]
+    for name in EVALUATED:
+        for which in ("best", "last"):
+            for split in ("val_seen", "val_unseen"):
+                assert (run / "eval" / ("%s_%s_%s.metrics.json" % (name, which, split))).exists(), (name, which, split)
+        assert json.load(open(run / name / "done.json"))["final"] == {"iteration": 4, "sr": 0.5}
+    evals = [c for c in calls(fake[1]) if c[:2] == ["rpa.py", "eval"]]
+    assert {os.path.basename(os.path.dirname(a)) for c in evals for a in c if a.endswith(".pt")} == EVALUATED
+    assert len(list(run.glob("baseline_*_val_*.json"))) == 6 and leftovers(tmp_path) == []
+
+    n = len(calls(fake[1]))
+    again = train_sh(env)
+    assert again.returncode == 0, again.stderr[-3000:]
+    later = [c[:2] for c in calls(fake[1])[n:]]
+    assert later == [["rpa.py", "export"], ["report.py", run.as_posix()]], later  # nothing else runs again
+    assert all("%s: done, skipped" % name in again.stderr for name in TRAINED)
+
+
+def test_settings_at_their_limits_are_accepted(fake, synth_dir, tmp_path):
+    """Two seeds at the ends of their range (one written 007), the largest CONT_ITERS, EVAL_LIMIT=0, both
+    ablations and a ResNet file: every stage runs, then the report over the seeds."""
+    (tmp_path / "my feat.tsv").write_text("x")
+    env = {"RUNS": str(tmp_path / "runs"), "R2R_DATA": synth_dir, "PYTHON": fake[0], "FAKE_LOG": str(fake[1]),
+           "PRESET": "smoke", "SEEDS": " 007\t999999999 ", "CONT_ITERS": "10000000", "EVAL_LIMIT": "0",
+           "ABLATION": "rewards predictor", "FEATURES": "resnet:%s" % (tmp_path / "my feat.tsv")}
+    p = train_sh(env)
+    assert p.returncode == 0, p.stderr[-3000:]
+    runs = ["smoke-resnet-my_feat-s7", "smoke-resnet-my_feat-s999999999"]
+    assert sorted(os.listdir(tmp_path / "runs")) == sorted(runs + ["smoke-resnet-my_feat"])
+    c = calls(fake[1])
+    assert c[-1] == (["report.py"] + [str(tmp_path / "runs" / r) for r in runs]
+                     + ["--out", str(tmp_path / "runs" / "smoke-resnet-my_feat")])
+    t = trainings(fake[1])
+    assert {"rl_global", "rl_success", "rl_discounted", "rpa_plain"} <= set(t)
+    for name in ("rpa", "rpa_zeros", "rpa_untrained", "rl_cont", "rpa_plain"):
+        assert "--iters 10000000" in " ".join(t[name][0]), t[name]
+    assert all(x[x.index("--limit") + 1] == "0" for x in c if "--limit" in x)
+    assert any("--seed" in x and x[x.index("--seed") + 1] == "7" for x in c)
+
+
+FAILS = [  # (the call that fails, the file its stage would have written, the call made again by the rerun)
+    (r"^env_r2r.py eval --agent random --split val_seen", "baseline_random_val_seen.json",
+     "env_r2r.py eval --agent random --split val_seen"),
+    (r"^rpa.py train .*/rl( |$)", "rl/done.json", "rpa.py train rl --resume"),
+    (r"^rpa.py train .*--imagination zeros", "rpa_zeros/done.json", "rpa.py train rpa_zeros --resume"),
+    (r"^rpa.py eval .*--shuffle-instructions", "eval/rpa_last_val_unseen.shuffled.metrics.json", "rpa.py eval"),
+    (r"^infer_numpy.py .*val_unseen", "eval/numpy_rpa_best_val_unseen.metrics.json", "infer_numpy.py"),
+    (r"^report.py", "results.md", "report.py"),
+]
+
+
+@pytest.mark.parametrize("fail, output, rerun", FAILS, ids=[f[0].split()[0].strip("^") + ":" + f[1] for f in FAILS])
+def test_a_failing_stage_stops_train_sh_with_its_status_and_leaves_no_tmp(fail, output, rerun, fake, synth_dir,
+                                                                          tmp_path):
+    """The failing call is the last one made, train.sh exits 7 as it did, its stage's file and .tmp are absent;
+    the rerun resumes there (a training run with --resume) and finishes without redoing finished stages.
+    Planted bugs caught: the old baselines loop, `[ -f "$out" ] || { ... && mv ...; }` (went on past the
+    failure); the old train() (`exit 1`, not the stage's status); stage() without its `exit` (exit 1 from mv);
+    run_phase without `|| return` (done.json written for a failed run); run_phase without `--resume` (the
+    rerun refused); the evaluation's failure answered with `|| say ...` (went on)."""
+    env = {"RUNS": str(tmp_path / "runs"), "R2R_DATA": synth_dir, "PYTHON": fake[0], "FAKE_LOG": str(fake[1]),
+           "PRESET": "smoke"}
+    p = train_sh(env, FAKE_FAIL=fail)
+    run = tmp_path / "runs" / "smoke-geometry-s0"
+    made = calls(fake[1])
+    assert p.returncode == 7, (p.returncode, p.stderr[-3000:])
+    assert re.search(fail, " ".join(made[-1])), made[-1]  # nothing ran after the failing call
+    assert "error: a fake failure" in p.stderr and not (run / output).exists()
+    assert leftovers(tmp_path) == [], leftovers(tmp_path)
+
+    again = train_sh(env)
+    assert again.returncode == 0, again.stderr[-3000:]
+    redone = [c for c in calls(fake[1])[len(made):] if c[:2] != ["rpa.py", "export"]]  # export: every time
+    first = redone[0]
+    if rerun.startswith("rpa.py train"):
+        name = rerun.split()[2]
+        assert os.path.basename(first[first.index("--out") + 1]) == name and "--resume" in first
+        assert name + ": done, skipped" not in again.stderr and "xe_sample: done, skipped" in again.stderr
+    else:
+        assert " ".join(first).startswith(rerun), first
+    assert (run / output).exists() and leftovers(tmp_path) == []
+
+
+@pytest.mark.skipif(os.path.isfile(os.path.join(ROOT, "data", "r2r", "connectivity", "scans.txt")),
+                    reason="data/r2r is there: train.sh downloads nothing")
+def test_a_failed_download_stops_train_sh(fake, tmp_path):
+    """R2R_DATA unset and no data/r2r: a failing download stops train.sh before any stage. Planted bug caught:
+    the old `download && export R2R_DATA=...` (set -e ignores a failure left of &&): the stages ran."""
+    env = {"RUNS": str(tmp_path / "runs"), "PYTHON": fake[0], "FAKE_LOG": str(fake[1]), "PRESET": "smoke",
+           "FAKE_FAIL": "^env_r2r.py download"}
+    p = train_sh(env)
+    assert p.returncode == 7 and [c[:2] for c in calls(fake[1])] == [["env_r2r.py", "download"]], p.stderr[-3000:]
+    assert not (tmp_path / "runs").exists()
+
+
+# ----------------------------------------------------------------------------------------------------------
+# A real stage that fails
+
+
+def test_baselines_on_data_naming_a_missing_scan_stop_train_sh(synth_dir, tmp_path):
+    """The real env_r2r.py on data whose scans.txt and val_seen name a scan with no graph file: the first
+    baseline's one error line, its exit status 2, no baseline file, no .tmp, no training started. Planted bug
+    caught: the old baselines loop (`[ -f "$out" ] || { ... | tail -n 1 > "$out.tmp" && mv ...; }`): three error
+    lines, three .tmp files left, and train.sh went on to train."""
+    with open(os.path.join(synth_dir, "connectivity", "scans.txt"), "a") as f:
+        f.write("missingScan\n")
+    split = os.path.join(synth_dir, "R2R_val_seen.json")
+    tasks = json.load(open(split))
+    json.dump(tasks + [{**tasks[0], "scan": "missingScan", "path_id": 99}], open(split, "w"))
+    env = {"RUNS": str(tmp_path / "runs"), "R2R_DATA": synth_dir, "PRESET": "smoke", "PYTHON": sys.executable}
+    p = train_sh(env)
+    run = tmp_path / "runs" / "smoke-geometry-s0"
+    errors = [line for line in p.stderr.splitlines() if line.startswith("error: ")]
+    assert p.returncode == 2 and len(errors) == 1 and "missingScan" in errors[0], p.stderr
+    assert list(run.glob("baseline_*")) == [] and leftovers(tmp_path) == [] and not (run / "xe_sample").exists()
