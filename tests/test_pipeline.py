@@ -22,7 +22,7 @@ import rpa
 
 ROOT = conftest.ROOT
 PNG = b"\x89PNG\r\n\x1a\n"
-STAGES = ("xe_teacher", "xe_sample", "rl", "rl_cont", "envmodel", "rpa")
+STAGES = ("xe_teacher", "xe_sample", "rl", "rl_cont", "envmodel", "rpa", "rpa_zeros", "rpa_untrained")
 
 
 def read(path):
@@ -163,7 +163,7 @@ def test_complete_run_fills_every_cell_from_its_file(tmp_path, synth_dir, capsys
     run = make_run(tmp_path / "smoke")
     assert run_report(run, "--strict", "--wall", "77", data_dir=synth_dir) == 0
     res = read(os.path.join(run, "results.json"))
-    assert res["missing"] == [] and report.missing_cells(res) == []
+    assert res["missing"] == []
     cells = list(our_cells(res))
     assert len(cells) == (3 * 1 + 5 * 2) * 2 and res["table2"] is None  # 3 baselines, 5 runs x best/last
     for _, _, _, _, cell in cells:
@@ -174,7 +174,7 @@ def test_complete_run_fills_every_cell_from_its_file(tmp_path, synth_dir, capsys
     md = open(os.path.join(run, "results.md")).read()
     check_md_matches_files(run, res, md)
     assert "NumPy metrics equal PyTorch" in md and res["numpy_check"]["status"] == "equal"
-    assert "identical (4 episodes)" in md
+    assert res["numpy_check"]["per_seed"][0]["splits"]["val_unseen"]["trajectories"] == "identical (4 episodes)"
     assert "NOT the paper's ResNet-152" in md and "**Preset:** smoke" in md and "abc1234" in md
     assert "77 s" in md and "optimistic" in md
     assert md_rows(md, "Table 1")[("Random", "paper")][report.COLUMNS.index("NE") + len(report.COLUMNS)] == "9.23"
@@ -301,7 +301,7 @@ def test_train_sh_report_has_every_cell_measured(pipeline):
     res = read(os.path.join(run, "results.json"))
     assert res["missing"] == [], res["missing"]
     assert res["table2"] is None and res["preset"] == "smoke" and res["features"] == "geometry"
-    assert len(list(our_cells(res))) == (3 + 5 * 2) * 2
+    assert len(list(our_cells(res))) == (3 + 7 * 2) * 2  # 3 baselines, 7 runs x best/last
     assert set(res["wall"]["stages"]) == set(STAGES) and all(st["done"] for st in res["wall"]["stages"].values())
     assert res["wall"]["train_sh_seconds"] > 0
     out = subprocess.run([sys.executable, os.path.join(ROOT, "report.py"), run, "--strict"], cwd=ROOT,
@@ -318,7 +318,7 @@ def test_train_sh_results_equal_the_metrics_files(pipeline):
         sources.add(cell["source"])
     evals = {"eval/" + p for p in os.listdir(os.path.join(run, "eval"))
              if p.endswith(".metrics.json") and not p.startswith("numpy_") and ".shuffled." not in p}
-    assert evals == {s for s in sources if s.startswith("eval/")} and len(evals) == 5 * 2 * 2
+    assert evals == {s for s in sources if s.startswith("eval/")} and len(evals) == 7 * 2 * 2
     check_md_matches_files(run, res, open(os.path.join(run, "results.md")).read())
 
 

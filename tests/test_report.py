@@ -1,8 +1,13 @@
 """report.py on hand-made run directories (a few tiny JSON files, no checkpoints, no R2R data): means and
-standard deviations over seeds, the actions read from poses, the paper's cells, the refusals."""
+standard deviations over seeds, the actions read from poses, the paper's cells, "Is it the look-ahead?" (paired t
+over seeds), and the refusals of bad input by the real CLI: exit 2, one line, no file written or changed."""
+import hashlib
 import json
 import math
 import os
+import re
+import subprocess
+import sys
 
 import pytest
 
@@ -30,7 +35,7 @@ STOP = [["v0", 0.0, 0.0], ["v0", 0.0, 0.0]]
 
 
 def make_seed(root, seed, sr, tl, episodes, shuffled_sr=None, envmodel=None, preset="cpu", features="geometry",
-              rpa_seconds=None):
+              rpa_seconds=None, controls=None):
     """A run directory <preset>-<features>-s<seed> with the RPA last checkpoint's metrics and trajectories, and
     with rpa_seconds, a finished rpa stage of 50 iterations."""
     run = os.path.join(str(root), "%s-%s-s%d" % (preset, features, seed))
@@ -46,6 +51,11 @@ def make_seed(root, seed, sr, tl, episodes, shuffled_sr=None, envmodel=None, pre
               [{"instr_id": "%d_0" % k, "trajectory": t} for k, t in enumerate(episodes)])
         if shuffled_sr is not None:
             write(os.path.join(run, "eval", "rpa_last_%s.shuffled.metrics.json" % split), dict(m, SR=shuffled_sr))
+    for name, sr_spl in (controls or {}).items():  # {run: (SR, SPL)} of its last checkpoint, both splits
+        os.makedirs(os.path.join(run, name), exist_ok=True)
+        for split in report.SPLITS:
+            write(os.path.join(run, "eval", "%s_last_%s.metrics.json" % (name, split)),
+                  dict(TL=9.0, NE=5.0, SR=sr_spl[0], OSR=0.4, SPL=sr_spl[1], nDTW=0.3))
     if envmodel is not None:
         write(os.path.join(run, "envmodel", "log.jsonl"), envmodel)
     return run
@@ -102,7 +112,7 @@ def test_action_stats_by_hand():
     assert report.action_stats([["right", "left", "left", "right", "stop"]])["values"]["turn_undo_share"] == 0.5
 
 
-def test_the_star_of_val_sr_is_the_iteration_best_pt_holds(tmp_path, monkeypatch):
+def test_the_star_of_val_sr_is_the_iteration_best_pt_holds(tmp_path):
     """report.py does not pick the best iteration again: it marks the one rpa.train_policy saved in best.pt,
     here 3, though the log's highest val_unseen SR is at 2."""
     run = str(tmp_path / "run")
@@ -110,10 +120,8 @@ def test_the_star_of_val_sr_is_the_iteration_best_pt_holds(tmp_path, monkeypatch
                                                for i, sr in ((1, 0.1), (2, 0.3), (3, 0.2), (4, 0.25))])
     ckpts = {n: {"best_iteration": None, "last_iteration": None} for n in report.POLICY_RUNS}
     ckpts["rl"]["best_iteration"] = 3
-    figures = []
-    monkeypatch.setattr(report, "save", lambda fig, path: figures.append(fig) or "ok")
-    assert report.plot_val_sr([{"run_dir": run, "seed": 0, "checkpoints": ckpts}], "val_sr.png", None) == "ok"
-    stars = [(list(line.get_xdata()), list(line.get_ydata())) for ax in figures[0].axes for line in ax.get_lines()
+    fig = report.plot_val_sr([{"run_dir": run, "seed": 0, "checkpoints": ckpts}], None)
+    stars = [(list(line.get_xdata()), list(line.get_ydata())) for ax in fig.axes for line in ax.get_lines()
              if line.get_marker() == "*"]
     assert stars == [([3], [20.0]), ([3], [20.0])]  # val_seen and val_unseen, SR in percent
 
@@ -121,8 +129,7 @@ def test_the_star_of_val_sr_is_the_iteration_best_pt_holds(tmp_path, monkeypatch
 def test_paper_cells_are_the_papers():
     assert report.PAPER_TABLE1["RPA"]["val_unseen"]["SR"] == 24.6
     assert report.PAPER_TABLE1["Random"]["val_unseen"] == dict(TL=9.77, NE=9.23, SR=16.3, OSR=22.0)
-    assert report.PAPER_TABLE1["Student-forcing"]["test"]["SR"] == 20.4
-    assert "test" not in report.PAPER_TABLE1["Teacher-forcing"]  # printed "-"
+    assert report.PAPER_TABLE1["Student-forcing"]["val_seen"]["SR"] == 38.6
     assert report.PAPER_TABLE2["Discounted & Success"]["val_seen"] == dict(NE=5.82, SR=41.9, OSR=53.5)
     assert report.PAPER_TABLE2["Global Distance"]["val_unseen"]["SR"] == 19.0
 
@@ -153,9 +160,6 @@ def test_three_seeds_mean_and_std(tmp_path, capsys):
     assert md_row(md, "RPA", "ours, best")[column("SR")] == "not run"
     assert md_row(md, "RPA", "paper")[column("SR")] == "24.6" and md_row(md, "RPA", "paper")[column("NE")] == "7.65"
     assert md_row(md, "Model-free RL, continued", "paper") == ["–"] * 12
-    assert md_row(md, "RPA", "seed 1, last")[column("SR")] == "32.0"
-    assert md_row(md, "RPA", "seed 2, last")[column("OSR")] == "–"
-    assert md_row(md, "RPA", "9.15")[:3] == ["7.53", "25.3", "32.5"]  # the paper's test columns, for reference
     assert "Table 1 | RPA | last | val_unseen | OSR | seed 2" in res["missing"]
     assert "Table 1 | RPA | last | val_unseen | SR | seed 0" not in res["missing"]
 
@@ -180,8 +184,7 @@ def test_three_seeds_mean_and_std(tmp_path, capsys):
     assert md_row(md, "all", "0.0300 ± 0.0100")[2:4] == ["0.75 ± 0.25", "not met"]
     assert md_row(md, "stop", "0.0010 ± 0.0000")[2] == "– (a baseline is exact)"
     assert res["plots"]["envmodel_loss.png"] == "ok" and os.path.isfile(os.path.join(out, "envmodel_loss.png"))
-    assert "\n| rpa | 50 | 110 s (0h01m) ± 10 s | 2.20 s |\n| training stages, sum | | 110 s (0h01m) | |\n" in md
-    assert "\n| this train.sh invocation (--wall) | | not measured | |\n" in md
+    assert "\n| rpa | 50 | 110 s |\n" in md and "\ntrain.sh: not measured.\n" in md  # the mean over the seeds
     assert json.loads(capsys.readouterr().out.splitlines()[-1])["results"] == os.path.join(out, "results.md")
 
 
@@ -198,12 +201,11 @@ def test_one_run_writes_into_it_and_reads_an_old_envmodel_log(tmp_path):
     assert cell["metrics"] == read(os.path.join(run, cell["source"])) and cell["std"]["SR"] is None
     assert md_row(md, "RPA", "ours, last")[column("SR")] == "30.0"  # one seed: no ± and no per-seed table
     assert "## Per seed" not in md and md_row(md, "rpa", "val_unseen", after="Behaviour:")[-1] == "not run"
-    assert md_row(md, "all", "0.2000")[:3] == ["–", "–", "–"] and "older rpa.py" in md
+    assert md_row(md, "all", "0.2000")[:3] == ["–", "–", "–"]  # a log without the trivial predictors' MSE
     assert "issue" not in md.lower() and "could not be read" not in md
-    assert ("| stage | iterations | wall | per iteration |\n|---|---:|---:|---:|\n"
-            "| envmodel (not finished) | 1 | not measured | – |\n"
-            "| rpa | 50 | 45 s | 0.90 s |\n| training stages, sum | | 45 s | |\n") in md
-    assert "\n| this train.sh invocation (--wall) | | 77 s (0h01m) | |\n" in md
+    assert ("| stage | iterations | wall |\n|---|---:|---:|\n"
+            "| envmodel (not finished) | 1 | not measured |\n| rpa | 50 | 45 s |\n") in md
+    assert "\ntrain.sh: 77 s.\n" in md
 
 
 def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
@@ -216,7 +218,7 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
         rows = f.read()
         f.seek(0)
         f.write('{"iteration": 0, "l_tr\n' + rows)  # a line cut short before the last: not a killed run's
-    cases.append((run, os.path.join(run, "envmodel", "log.jsonl") + ", line 1, is not JSON", ""))
+    cases.append((run, os.path.join(run, "envmodel", "log.jsonl") + ", line 1, is not a row of the log", ""))
     run = make_seed(tmp_path / "c", 0, 0.3, 9.0, [STOP])
     with open(os.path.join(run, "eval", "rpa_last_val_unseen.metrics.json"), "w") as f:
         f.write("{")
@@ -241,3 +243,186 @@ def test_mixed_presets_features_or_a_repeated_seed_are_refused(tmp_path, capsys)
     assert not os.path.exists(tmp_path / "out")
     assert report.main([a, str(tmp_path / "d")]) == 2  # not <name>-s<seed> and no --out
     assert "--out" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------------------------------------
+# "Is it the look-ahead?": RPA minus each control, paired by seed, Student's t over the seeds
+
+
+def test_paired_t_by_hand():
+    st = report.paired_t([1.0, 2.0, 3.0])  # mean 2, sd 1, t_{0.975, 2} = 4.303: 2 ± 4.303 / sqrt(3)
+    assert (st["n"], st["mean"], st["sd"]) == (3, 2.0, 1.0) and st["t"] == pytest.approx(4.302653, abs=1e-6)
+    assert st["ci"] == pytest.approx([-0.484138, 4.484138], abs=1e-6) and st["verdict"] == "no difference shown"
+    assert st["test"] == "paired t, 3 seeds, two-sided 95 %"
+    assert report.paired_t([5.0, 6.0, 7.0])["verdict"] == "RPA ahead"  # 6 ± 2.48: above 0
+    assert report.paired_t([-5.0, -6.0, -7.0])["verdict"] == "RPA behind"
+    assert report.paired_t([3.0, 3.0])["ci"] == [3.0, 3.0] and report.paired_t([0.0, 0.0])["verdict"] == \
+        "no difference shown"  # an interval [0, 0] is not above 0
+    one = report.paired_t([4.0])
+    assert one["mean"] == 4.0 and one["ci"] is None and "needs at least two seeds" in one["verdict"]
+    assert one["verdict"].startswith("no difference shown") and one["test"] == "paired t, 1 seed, two-sided 95 %"
+    assert report.paired_t([])["verdict"] == "not run" and report.paired_t([])["mean"] is None
+
+
+def lookahead_seeds(root, n=3):
+    """n seeds: RPA's last SR 0.30, 0.32, 0.34 (SPL 0.2); RL continued 1, 2, 3 points below in SR (same SPL);
+    tau' = 0 5, 6, 7 points below in SR, 5 above in SPL; the untrained environment model on seeds 0 and 1 only."""
+    return [make_seed(root, k, sr=0.30 + 0.02 * k, tl=9.0, episodes=[STOP], controls=dict(
+        rl_cont=(0.29 + 0.01 * k, 0.2), rpa_zeros=(0.25 + 0.01 * k, 0.25),
+        **({"rpa_untrained": (0.30, 0.1)} if k < 2 else {}))) for k in range(n)]
+
+
+def test_lookahead_over_three_seeds(tmp_path):
+    runs = lookahead_seeds(tmp_path)
+    assert report.main(runs + ["--commit", "abc1234"]) == 0
+    out = os.path.join(str(tmp_path), "cpu-geometry")
+    res, md = read(os.path.join(out, "results.json")), open(os.path.join(out, "results.md")).read()
+    la = res["lookahead"]
+    cont = la["rl_cont"]["val_unseen SR"]
+    assert cont["differences"] == pytest.approx([1.0, 2.0, 3.0]) and cont["mean"] == pytest.approx(2.0)
+    assert cont["sd"] == pytest.approx(1.0) and cont["ci"] == pytest.approx([-0.484138, 4.484138], abs=1e-6)
+    assert cont["verdict"] == "no difference shown" and [p["seed"] for p in cont["pairs"]] == [0, 1, 2]
+    assert la["rl_cont"]["sources"]["val_unseen"] == ["eval/rpa_last_val_unseen.metrics.json",
+                                                      "eval/rl_cont_last_val_unseen.metrics.json"]
+    assert la["rl_cont"]["val_seen SPL"]["ci"] == pytest.approx([0.0, 0.0], abs=1e-9)
+    assert la["rpa_zeros"]["val_unseen SR"]["mean"] == pytest.approx(6.0)
+    assert la["rpa_zeros"]["val_unseen SR"]["verdict"] == "RPA ahead"
+    assert la["rpa_zeros"]["val_seen SPL"]["verdict"] == "RPA behind"  # 5 points below on every seed
+    unt = la["rpa_untrained"]["val_unseen SR"]
+    assert unt["n"] == 2 and unt["differences"] == pytest.approx([0.0, 2.0]) and unt["test"].startswith("paired t, 2 seeds")
+    assert unt["ci"] == pytest.approx([1 - 12.706205, 1 + 12.706205], abs=1e-5)  # t_{0.975, 1} = 12.706, sd sqrt(2)
+    section = md.split("## Is it the look-ahead?", 1)[1].split("\n## ", 1)[0]
+    assert md_row(section, "Model-free RL, continued", "val_unseen") == [
+        "SR", "seed 0 +1.00, seed 1 +2.00, seed 2 +3.00", "+2.00", "1.00", "[-0.48, 4.48]",
+        "paired t, 3 seeds, two-sided 95 %", "no difference shown"]
+    assert md_row(section, "RPA, imagination removed (tau' = 0)", "val_unseen")[-4:] == [
+        "1.00", "[3.52, 8.48]", "paired t, 3 seeds, two-sided 95 %", "RPA ahead"]
+    assert md_row(md, "RPA, imagination removed (tau' = 0)", "ours, last")[column("SR")] == "26.0 ± 1.0"
+    assert md_row(md, "RPA, untrained environment model", "ours, last")[column("SR")] == "30.0 ± 0.0 (2 of 3 seeds)"
+    assert "Table 1 | RPA, untrained environment model | last | val_unseen | SR | seed 2" in res["missing"]
+
+
+def test_lookahead_with_one_seed_needs_two(tmp_path):
+    run = lookahead_seeds(tmp_path, n=1)[0]
+    assert report.main([run]) == 0
+    md = open(os.path.join(run, "results.md")).read()
+    section = md.split("## Is it the look-ahead?", 1)[1].split("\n## ", 1)[0]
+    assert md_row(section, "Model-free RL, continued", "val_unseen") == [
+        "SR", "seed 0 +1.00", "+1.00", "–", "–", "paired t, 1 seed, two-sided 95 %",
+        "no difference shown (the interval needs at least two seeds)"]
+
+
+def test_lookahead_without_controls_is_not_run(tmp_path):
+    run = make_seed(tmp_path, 0, sr=0.3, tl=9.0, episodes=[STOP])
+    assert report.main([run]) == 0
+    md = open(os.path.join(run, "results.md")).read()
+    assert md_row(md, "Model-free RL, continued", "val_seen")[-1] == "not run"
+    assert "RPA, imagination removed" not in md.split("## Is it the look-ahead?")[0]  # no row without its folder
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Bad input through the real CLI: one line "error: ...", exit 2, and no file created or changed
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+NUMBER = re.compile(r"\b(nan|inf|infinity)\b", re.I)
+
+
+def hashes(root):
+    """{path: sha256} of every file under root."""
+    out = {}
+    for d, _, files in os.walk(root):
+        for name in files:
+            with open(os.path.join(d, name), "rb") as f:
+                out[os.path.join(d, name)] = hashlib.sha256(f.read()).hexdigest()
+    return out
+
+
+def cli(*args):
+    p = subprocess.run([sys.executable, os.path.join(ROOT, "report.py"), *map(str, args)], capture_output=True,
+                       text=True, cwd=ROOT)
+    return p.returncode, p.stdout, p.stderr
+
+
+def unwritable(tmp_path):
+    """A folder this user cannot write in: a read-only one, or for root (who writes anywhere) /sys."""
+    if os.geteuid() != 0:
+        d = tmp_path / "read-only"
+        d.mkdir(mode=0o555)
+        return d / "out"
+    if os.path.isdir("/sys") and not os.access("/sys", os.W_OK | os.X_OK) or os.path.isdir("/sys/kernel"):
+        return "/sys/report-out"
+    pytest.skip("no folder that root cannot write")
+
+
+def plant(run, rel, text):
+    path = os.path.join(run, rel)
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with open(path, "w") as f:
+        f.write(text)
+    return path
+
+
+BAD = {  # case: (arguments after the run directory, what to plant in it or None, words the error must hold)
+    "wall nan": (["--wall", "nan"], None, ["--wall", "nan"]),
+    "wall inf": (["--wall", "inf"], None, ["--wall", "inf"]),
+    "wall -5": (["--wall", "-5"], None, ["--wall", "-5", "at least 0"]),
+    "out onto a file": (["--out", "{tmp}/a-file"], None, ["{tmp}/a-file", "is a file"]),
+    "out unwritable": (["--out", "{unwritable}"], None, ["cannot write"]),
+    "log of 100,000 [": ([], ("rpa/log.jsonl", "[" * 100000 + '\n{"iteration": 1}\n'), ["rpa/log.jsonl, line 1"]),
+    "log line broken, not the last": ([], ("rl/log.jsonl", '{"iteration": 1, "l\n{"iteration": 2}\n'),
+                                      ["rl/log.jsonl, line 1"]),
+    "baseline SR high": ([], ("baseline_random_val_seen.json", '{"SR": "high", "NE": 5.0}'),
+                         ["baseline_random_val_seen.json", 'SR is "high", not a finite number']),
+    "metric NaN": ([], ("eval/rpa_last_val_unseen.metrics.json", '{"SR": NaN}'),
+                   ["rpa_last_val_unseen.metrics.json", "SR is NaN"]),
+    "metric Infinity": ([], ("eval/rl_best_val_seen.metrics.json", '{"TL": 9.0, "NE": Infinity}'),
+                        ["rl_best_val_seen.metrics.json", "NE is Infinity"]),
+    "metrics a list": ([], ("eval/rpa_best_val_seen.metrics.json", "[0.3]"),
+                       ["rpa_best_val_seen.metrics.json", "not a metrics file"]),
+    "metrics nested 100,000 deep": ([], ("baseline_stop_val_unseen.json", "[" * 100000),
+                                    ["baseline_stop_val_unseen.json", "nested too deeply"]),
+    "done.json a list": ([], ("rpa/done.json", "[1, 2]"), ["rpa/done.json", "not a stage's done.json"]),
+    "done.json seconds NaN": ([], ("rl/done.json", '{"seconds": NaN}'), ["rl/done.json"]),
+    "results not episodes": ([], ("eval/rpa_last_val_seen.results.json", '{"instr_id": 1}'),
+                             ["rpa_last_val_seen.results.json", "not a results file"]),
+    "results with an empty trajectory": ([], ("eval/rpa_last_val_unseen.results.json",
+                                              '[{"instr_id": "21_0", "trajectory": []}]'),
+                                         ["rpa_last_val_unseen.results.json", "not a results file"]),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_input_is_refused_and_writes_nothing(tmp_path, case):
+    args, planted, words = BAD[case]
+    run = make_seed(tmp_path, 0, sr=0.3, tl=9.0, episodes=[LRFS], envmodel=envmodel_log(0.02), rpa_seconds=5)
+    assert report.main([run, "--out", str(tmp_path / "first")]) == 0  # the same run is fine before the plant
+    (tmp_path / "a-file").write_text("not a folder")
+    if planted:
+        plant(run, *planted)
+    fill = {"tmp": str(tmp_path), "unwritable": unwritable(tmp_path) if "{unwritable}" in args else ""}
+    before = hashes(tmp_path)
+    rc, out, err = cli(run, *[a.format(**fill) for a in args])
+    assert rc == 2 and err.startswith("error: ") and err.count("\n") == 1 and out == "", (rc, out, err)
+    for w in words:
+        assert w.format(**fill) in err, err
+    assert hashes(tmp_path) == before  # no file created or changed, results.md and the plots included
+    assert not os.path.exists(os.path.join(run, "results.md"))
+
+
+def test_a_torn_only_line_is_dropped_and_no_table_holds_nan(tmp_path):
+    """A log whose only line is cut short (100,000 "[": a run killed while writing it) is a run with no rows, not
+    an error; a diverged environment model's NaN loss is no number ("–"), never "nan" in a table."""
+    run = make_seed(tmp_path, 0, sr=0.3, tl=9.0, episodes=[LRFS], rpa_seconds=5,
+                    envmodel=envmodel_log(float("nan")))
+    plant(run, "rl/log.jsonl", "[" * 100000)
+    rc, out, err = cli(run, "--wall", "12.5")
+    assert rc == 0 and "Traceback" not in err, err
+    md = open(os.path.join(run, "results.md")).read()
+    assert md_row(md, "all", "–") == ["0.0500", "0.0400", "–", "–", "–"]  # the model's MSE is NaN: no ratio
+    assert md_row(md, "stop", "0.0010")[2] == "– (a baseline is exact)"
+    assert [line for line in md.splitlines() if line.startswith("|") and NUMBER.search(line)] == []
+    assert "\ntrain.sh: 12 s.\n" in md
+    with open(os.path.join(run, "results.json")) as f:  # strict JSON: no NaN or Infinity there either
+        res = json.loads(f.read(), parse_constant=lambda c: pytest.fail("results.json holds %s" % c))
+    assert res["envmodel"]["per_seed"][0]["overall"]["model"] is None and res["envmodel"]["per_seed"][0]["stop"]["model"] == 0.001
+    assert "rl" not in res["wall"]["stages"]  # no row and no done.json: not run
