@@ -17,18 +17,22 @@ import util as U
 BENCH_PARTS = ("encoder", "simulator", "decoder_steps", "backward", "optimizer")
 
 
-def bench(cfg, iters=5, log=None):
+def bench(cfg, iters=5, log=None, plain=False):
     """Seconds per training iteration of xe, rl and rpa on one preset, measured side by side (interleaved,
     median of `iters` after a warm-up), on train episodes and random weights, with where the time goes (the
     language encoder, the simulator, the rest of the forward pass: the decoder steps, the backward pass, the
     optimizer step); the iteration's matmul work in GFLOP and its float32 floor, the seconds that work takes
     at this machine's matmul rate; and greedy evaluation of val_unseen per phase. The environment model is
-    untrained: speed does not depend on its weights."""
+    untrained: speed does not depend on its weights. With plain, each phase is also timed with the plain form of
+    the speed-only form (LanguageEncoder.fast off), interleaved with the others: <phase>_plain."""
     device = R.pick_device(cfg)
     world, eps, vocab = R.load_splits(cfg, ["train", "val_unseen"], log=log)
     env = E.R2RBatch(world, eps["train"], cfg.batch_size, seed=cfg.seed, max_steps=cfg.max_steps)
     torch.manual_seed(cfg.seed)
-    models = {p: rpa.Agent(len(vocab), world.feature_dim, cfg, rpa=p == "rpa").to(device) for p in ("xe", "rl", "rpa")}
+    phases = [p + form for p in ("xe", "rl", "rpa") for form in ("", "_plain")[:1 + plain]]
+    models = {p: rpa.Agent(len(vocab), world.feature_dim, cfg, rpa=p.startswith("rpa")).to(device) for p in phases}
+    for p, model in models.items():
+        model.encoder.fast = not p.endswith("_plain")
     opts = {p: torch.optim.Adam([q for q in m.parameters() if q.requires_grad], lr=cfg.lr) for p, m in models.items()}
     spent = {}
 
@@ -45,8 +49,8 @@ def bench(cfg, iters=5, log=None):
         model.train()
         spent.clear()
         t0 = time.perf_counter()
-        roll = rpa.rollout(model, env, env.reset(), cfg.feedback if phase == "xe" else "sample", device)
-        loss, _ = rpa.losses(cfg, roll, it, rl=phase != "xe")
+        roll = rpa.rollout(model, env, env.reset(), cfg.feedback if phase.startswith("xe") else "sample", device)
+        loss, _ = rpa.losses(cfg, roll, it, rl=not phase.startswith("xe"))
         t1 = time.perf_counter()
         opts[phase].zero_grad()
         loss.backward()
@@ -73,6 +77,8 @@ def bench(cfg, iters=5, log=None):
         out["s_per_iter_%s" % phase] = float(med[0])
         out.update({"%s_%s" % (phase, k): float(v) for k, v in zip(BENCH_PARTS, med[1:])})
     out["rpa_over_rl"] = out["s_per_iter_rpa"] / out["s_per_iter_rl"]
+    for phase in ("xe", "rl", "rpa") if plain else ():
+        out["fast_over_plain_%s" % phase] = out["s_per_iter_%s" % phase] / out["s_per_iter_%s_plain" % phase]
     # The float32 floor: one more iteration per phase with its matmuls counted, at this machine's best float32
     # matmul rate (of the look-ahead's largest shape, (B J, 2H) x (2H, H), and a square 1024 one): an iteration
     # cannot run faster than its floor.
@@ -127,12 +133,12 @@ def main(args):
     if args.against:
         flags = ["bench", "--preset", args.preset, "--iters", str(args.iters), "--device", args.device]
         flags += ["--data-dir", args.data_dir] * bool(args.data_dir)
-        flags += ["--traj-hidden", str(args.traj_hidden)] * (args.traj_hidden is not None)
+        flags += ["--traj-hidden", str(args.traj_hidden)] * (args.traj_hidden is not None) + ["--plain"] * args.plain
         print(json.dumps(U.bench_against("rpa.py", flags, args.against, args.rounds)))
         return
     over = {} if args.traj_hidden is None else {"traj_hidden": args.traj_hidden}
     cfg = rpa.make_config(args.preset, device=args.device, data_dir=args.data_dir, **over)
-    res = bench(cfg, args.iters, log=U.progress)
+    res = bench(cfg, args.iters, log=U.progress, plain=args.plain)
     print("%s preset on %s (%d torch threads): s/iteration xe %.3f, rl %.3f, rpa %.3f; rpa / rl = %.2fx; "
           "val_unseen eval %.1f s (rl), %.1f s (rpa)" % (
               args.preset, R.pick_device(cfg), torch.get_num_threads(), res["s_per_iter_xe"],
@@ -140,10 +146,13 @@ def main(args):
               res["eval_val_unseen_s_rpa"]))
     print("| phase | s/iteration | %s | GFLOP | float32 floor (s) |\n|---|%s" % (
         " | ".join(BENCH_PARTS), "---:|" * (len(BENCH_PARTS) + 3)))
-    for phase in ("xe", "rl", "rpa"):
+    for phase in (p for p in ("xe", "xe_plain", "rl", "rl_plain", "rpa", "rpa_plain") if "gflop_" + p in res):
         print("| %s | %.3f | %s | %.2f | %.3f |" % (phase, res["s_per_iter_" + phase], " | ".join(
             "%.3f" % res["%s_%s" % (phase, k)] for k in BENCH_PARTS), res["gflop_" + phase],
             res["floor_s_" + phase]))
     print("float32 floor: the iteration's matmul work at this machine's best float32 matmul rate, %.0f GFLOP/s; "
           "rpa / rl in GFLOP = %.2fx" % (res["matmul_gflop_per_s"], res["rpa_over_rl_gflop"]))
+    if args.plain:
+        print("the speed-only form against its plain form (LanguageEncoder.fast), whole iterations: %s" % ", ".join(
+            "%s %.2fx" % (p, res["fast_over_plain_" + p]) for p in ("xe", "rl", "rpa")))
     print(json.dumps(res))

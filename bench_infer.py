@@ -217,11 +217,12 @@ def speed(data_dir, split="val_unseen", batch=100, seed=0, cli=True, ckpt_path="
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = U.ArgParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--parity", action="store_true", help="full-split parity instead of speed")
     p.add_argument("--split", default="val_unseen", help="speed: the split")
-    p.add_argument("--batch", type=int, default=100)
-    p.add_argument("--seed", type=int, default=None, help="the random weights' seed (parity 2, speed 0)")
+    p.add_argument("--batch", type=U.bounded(int, 1, 10000), default=100)
+    p.add_argument("--seed", type=U.bounded(int, 0, 2 ** 32 - 1), default=None,
+                   help="the random weights' seed (parity 2, speed 0)")
     p.add_argument("--data-dir", default="")
     p.add_argument("--no-cli", action="store_true", help="speed: leave out the NumPy CLI run (its time and memory)")
     p.add_argument("--ckpt", default="", help="speed: a trained RPA checkpoint of the cpu preset instead of random weights")

@@ -39,7 +39,7 @@ import time
 import numpy as np
 
 from util import (DataError, ArgParser, atomic_save, bench_against, bounded, check_output, cli_exit, is_list_of,
-                  is_number, progress, read_json, write_json)
+                  is_number, progress, read_json, reads_of, write_json)
 
 ACTIONS = ("left", "right", "up", "down", "forward", "stop")  # the paper's six actions, in its order
 LEFT, RIGHT, UP, DOWN, FORWARD, STOP = range(6)
@@ -702,8 +702,10 @@ def resolve_data_dir(data_dir=None):
 
 def load_tasks(data_dir, splits):
     """The task items of one or more splits ("train" or "train,val_seen"), one per path."""
-    items = []
-    for split in splits.split(",") if isinstance(splits, str) else splits:
+    items, splits = [], splits.split(",") if isinstance(splits, str) else list(splits)
+    for k, split in enumerate(splits):
+        if split in splits[:k]:
+            raise DataError("split %s is named twice" % split)
         if split not in SPLITS:
             raise DataError("unknown split %r; choose from %s" % (split, ", ".join(SPLITS)))
         path = os.path.join(data_dir, "R2R_%s.json" % split)
@@ -796,7 +798,8 @@ def load_features(world, features, cache_dir=None, log=None):
                 f = np.load(path, allow_pickle=False)
             except (ValueError, OSError, EOFError, MemoryError):
                 f = None  # a damaged cache file is recomputed, never trusted
-        if f is None or f.shape != (world.n_of[k], N_VIEWS, GEOMETRY_DIM) or f.dtype != np.float32:
+        if f is None or f.shape != (world.n_of[k], N_VIEWS, GEOMETRY_DIM) or f.dtype != np.float32 or not \
+                np.isfinite(f).all():  # a damaged cache file (wrong shape, type or values) is recomputed
             f = geometry_features(*world.graph[scan])
             try:
                 atomic_save(path, lambda fh: np.save(fh, f))
@@ -821,7 +824,7 @@ def read_resnet_tsv(path, world):
         raise DataError("no ResNet feature file at %s" % path)
     feats = None
     seen = np.zeros(len(world.vp_ids), dtype=bool)
-    with open(path) as f:
+    with open(path, encoding="ascii", errors="replace") as f:  # a binary file fails the field checks below
         for lineno, line in enumerate(f, 1):
             cols = line.rstrip("\n").split("\t")
             if len(cols) != 6:
@@ -1086,9 +1089,8 @@ def main(argv=None):
                      st["mean_actions"], 100 * st["SR_20"], 100 * st["forward_off_path"]))
             print(json.dumps(st))
         elif args.cmd == "eval":
-            if args.out:
-                data_dir = resolve_data_dir(args.data_dir)
-                check_output(args.out, [os.path.join(data_dir, "R2R_%s.json" % s) for s in args.split.split(",")])
+            data_dir = resolve_data_dir(args.data_dir)  # its task files, graphs, scans.txt and feature cache
+            check_output(args.out, reads_of(data_dir, args.cache_dir or _cache_dir(data_dir)))
             world, ep, _ = load(args.data_dir, args.split, **kw)
             max_steps = args.max_steps or (30 if args.agent == "random" else 20)
             env = R2RBatch(world, ep, 100, seed=args.seed, max_steps=max_steps)

@@ -97,7 +97,7 @@ def environment_model(p, cfg, s, a):
 
 
 def look_ahead(p, cfg, policy, words, mask, s, h, cell):
-    """LookAhead.forward, Sec. 3.3, Figure 2(b), Algorithm 1 lines 11-12: J imagined rollouts of depth M, the j-th
+    """LookAhead.forward, Sec. 3.3, Figure 2(b), Algorithm 1 lines 12-13: J imagined rollouts of depth M, the j-th
     from action j, then the greedy look-ahead policy. s (B, F), h and cell (B, H) after s_t
     -> tau' (B, J traj_hidden)."""
     B, J, M, enc = len(s), cfg["J"], cfg["depth"], p["traj_encoder"]
@@ -174,10 +174,10 @@ def main(argv=None):
     p.add_argument("--data-dir", default="", help="R2R data (default: $R2R_DATA, else ./data/r2r)")
     args = p.parse_args(argv)
     try:
-        U.check_output(args.out, [args.model]) if args.out else None
         params, meta = export_format.load(args.model)
-        cfg = meta["config"]
-        world, episodes, _ = E.load(args.data_dir or None, args.split, cfg["features"], meta["vocab"], U.progress)
+        cfg, data_dir = meta["config"], E.resolve_data_dir(args.data_dir or None)
+        U.check_output(args.out, [args.model, *U.reads_of(data_dir, E._cache_dir(data_dir), cfg["features"])])
+        world, episodes, _ = E.load(data_dir, args.split, cfg["features"], meta["vocab"], U.progress)
         if world.feature_dim != meta["feature_dim"]:
             raise U.DataError("%s: feature dimension %d; the data gives %d" % (args.model, meta["feature_dim"],
                                                                               world.feature_dim))

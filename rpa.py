@@ -162,7 +162,7 @@ class LanguageEncoder(nn.Module):
         self.lstm = nn.LSTM(cfg.word_emb, cfg.enc_hidden, batch_first=True)
         self.proj = nn.Linear(cfg.enc_hidden, cfg.hidden)
         self.drop = nn.Dropout(cfg.dropout)
-        self.fast = True  # the LSTM over length-sorted quarters of the batch: 0.78x of an xe iteration, same values
+        self.fast = True  # the LSTM over length-sorted quarters of the batch: 0.77x of an xe iteration, same values
 
     def forward(self, instr, lengths):
         """instr (B, L), lengths (B,) -> the word features w (B, L, H) and their mask (B, L). Padding follows
@@ -236,7 +236,7 @@ class EnvironmentModel(nn.Module):
 
 
 class LookAhead(nn.Module):
-    """Sec. 3.3, Figure 2(b), Algorithm 1 lines 11-12: the look-ahead module. J imagined rollouts of depth M
+    """Sec. 3.3, Figure 2(b), Algorithm 1 lines 12-13: the look-ahead module. J imagined rollouts of depth M
     from the state s_t, encoded by the trajectory encoder into [tau'_1 .. tau'_J].
 
     The j-th rollout starts with action j (Sec. 4.1); the look-ahead policy picks the following actions
@@ -525,7 +525,7 @@ def train_envmodel(cfg, world, train_ep, val_sets, vocab, out, resume=False, qui
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Policy learning (Algorithm 1, lines 7-23)
+# Policy learning (Algorithm 1, lines 7-24)
 
 
 def make_agent(cfg, vocab, feature_dim, phase, init=None, envmodel=None):
@@ -541,7 +541,7 @@ def make_agent(cfg, vocab, feature_dim, phase, init=None, envmodel=None):
 
 def train_policy(cfg, phase, world, train_ep, val_sets, vocab, out, init=None, envmodel=None, resume=False,
                  quiet=False):
-    """Policy learning (Algorithm 1, lines 7-23). xe: cross-entropy with teacher or student forcing;
+    """Policy learning (Algorithm 1, lines 7-24). xe: cross-entropy with teacher or student forcing;
     rl: the mixed loss with REINFORCE on the model-free policy; rpa: the same mixed loss on the action
     predictor over the model-free and model-based paths, the environment model frozen.
     Keeps best.pt (by val_unseen SR) and last.pt; returns the last validation."""

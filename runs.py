@@ -117,9 +117,14 @@ def config_overrides(args, config_cls):
     return {f.name: getattr(args, f.name) for f in dataclasses.fields(config_cls) if getattr(args, f.name) is not None}
 
 
+RUN_FILES = ("log.jsonl", "last.pt", "best.pt")  # what a run writes into its --out, beside .lock and temp files
+TRAIN_SH_FILES = ("done.json", "done.json.tmp", "wall_s")  # what train.sh keeps in a stage's run folder
+
+
 def check_train_args(args, cfg):
-    """What `rpa.py train` is given, beside its config: the checkpoints a phase needs, and outputs that are
-    none of its inputs."""
+    """What `rpa.py train` is given, beside its config: the checkpoints a phase needs; outputs that are none of
+    its inputs nor inside them (util.check_output); and an --out that is new, empty or a run folder: a folder
+    holding anything but the files of a run (RUN_FILES, .lock, temp files) and train.sh's is refused."""
     if args.phase == "rpa" and cfg.imagination == "learned" and not args.envmodel:
         raise U.DataError("--phase rpa needs --envmodel CKPT (a trained environment model), or --imagination "
                           "untrained / zeros for the controls")
@@ -127,8 +132,20 @@ def check_train_args(args, cfg):
         raise U.DataError("--envmodel is for --phase rpa with --imagination learned or zeros")
     if args.init and args.phase not in ("rl", "rpa"):
         raise U.DataError("--init is for --phase rl or rpa")
-    for name in ("log.jsonl", "last.pt", "best.pt"):
-        U.check_output(os.path.join(args.out, name), [args.init, args.envmodel])
+    data_dir = E.resolve_data_dir(cfg.data_dir or None)
+    reads = [args.init, args.envmodel, *U.reads_of(data_dir, E._cache_dir(data_dir), cfg.features)]
+    for name in (".lock", *RUN_FILES):
+        U.check_output(os.path.join(args.out, name), reads)
+    try:
+        names = os.listdir(args.out) if os.path.isdir(args.out) else ()
+    except OSError as err:
+        raise U.DataError("cannot read the run directory %s: %s" % (args.out, err.strerror or err)) from None
+    foreign = sorted(n for n in names if n not in (".lock", *RUN_FILES, *TRAIN_SH_FILES)
+                     and not n.startswith(U.TMP_PREFIX))
+    if foreign:
+        shown = ", ".join(foreign[:3]) + (" and %d more" % (len(foreign) - 3) if len(foreign) > 3 else "")
+        raise U.DataError("--out %s holds %s, which no run of rpa.py writes: not a run folder; choose a new or "
+                          "empty --out" % (args.out, shown))
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -233,6 +250,8 @@ class Run:
         try:
             if not resume and os.path.exists(last):
                 raise U.DataError("%s exists; pass --resume to continue it, or choose a new --out" % last)
+            if not resume:
+                self.check_restart()
             self.start, self.notes = self.resume(last) if resume else (0, {})
             self.log_path = os.path.join(out, "log.jsonl")
             rows = U.read_log(self.log_path, self.start) if self.start else []
@@ -241,6 +260,17 @@ class Run:
             self.lock.close()
             raise
         self.t0 = time.time()
+
+    def check_restart(self):
+        """A start without --resume replaces the folder's log.jsonl and, at its first validation, best.pt: refused
+        when either holds a run's work (a killed run's rows, an earlier run's best.pt) and no last.pt can resume
+        it. train.sh clears its own stage folder of them before it reruns a stage killed before its first
+        checkpoint."""
+        held = [n for n in ("log.jsonl", "best.pt") if os.path.isfile(os.path.join(self.out, n))
+                and (n == "best.pt" or os.path.getsize(os.path.join(self.out, n)) > 0)]
+        if held:
+            raise U.DataError("%s holds %s of another run and no last.pt to resume; starting afresh would replace "
+                              "it: choose a new --out (or remove it yourself)" % (self.out, " and ".join(held)))
 
     def resume(self, last):
         """Load last.pt into the model, optimizer and random states, if it is a run of this phase and config:
@@ -369,6 +399,8 @@ def add_bench_flags(b):
     b.add_argument("--against", metavar="TREE", help="also time TREE's rpa.py bench (e.g. a git worktree of an older "
                    "commit), alternating with this one in subprocesses, and print this / TREE per figure")
     b.add_argument("--rounds", type=U.bounded(int, 1), default=2, help="--against: runs of each tree (medians)")
+    b.add_argument("--plain", action="store_true", help="also time each phase with the plain form of the speed-only "
+                   "form (LanguageEncoder.fast off), interleaved, and print fast / plain")
 
 
 def eval_outputs(args, path, split):
@@ -388,19 +420,23 @@ def eval_jobs(args, config_cls):
     splits = args.split.split(",")
     if args.out and (len(args.ckpt) > 1 or len(splits) > 1):
         raise U.DataError("--out takes one checkpoint and one split; use --out-dir for several")
-    seen = set()
-    for out in (o for c in args.ckpt for s in splits for o in eval_outputs(args, c, s) if o):
-        if os.path.abspath(out) in seen:
+    outs, seen = [o for c in args.ckpt for s in splits for o in eval_outputs(args, c, s) if o], set()
+    for out in outs:
+        if os.path.realpath(out) in seen:
             raise U.DataError("two of the checkpoints would write %s (same run folder and name); evaluate them "
                               "into separate --out-dir" % out)
-        seen.add(os.path.abspath(out))
-        U.check_output(out, args.ckpt)
+        seen.add(os.path.realpath(out))
     ckpts = [load_checkpoint(c, config_cls, POLICY_PHASES) for c in args.ckpt]
-    worlds = {}
-    for path, ckpt in zip(args.ckpt, ckpts):
-        cfg = config_from(ckpt, config_cls, path)
+    cfgs = [config_from(ckpt, config_cls, path) for path, ckpt in zip(args.ckpt, ckpts)]
+    for cfg in cfgs:
         cfg.data_dir, cfg.device, cfg.features = args.data_dir, args.device, args.features or cfg.features
         validate(cfg)
+    data_dir = E.resolve_data_dir(args.data_dir or None)  # what every job reads: checked against every output
+    reads = [*args.ckpt, *U.reads_of(data_dir, E._cache_dir(data_dir), *(cfg.features for cfg in cfgs))]
+    for out in outs:
+        U.check_output(out, reads)
+    worlds = {}
+    for path, ckpt, cfg in zip(args.ckpt, ckpts, cfgs):
         key = (cfg.features, tuple(ckpt["vocab"]))
         if key not in worlds:
             worlds[key] = load_splits(cfg, splits, ckpt["vocab"], log=U.progress)

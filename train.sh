@@ -119,7 +119,10 @@ train() {
 run_phase() {
   local dir=$1; shift
   local resume=() t0 final prev=0
-  [ ! -f "$dir/last.pt" ] || resume=(--resume)
+  # A stage killed after a checkpoint resumes; one killed before its first starts afresh, its partial files
+  # removed, unless a run holds the folder's lock (then rpa.py refuses it, naming that run).
+  if [ -f "$dir/last.pt" ]; then resume=(--resume)
+  else flock -n "$dir/.lock" rm -f -- "$dir/log.jsonl" "$dir/best.pt" || true; fi
   t0=$(date +%s)
   final=$("$PY" rpa.py train "${COMMON[@]}" --out "$dir" "${resume[@]}" "$@" | tail -n 1) || return
   [ ! -f "$dir/wall_s" ] || prev=$(cat "$dir/wall_s")

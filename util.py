@@ -78,6 +78,9 @@ def is_list_of(x, kind):
     return isinstance(x, list) and all(isinstance(v, kind) for v in x)
 
 
+TMP_PREFIX = ".tmp-"  # atomic_save's temp files: one left by a killed write is never a file of the user's
+
+
 def atomic_save(path, write):
     """Write a file through a temp file in the same folder, fsync and rename: never a half file. The file gets
     the permissions of any new file (0666 less the umask; a temp file alone would be 0600); a write that
@@ -86,7 +89,7 @@ def atomic_save(path, write):
     tmp = None
     try:
         os.makedirs(folder, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-")
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=TMP_PREFIX)
         umask = os.umask(0)  # read the umask: setting it is the only way
         os.umask(umask)
         os.fchmod(fd, 0o666 & ~umask)
@@ -105,10 +108,20 @@ def atomic_save(path, write):
 
 def check_output(path, inputs=()):
     """Refuse, before any work, an output path that cannot be written (a directory, under a file, a read-only
-    place) or that is one of the command's input files."""
-    for inp in inputs:
-        if inp and os.path.exists(path) and os.path.exists(inp) and os.path.samefile(path, inp):
+    place) or that is, or lies inside, anything the command reads: each of `inputs` is a file or a folder (its
+    checkpoints or export, the data folder, the feature cache, a ResNet file; see reads_of). Both sides are
+    compared as resolved real paths, so that neither a symlink nor `..` gets around the rule, and an existing
+    output that is the same file as an input (a hard link) counts too. No path (None, ""): nothing to check."""
+    if not path:
+        return
+    real = os.path.realpath(path)
+    for inp in (i for i in inputs if i):
+        where = os.path.realpath(inp)
+        if real == where or (os.path.exists(path) and os.path.exists(inp) and os.path.samefile(path, inp)):
             raise DataError("%s is an input of this command; refusing to overwrite it (choose another output)" % path)
+        if real.startswith(where.rstrip(os.sep) + os.sep):
+            raise DataError("%s lies in %s, which this command reads; refusing to write there (choose an output "
+                            "outside it)" % (path, inp))
     if os.path.isdir(path):
         raise DataError("cannot write %s: it is a directory" % path)
     folder = os.path.dirname(os.path.abspath(path))
@@ -120,6 +133,13 @@ def check_output(path, inputs=()):
         tempfile.TemporaryFile(dir=folder).close()
     except OSError as err:
         raise DataError("cannot write %s: %s" % (path, err.strerror or err)) from None
+
+
+def reads_of(data_dir, cache_dir, *features):
+    """What a command reads beside its checkpoints, for check_output: the (resolved) data folder with its task
+    files, graphs and scans.txt, the feature cache folder, and the ResNet file of each `resnet:PATH` feature
+    source among `features` (env_r2r.py gives data_dir from resolve_data_dir and cache_dir from _cache_dir)."""
+    return [data_dir, cache_dir] + [f[len("resnet:"):] for f in features if f and f.startswith("resnet:")]
 
 
 def write_json(path, obj):

@@ -3,8 +3,7 @@ the environment model and its losses, an RPA training step, the geometric featur
 README that need the data or train.sh (shortest paths on all 90 scans, the cpu preset's weight decay, a
 killed train.sh stage that resumes, ABLATION=1).
 
-Each test names, in its docstring, the planted bug it was seen to catch (docs/mutation.md lists them, with
-the mutation score). The hand values are written out as the arithmetic they come from.
+Each test names, in its docstring, the planted bug it was seen to catch. The hand values are written out as the arithmetic they come from.
 """
 import copy
 import dataclasses

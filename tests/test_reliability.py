@@ -374,7 +374,9 @@ def log_iterations(out):
     return [json.loads(x)["iteration"] for x in lines[:-1]]  # the text after the last newline: not a row yet
 
 
-def wait_for_rows(proc, out, n, deadline=90):
+def wait_for_rows(proc, out, n, deadline=1800):
+    """Wait until the run has written n log rows, however loaded the machine: the deadline is a safety net
+    against a run that hangs, not a speed the test asks for."""
     end = time.time() + deadline
     while time.time() < end and proc.poll() is None:
         if os.path.isfile(os.path.join(out, "log.jsonl")) and len(log_iterations(out)) >= n:
@@ -730,3 +732,39 @@ def test_written_files_follow_the_umask(runs, tmp_path):
         os.umask(old)
     for name in ("r.json", "c.pt", "m.npz"):
         assert os.stat(tmp_path / name).st_mode & 0o777 == 0o640, name
+
+
+def test_a_feature_cache_of_nan_is_recomputed_not_trusted(synth_dir, tmp_path):
+    """A cache file of the right shape and dtype but NaN values (docs/reliability.md: a damaged cache is
+    recomputed). Planted bug caught: the finite check left out of load_features (the NaN features are used)."""
+    cache = str(tmp_path / "cache")
+    good = E.World(synth_dir, [conftest.SCAN_A], cache_dir=cache).feats.copy()
+    folder = os.path.join(cache, "geometry-v%d" % E.GEOMETRY_VERSION)
+    (name,) = os.listdir(folder)
+    np.save(os.path.join(folder, name), np.full_like(good, np.nan))
+    world = E.World(synth_dir, [conftest.SCAN_A], cache_dir=cache)
+    np.testing.assert_array_equal(world.feats, good)
+    assert np.isfinite(np.load(os.path.join(folder, name))).all()  # and the cache is repaired
+
+
+@pytest.mark.parametrize("args, script, says", [
+    (["score", "R.json", "--split", "val_unseen,val_unseen"], "env_r2r.py", "split val_unseen is named twice"),
+    (["--batch", "0"], "bench_infer.py", "--batch: 0 is out of range (1 to 10000)"),
+    (["--batch", "nan"], "bench_infer.py", "--batch: 'nan' is not an integer"),
+    (["--seed", "-1"], "bench_infer.py", "--seed: -1 is out of range"),
+    (["train", "--phase", "xe", "--out", "OUT", "--features", "resnet:BINARY"], "rpa.py",
+     "BINARY:1: expected 6 tab-separated fields"),
+])
+def test_more_bad_input_gets_one_line_and_exit_2(args, script, says, synth_dir, tmp_path):
+    """Each of these ended in a traceback (StopIteration, UnicodeDecodeError) or ran on. Planted bugs caught:
+    load_tasks without the repeated-split check; bench_infer's --batch and --seed as plain ints; the ResNet
+    reader opening the file as UTF-8 text."""
+    (tmp_path / "BINARY").write_bytes(bytes(range(256)) * 40)
+    (tmp_path / "R.json").write_text("[]")
+    args = [str(tmp_path / a) if a in ("OUT", "R.json") else a.replace("BINARY", str(tmp_path / "BINARY"))
+            for a in args]
+    data = ["--data-dir", synth_dir] if script != "bench_infer.py" else []
+    p = cli(*(data + args if script == "env_r2r.py" else args + data), script=script)
+    assert_one_line_error(p)
+    assert says.replace("BINARY", str(tmp_path / "BINARY")) in p.stderr, p.stderr
+    assert not (tmp_path / "OUT").exists()

@@ -202,10 +202,14 @@ def test_iteration_flops_counts_the_matmuls_and_the_encoder_lstm():
 
 @needs_data
 def test_bench_gives_each_phase_its_float32_floor():
+    """Each phase's float32 floor; with plain, each phase also beside its plain form (LanguageEncoder.fast off)."""
     cfg = rpa.make_config("smoke")
-    res = bench.bench(cfg, iters=1)
+    res = bench.bench(cfg, iters=1, plain=True)
     for phase in ("xe", "rl", "rpa"):
         assert res["floor_s_" + phase] == pytest.approx(res["gflop_" + phase] / res["matmul_gflop_per_s"])
         assert 0 < res["floor_s_" + phase] < res["s_per_iter_" + phase]  # a floor, not an estimate
     assert res["gflop_rpa"] > 5 * res["gflop_rl"]  # the imagination: J rollouts of depth M through the env model
     assert res["rpa_over_rl_gflop"] == pytest.approx(res["gflop_rpa"] / res["gflop_rl"])
+    for phase in ("xe", "rl", "rpa"):
+        assert res["fast_over_plain_" + phase] == pytest.approx(res["s_per_iter_" + phase] /
+                                                                 res["s_per_iter_%s_plain" % phase])

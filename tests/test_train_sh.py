@@ -40,6 +40,8 @@ if args[:2] == ["rpa.py", "train"]:
     out = opt("--out")
     if ("--resume" in args) != os.path.exists(os.path.join(out, "last.pt")):
         sys.exit("error: --resume given for a run with no last.pt, or missing for one with it")
+    if "--resume" not in args and any(os.path.exists(os.path.join(out, n)) for n in ("log.jsonl", "best.pt")):
+        sys.exit("error: %s holds a killed run's log.jsonl or best.pt and no last.pt" % out)  # as rpa.py refuses
     os.makedirs(out, exist_ok=True)
     touch(os.path.join(out, "last.pt"))
 if os.environ.get("FAKE_FAIL") and re.search(os.environ["FAKE_FAIL"], " ".join(args)):
@@ -313,6 +315,22 @@ def test_a_failing_stage_stops_train_sh_with_its_status_and_leaves_no_tmp(fail, 
     else:
         assert " ".join(first).startswith(rerun), first
     assert (run / output).exists() and leftovers(tmp_path) == []
+
+
+def test_a_stage_killed_before_its_first_checkpoint_starts_afresh(fake, synth_dir, tmp_path):
+    """A stage folder with a killed run's log.jsonl and best.pt but no last.pt (killed before its first
+    checkpoint): train.sh removes them, and rpa.py starts it afresh (which it refuses with them there).
+    Planted bug caught: run_phase without the removal (the stage refused)."""
+    env = {"RUNS": str(tmp_path / "runs"), "R2R_DATA": synth_dir, "PYTHON": fake[0], "FAKE_LOG": str(fake[1]),
+           "PRESET": "smoke"}
+    stage = tmp_path / "runs" / "smoke-geometry-s0" / "rl"
+    stage.mkdir(parents=True)
+    for name in ("log.jsonl", "best.pt"):
+        (stage / name).write_text("killed\n")
+    p = train_sh(env)
+    assert p.returncode == 0, p.stderr[-3000:]
+    rl = [c for c in calls(fake[1]) if c[:2] == ["rpa.py", "train"] and c[c.index("--out") + 1] == str(stage)]
+    assert len(rl) == 1 and "--resume" not in rl[0]
 
 
 @pytest.mark.skipif(os.path.isfile(os.path.join(ROOT, "data", "r2r", "connectivity", "scans.txt")),
