@@ -52,6 +52,8 @@ SUCCESS_M = 3.0  # NE < 3 m counts as success (strict, as the official evaluator
 SPLITS = ("train", "val_seen", "val_unseen", "test")
 MAX_INSTR_LEN = 80
 GEOMETRY_DIM = 128
+# features=view: the geometric blocks of what the camera sees (the forward target, the elevation, the frustum)
+VIEW_DIMS = np.r_[24:32, 80:83, 84:108]
 GEOMETRY_VERSION = 1  # bump when the geometric features change, so stale caches are not read
 METRIC_KEYS = ("TL", "NE", "SR", "OSR", "SPL", "nDTW", "SDTW", "CLS")
 
@@ -779,14 +781,16 @@ def geometry_cache_path(cache_dir, scan, graph):
 
 
 def load_features(world, features, cache_dir=None, log=None):
-    """State features of every view: (G, V, F). features: geometry | none | resnet:PATH."""
+    """State features of every view: (G, V, F). features: geometry | view | none | resnet:PATH. view keeps the
+    geometric blocks of what the camera sees (VIEW_DIMS: the forward target, the elevation, the frustum; F = 35),
+    nothing from beside or behind the agent: the paper's state is the current view's image."""
     G = len(world.vp_ids)
     if features == "none":
         return np.broadcast_to(np.zeros(GEOMETRY_DIM, np.float32), (G, N_VIEWS, GEOMETRY_DIM))
     if features.startswith("resnet:"):
         return read_resnet_tsv(features[len("resnet:"):], world)
-    if features != "geometry":
-        raise DataError("unknown features %r; use geometry, none or resnet:PATH" % features)
+    if features not in ("geometry", "view"):
+        raise DataError("unknown features %r; use geometry, view, none or resnet:PATH" % features)
     cache_dir = cache_dir or _cache_dir(world.data_dir)
     out, computed = [], 0
     t0 = time.time()
@@ -811,7 +815,8 @@ def load_features(world, features, cache_dir=None, log=None):
         out.append(f)
     if computed and log:
         log("\n")
-    return np.concatenate(out)
+    feats = np.concatenate(out)  # (G, V, GEOMETRY_DIM)
+    return np.ascontiguousarray(feats[..., VIEW_DIMS]) if features == "view" else feats
 
 
 # ----------------------------------------------------------------------------------------------------------

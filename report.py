@@ -70,6 +70,8 @@ PAPER_TABLE2 = {row: {s: dict(zip(("NE", "SR", "OSR"), v)) for s, v in zip(SPLIT
 FEATURES = {"geometry": "geometry: the state features are geometric features computed from the navigation "
             "(connectivity) graphs by env_r2r.py, NOT the paper's ResNet-152 image features; the numbers are not "
             "comparable with the paper's",
+            "view": "view: the geometric features of what the camera sees alone (forward target, elevation, frustum), "
+            "computed from the navigation graphs, NOT the paper's ResNet-152 image features",
             "none": "none: all-zero state features (a language-only ablation, not the paper's setting)"}
 
 

@@ -45,7 +45,8 @@ START = A  # the <start> token of the previous-action embedding
 @dataclasses.dataclass
 class Config:
     features: str = "geometry"
-    """state s_t: geometry (offline, from the graphs; the default here), none (zeros), resnet:PATH (the paper's)"""
+    """state s_t: geometry (offline, from the graphs; the default here), view (its blocks of what the camera sees),
+    none (zeros), resnet:PATH (the paper's)"""
     data_dir: str = ""
     """R2R data folder (empty: $R2R_DATA, else ./data/r2r)"""
     seed: int = 0

@@ -2,7 +2,7 @@
 # RPA (Wang et al., ECCV 2018) on R2R, end to end.
 #   bash train.sh          set up, then run the whole pipeline for $PRESET (default cpu), per seed
 #   bash train.sh test     set up, then run the test suite
-# Settings (environment): PRESET=paper|cpu|smoke  FEATURES=geometry|none|resnet:PATH  SEEDS="0 1 2" (or SEED=0)
+# Settings (environment): PRESET=paper|cpu|smoke  FEATURES=geometry|view|none|resnet:PATH  SEEDS="0 1 2" (or SEED=0)
 #                         DEVICE=auto|cpu|cuda  R2R_DATA=path/to/r2r  RUNS=runs
 #                         ABLATION="rewards predictor" (Table 2's rewards; RPA with the paper's action predictor), 1: both
 #                         EVAL_LIMIT=N: evaluate the first N instructions of each split (0: all; smoke: 200)
@@ -33,11 +33,11 @@ CONT_ITERS=${CONT_ITERS:-$([ "$PRESET" = cpu ] && echo 1000 || echo 0)}
 
 case "$PRESET" in paper|cpu|smoke) ;; *) die "PRESET=$PRESET: choose paper, cpu or smoke";; esac
 case "$FEATURES" in
-  geometry|none) FTAG=$FEATURES;;
+  geometry|view|none) FTAG=$FEATURES;;
   resnet:?*) tsv=${FEATURES#resnet:}
     [ -f "$tsv" ] && [ -r "$tsv" ] || die "FEATURES=$FEATURES: $tsv is not a readable file"
     FTAG=resnet-$(basename "$tsv" | sed 's/\.[^.]*$//; s/[^A-Za-z0-9_-]/_/g');;
-  *) die "FEATURES=$FEATURES: choose geometry, none or resnet:PATH";;
+  *) die "FEATURES=$FEATURES: choose geometry, view, none or resnet:PATH";;
 esac
 case "$DEVICE" in auto|cpu|cuda) ;; *) die "DEVICE=$DEVICE: choose auto, cpu or cuda";; esac
 for a in $ABLATION; do

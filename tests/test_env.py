@@ -1088,3 +1088,27 @@ def test_cli_bench_against_another_checkout(synth_dir, tmp_path):
         last = r.stderr.strip().splitlines()[-1]  # after the progress line of the round that failed
         assert r.returncode == 2 and "Traceback" not in r.stderr and r.stdout == "", r.stderr
         assert re.fullmatch(r"error: --against: .*env_r2r.py --data-dir .* bench --seconds 0.2 failed: " + why, last)
+
+
+def test_the_view_feature_holds_nothing_from_outside_the_frustum(synth_dir):
+    """features=view: a viewpoint behind the camera, moved further away, changes no dimension of that view's
+    feature, though it changes the full geometric one (what is beside and behind the agent). Planted bug
+    caught: VIEW_DIMS taking the sector histograms (dims 0-23, 32-63) as well."""
+    world = E.World(synth_dir, [conftest.SCAN_A], features="none")
+    pos, adj, vis = (np.array(a) for a in world.graph[conftest.SCAN_A])
+    i, hk = 0, E.view_angles()[0]  # view headings (V,)
+    d = pos - pos[i]
+    heading = np.arctan2(d[:, 0], d[:, 1])  # (N,) of every viewpoint seen from i
+    moved = 0
+    for j in range(1, len(pos)):
+        behind = np.abs(E.wrap(heading[j] - hk)) > 2.2  # (V,) views whose camera faces away from j (> 126 deg)
+        if not behind.any():
+            continue
+        far = pos.copy()
+        far[j] = pos[i] + 2 * d[j]  # the same direction, twice as far: still behind those views
+        before, after = E.geometry_features(pos, adj, vis)[i], E.geometry_features(far, adj, vis)[i]  # (V, F)
+        np.testing.assert_array_equal(before[behind][:, E.VIEW_DIMS], after[behind][:, E.VIEW_DIMS])
+        moved += not np.array_equal(before[behind], after[behind])
+    assert moved > 0  # the test saw a change that the view feature leaves out
+    view = E.World(synth_dir, [conftest.SCAN_A], features="view").feats
+    assert view.shape[-1] == len(E.VIEW_DIMS) == 35 and np.isfinite(view).all()
