@@ -7,6 +7,7 @@
 #                         ABLATION="rewards predictor" (Table 2's rewards; RPA with the paper's action predictor), 1: both
 #                         EVAL_LIMIT=N: evaluate the first N instructions of each split (0: all; smoke: 200)
 #                         CONT_ITERS=N: iterations of RPA, its two controls and "RL, continued" (0: the preset's; cpu: 1000)
+#                         JOBS=N: with several seeds, how many train side by side, one torch thread each (default 2)
 # Every setting is checked before any work: a mistake is one line "error: ..." on stderr and exit 2.
 # Per seed: the baselines; XE; model-free RL from it; the environment model; RPA from model-free RL; two controls
 # of RPA from the same start for as many iterations (rpa_zeros: the imagined trajectories tau' replaced by zeros;
@@ -52,6 +53,9 @@ done
 [ ${#seeds[@]} -gt 0 ] || die "$SEEDS_NAME is empty: name one seed or more, e.g. SEEDS=\"0 1 2\""
 integer "$EVAL_LIMIT" 10000000 || die "EVAL_LIMIT=$EVAL_LIMIT: choose an integer from 0 to 10000000 (0: every instruction)"
 integer "$CONT_ITERS" 10000000 || die "CONT_ITERS=$CONT_ITERS: choose an integer from 0 to 10000000 (0: the preset's)"
+JOBS=${JOBS:-2}
+integer "$JOBS" 16 && [ "$((10#$JOBS))" -ge 1 ] || die "JOBS=$JOBS: choose how many seeds train side by side, 1 to 16"
+JOBS=$((10#$JOBS))
 EVAL_LIMIT=$((10#$EVAL_LIMIT)); CONT_ITERS=$((10#$CONT_ITERS))
 if [ -n "${R2R_DATA:-}" ]; then
   scans=$R2R_DATA/connectivity/scans.txt
@@ -90,7 +94,7 @@ if [ "${1:-}" = "test" ]; then
   exec "$PY" -m pytest -q tests "$@"
 fi
 
-say() { echo "[$(date +%H:%M:%S)] $*" >&2; }
+say() { echo "[$(date +%H:%M:%S)]${RUN:+ ${RUN##*/}:} $*" >&2; }
 
 # stage OUT CMD...: one step that writes the file OUT from the standard output of CMD; skipped when OUT exists.
 # CMD writes OUT.tmp, renamed to OUT once CMD has succeeded; a failing CMD stops train.sh with its exit status,
@@ -199,9 +203,24 @@ pipeline() {
   say "done: $RUN/results.md"
 }
 
-dirs=()
-for seed in "${seeds[@]}"; do pipeline "$seed"; dirs+=("$RUN"); done
-if [ ${#dirs[@]} -gt 1 ]; then
+if [ ${#seeds[@]} -eq 1 ] || [ "$JOBS" -eq 1 ]; then
+  for seed in "${seeds[@]}"; do pipeline "$seed"; done
+else
+  # JOBS seeds side by side, one torch thread each unless OMP_NUM_THREADS says otherwise: on the 2-core machine
+  # two at one thread train 1.20x (rl) to 1.25x (rpa) the iterations per hour of one at two (docs/speed.md).
+  export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
+  rc=0 pids=()
+  for seed in "${seeds[@]}"; do
+    if [ ${#pids[@]} -ge "$JOBS" ]; then wait "${pids[0]}" || rc=$?; pids=("${pids[@]:1}"); fi
+    [ $rc = 0 ] || break  # a seed failed: start no other; the running ones go on to their end
+    ( pipeline "$seed" ) &
+    pids+=($!)
+  done
+  for pid in "${pids[@]}"; do wait "$pid" || rc=$?; done
+  if [ $rc != 0 ]; then say "stopped: a seed failed with exit status $rc"; exit $rc; fi
+fi
+if [ ${#seeds[@]} -gt 1 ]; then
+  dirs=(); for seed in "${seeds[@]}"; do dirs+=("$RUNS/$PRESET-$FTAG-s$seed"); done
   "$PY" report.py "${dirs[@]}" --out "$RUNS/$PRESET-$FTAG"
   say "done: $RUNS/$PRESET-$FTAG/results.md (mean and standard deviation over seeds ${seeds[*]})"
 fi

@@ -6,7 +6,6 @@ that is about a process (a lock, a signal, a closed pipe, what reaches stderr) r
 call the CLI's main() in this process, which answers the same way without paying for torch's import.
 """
 import base64
-import dataclasses
 import io
 import json
 import os

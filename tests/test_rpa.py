@@ -1,5 +1,4 @@
 """rpa.py on the smoke preset, in-process: module sizes, losses, returns, schedules, look-ahead, phases."""
-import copy
 import math
 import os
 

@@ -17,7 +17,7 @@ import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SETTINGS = ("PRESET", "FEATURES", "SEED", "SEEDS", "DEVICE", "ABLATION", "CONT_ITERS", "EVAL_LIMIT", "RUNS",
-            "R2R_DATA", "PYTHON", "FAKE_LOG", "FAKE_FAIL")
+            "R2R_DATA", "PYTHON", "FAKE_LOG", "FAKE_FAIL", "JOBS", "OMP_NUM_THREADS", "FAKE_OMP_LOG")
 TRAINED = ["xe_sample", "rl", "envmodel", "rpa", "rpa_zeros", "rpa_untrained", "rl_cont", "xe_teacher"]
 EVALUATED = {"xe_teacher", "xe_sample", "rl", "rl_cont", "rpa", "rpa_zeros", "rpa_untrained"}
 
@@ -34,6 +34,9 @@ if args[0] == "-c":
     os.execv({python!r}, [{python!r}] + args)
 with open(os.environ["FAKE_LOG"], "a") as f:
     f.write(json.dumps(args) + "\\n")
+if os.environ.get("FAKE_OMP_LOG"):
+    with open(os.environ["FAKE_OMP_LOG"], "a") as f:
+        f.write(os.environ.get("OMP_NUM_THREADS", "unset") + "\\n")
 opt = lambda name: args[args.index(name) + 1]
 touch = lambda path: open(path, "w").close()
 if args[:2] == ["rpa.py", "train"]:
@@ -272,6 +275,28 @@ def test_settings_at_their_limits_are_accepted(fake, synth_dir, tmp_path):
         assert "--iters 10000000" in " ".join(t[name][0]), t[name]
     assert all(x[x.index("--limit") + 1] == "0" for x in c if "--limit" in x)
     assert any("--seed" in x and x[x.index("--seed") + 1] == "7" for x in c)
+
+
+@pytest.mark.parametrize("jobs, omp", [("2", "1"), ("1", "unset")])
+def test_several_seeds_train_side_by_side_at_one_thread_each(jobs, omp, fake, synth_dir, tmp_path):
+    """JOBS=2 (the default) runs two seeds at once, each call with OMP_NUM_THREADS=1; JOBS=1 one after the
+    other with the user's threads; then the report over both. A failing seed stops train.sh with its status and
+    no report over the seeds. Planted bugs caught: OMP_NUM_THREADS not exported to the seeds; the seeds' exit
+    statuses not collected (train.sh went on to the report after a failed seed)."""
+    env = {"RUNS": str(tmp_path / "runs"), "R2R_DATA": synth_dir, "PYTHON": fake[0], "FAKE_LOG": str(fake[1]),
+           "PRESET": "smoke", "SEEDS": "0 1", "JOBS": jobs, "FAKE_OMP_LOG": str(tmp_path / "omp.txt")}
+    p = train_sh(env)
+    assert p.returncode == 0, p.stderr[-3000:]
+    c = calls(fake[1])
+    assert c[-1][0] == "report.py" and "--out" in c[-1]
+    for seed in ("0", "1"):
+        assert ["rpa.py", "train"] in [x[:2] for x in c if "--seed" in x and x[x.index("--seed") + 1] == seed]
+    assert set((tmp_path / "omp.txt").read_text().split()) == {omp}
+    again = {**env, "RUNS": str(tmp_path / "runs2"), "FAKE_LOG": str(tmp_path / "calls2.jsonl")}
+    p = train_sh(again, FAKE_FAIL=r"^rpa.py train .*--seed 1 .*/rl( |$)")
+    assert p.returncode == 7, (p.returncode, p.stderr[-3000:])
+    assert not any(x[0] == "report.py" and "--out" in x for x in calls(tmp_path / "calls2.jsonl"))
+    assert leftovers(tmp_path) == [], leftovers(tmp_path)
 
 
 FAILS = [  # (the call that fails, the file its stage would have written, the call made again by the rerun)
