@@ -39,7 +39,7 @@ import time
 import numpy as np
 
 from util import (DataError, ArgParser, atomic_save, bench_against, bounded, check_output, cli_exit, is_list_of,
-                  is_number, progress, read_json, reads_of, write_json)
+                  is_number, progress, read_json, write_json)
 
 ACTIONS = ("left", "right", "up", "down", "forward", "stop")  # the paper's six actions, in its order
 LEFT, RIGHT, UP, DOWN, FORWARD, STOP = range(6)
@@ -773,6 +773,13 @@ def _cache_dir(data_dir):
     return os.path.join(os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "rpa_r2r", "features")
 
 
+def inputs_of(data_dir, features=(), cache_dir=None):
+    """What a command reads beside its checkpoints, for util.check_output: the data folder (task files, graphs,
+    scans.txt), the feature cache (cache_dir, else its default) and the file of each `resnet:PATH` in features."""
+    resnet = [f[len("resnet:"):] for f in features if f and f.startswith("resnet:")]
+    return [data_dir, cache_dir or _cache_dir(data_dir)] + resnet
+
+
 def geometry_cache_path(cache_dir, scan, graph):
     """The cache file of a scan's geometric features, named by a digest of its graph (positions, navigable and
     visible viewpoints), so that an edited graph never reuses the features of the old one."""
@@ -1095,7 +1102,7 @@ def main(argv=None):
             print(json.dumps(st))
         elif args.cmd == "eval":
             data_dir = resolve_data_dir(args.data_dir)  # its task files, graphs, scans.txt and feature cache
-            check_output(args.out, reads_of(data_dir, args.cache_dir or _cache_dir(data_dir)))
+            check_output(args.out, inputs_of(data_dir, cache_dir=args.cache_dir))
             world, ep, _ = load(args.data_dir, args.split, **kw)
             max_steps = args.max_steps or (30 if args.agent == "random" else 20)
             env = R2RBatch(world, ep, 100, seed=args.seed, max_steps=max_steps)

@@ -176,7 +176,7 @@ def main(argv=None):
     try:
         params, meta = export_format.load(args.model)
         cfg, data_dir = meta["config"], E.resolve_data_dir(args.data_dir or None)
-        U.check_output(args.out, [args.model, *U.reads_of(data_dir, E._cache_dir(data_dir), cfg["features"])])
+        U.check_output(args.out, [args.model, *E.inputs_of(data_dir, [cfg["features"]])])
         world, episodes, _ = E.load(data_dir, args.split, cfg["features"], meta["vocab"], U.progress)
         if world.feature_dim != meta["feature_dim"]:
             raise U.DataError("%s: feature dimension %d; the data gives %d" % (args.model, meta["feature_dim"],

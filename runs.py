@@ -133,7 +133,7 @@ def check_train_args(args, cfg):
     if args.init and args.phase not in ("rl", "rpa"):
         raise U.DataError("--init is for --phase rl or rpa")
     data_dir = E.resolve_data_dir(cfg.data_dir or None)
-    reads = [args.init, args.envmodel, *U.reads_of(data_dir, E._cache_dir(data_dir), cfg.features)]
+    reads = [args.init, args.envmodel, *E.inputs_of(data_dir, [cfg.features])]
     for name in (".lock", *RUN_FILES):
         U.check_output(os.path.join(args.out, name), reads)
     try:
@@ -432,7 +432,7 @@ def eval_jobs(args, config_cls):
         cfg.data_dir, cfg.device, cfg.features = args.data_dir, args.device, args.features or cfg.features
         validate(cfg)
     data_dir = E.resolve_data_dir(args.data_dir or None)  # what every job reads: checked against every output
-    reads = [*args.ckpt, *U.reads_of(data_dir, E._cache_dir(data_dir), *(cfg.features for cfg in cfgs))]
+    reads = [*args.ckpt, *E.inputs_of(data_dir, [cfg.features for cfg in cfgs])]
     for out in outs:
         U.check_output(out, reads)
     worlds = {}

@@ -109,7 +109,7 @@ def atomic_save(path, write):
 def check_output(path, inputs=()):
     """Refuse, before any work, an output path that cannot be written (a directory, under a file, a read-only
     place) or that is, or lies inside, anything the command reads: each of `inputs` is a file or a folder (its
-    checkpoints or export, the data folder, the feature cache, a ResNet file; see reads_of). Both sides are
+    checkpoints or export, the data folder, the feature cache, a ResNet file; see env_r2r.inputs_of). Both sides are
     compared as resolved real paths, so that neither a symlink nor `..` gets around the rule, and an existing
     output that is the same file as an input (a hard link) counts too. No path (None, ""): nothing to check."""
     if not path:
@@ -133,13 +133,6 @@ def check_output(path, inputs=()):
         tempfile.TemporaryFile(dir=folder).close()
     except OSError as err:
         raise DataError("cannot write %s: %s" % (path, err.strerror or err)) from None
-
-
-def reads_of(data_dir, cache_dir, *features):
-    """What a command reads beside its checkpoints, for check_output: the (resolved) data folder with its task
-    files, graphs and scans.txt, the feature cache folder, and the ResNet file of each `resnet:PATH` feature
-    source among `features` (env_r2r.py gives data_dir from resolve_data_dir and cache_dir from _cache_dir)."""
-    return [data_dir, cache_dir] + [f[len("resnet:"):] for f in features if f and f.startswith("resnet:")]
 
 
 def write_json(path, obj):

@@ -108,7 +108,7 @@ def test_an_output_in_the_data_folder_is_refused(case, made):
 
 
 def test_an_output_in_the_feature_cache_is_refused(made, tmp_path):
-    """The default cache ($R2R_CACHE) and an explicit --cache-dir. Planted bug caught: util.reads_of without
+    """The default cache ($R2R_CACHE) and an explicit --cache-dir. Planted bug caught: env_r2r.inputs_of without
     the cache folder (each command overwrote the cached features, exit 0)."""
     before = hashes(made["cache"], made["data"])
     D, cached = made["data"], made["cached"]
@@ -124,7 +124,7 @@ def test_an_output_in_the_feature_cache_is_refused(made, tmp_path):
 
 
 def test_an_output_onto_the_resnet_file_is_refused(made, tmp_path):
-    """`--features resnet:PATH --out PATH`. Planted bug caught: util.reads_of without the ResNet file."""
+    """`--features resnet:PATH --out PATH`. Planted bug caught: env_r2r.inputs_of without the ResNet file."""
     tsv = tmp_path / "resnet.tsv"
     tsv.write_text("synthA\ta0\t640\t480\t60\tAAAA\n")
     before = hashes(str(tmp_path))
