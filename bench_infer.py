@@ -145,9 +145,7 @@ def speed(data_dir, split="val_unseen", batch=100, seed=0, cli=True, ckpt_path="
     ep = eps[split]
     if ckpt_path:
         ckpt = runs.load_checkpoint(ckpt_path, rpa.Config, ("rpa",), vocab, world.feature_dim)
-        model = rpa.Agent(len(vocab), ckpt["feature_dim"], runs.config_from(ckpt, rpa.Config, ckpt_path), rpa=True)
-        runs.load_weights(model, ckpt["model"], ckpt_path)
-        model.eval()
+        model = rpa.agent_from_checkpoint(ckpt, ckpt_path).eval()
     else:
         model, ckpt = random_agent(vocab, world.feature_dim, "cpu", "rpa", seed)
     tmp = tempfile.mkdtemp()

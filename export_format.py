@@ -7,9 +7,9 @@ import json
 import numpy as np
 
 import util as U
+from env_r2r import N_ACTIONS as A
 
 EXPORT_FORMAT = 3  # 3: the layers named in the keys (policy.head.fc1), as the plain modules of rpa.py
-A = 6  # actions
 
 SIZES = ("word_emb", "enc_hidden", "hidden", "action_emb", "env_action_emb", "env_proj", "traj_hidden", "J", "depth",
          "max_steps")  # the config's positive integers that infer_numpy.py reads

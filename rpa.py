@@ -540,6 +540,15 @@ def make_agent(cfg, vocab, feature_dim, phase, init=None, envmodel=None):
     return model
 
 
+def agent_from_checkpoint(ckpt, path="checkpoint"):
+    """The agent that a checkpoint of a policy phase (loaded by runs.load_checkpoint) holds, its weights checked
+    against today's model (keys and shapes)."""
+    model = Agent(len(ckpt["vocab"]), ckpt["feature_dim"], R.config_from(ckpt, Config, path),
+                  rpa=ckpt["phase"] == "rpa")
+    R.load_weights(model, ckpt["model"], path)
+    return model
+
+
 def train_policy(cfg, phase, world, train_ep, val_sets, vocab, out, init=None, envmodel=None, resume=False,
                  quiet=False):
     """Policy learning (Algorithm 1, lines 7-24). xe: cross-entropy with teacher or student forcing;
@@ -626,8 +635,7 @@ def main(argv=None):
         elif args.cmd == "eval":
             table, last = {}, {}
             for path, ckpt, cfg, split, ep, world, outputs in R.eval_jobs(args, Config):
-                model = Agent(len(ckpt["vocab"]), ckpt["feature_dim"], cfg, rpa=ckpt["phase"] == "rpa")
-                R.load_weights(model, ckpt["model"], path)
+                model = agent_from_checkpoint(ckpt, path)
                 device, t0 = R.pick_device(cfg), time.time()
                 m, results = evaluate(model.to(device), world, ep, args.batch, device, args.limit)
                 print("%s %s: %d episodes in %.1f s" % (path, split, len(results), time.time() - t0))
@@ -641,9 +649,7 @@ def main(argv=None):
         elif args.cmd == "export":
             U.check_output(args.out, [args.ckpt])
             ckpt = R.load_checkpoint(args.ckpt, Config, ("xe", "rl", "rpa"))
-            model = Agent(len(ckpt["vocab"]), ckpt["feature_dim"], R.config_from(ckpt, Config, args.ckpt),
-                          rpa=ckpt["phase"] == "rpa")
-            R.load_weights(model, ckpt["model"], args.ckpt)  # its weights fit today's model: keys and shapes
+            agent_from_checkpoint(ckpt, args.ckpt)  # its weights fit today's model: keys and shapes
             print(json.dumps({"out": args.out, "arrays": R.export(ckpt, args.out), "phase": ckpt["phase"]}))
         sys.stdout.flush()  # here, not at exit: a reader that has gone (| head) is answered by cli_exit
     except (U.DataError, KeyboardInterrupt, BrokenPipeError) as err:

@@ -210,7 +210,8 @@ def progress(msg):
         rewrites = msg.startswith("\r") and not msg.endswith("\n")
         if not line or (rewrites and now - _progress["last"] < PLAIN_EVERY_S):
             return
-        _progress["last"] = now if rewrites else _progress["last"]
+        if rewrites:
+            _progress["last"] = now
         print(line, file=sys.stderr, flush=True)
         return
     print(msg, end="", file=sys.stderr, flush=True)

@@ -85,9 +85,7 @@ def trained(synth, tmp_path_factory):
             rpa.train_policy(c, "rpa", w, eps["train"], val, vocab, str(out / variant), init=path("rl"),
                              envmodel=path("env%d" % c.env_residual), quiet=True)
         ckpt = runs.load_checkpoint(path(variant), rpa.Config, ("xe", "rl", "rpa"), vocab, world.feature_dim)
-        model = rpa.Agent(len(ckpt["vocab"]), ckpt["feature_dim"], runs.config_from(ckpt, rpa.Config),
-                          rpa=ckpt["phase"] == "rpa")
-        runs.load_weights(model, ckpt["model"], path(variant))
+        model = rpa.agent_from_checkpoint(ckpt, path(variant))
         params, meta = bench_infer.exported(ckpt, str(out / (variant + ".npz")))
         assert meta["iteration"] == 4 and meta["config"] == dataclasses.asdict(model.cfg)
         models[variant] = model.eval(), params, meta

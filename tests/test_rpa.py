@@ -168,8 +168,7 @@ def test_checkpoint_round_trip_gives_identical_greedy_actions(data, tmp_path):
     R.save_checkpoint(path, phase="rpa", model=agent.state_dict(), config=rpa.dataclasses.asdict(cfg), iteration=0,
                         vocab=vocab, feature_dim=world.feature_dim, notes={})
     ckpt = R.load_checkpoint(path, rpa.Config)
-    again = rpa.Agent(len(vocab), world.feature_dim, R.config_from(ckpt, rpa.Config), rpa=True)
-    R.load_weights(again, ckpt["model"], path)
+    again = rpa.agent_from_checkpoint(ckpt, path)
     m1, r1 = rpa.evaluate(agent, world, eps["val_unseen"], 50, torch.device("cpu"), limit=100)
     m2, r2 = rpa.evaluate(again, world, eps["val_unseen"], 50, torch.device("cpu"), limit=100)
     assert r1 == r2 and m1 == m2
