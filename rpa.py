@@ -99,6 +99,9 @@ class Config:
     """dropout on f_proj's output while the environment model learns (appendix: 0.5)"""
     env_residual: bool = False
     """f_transition predicts the change s'_{t+1} - s_t (True) or s'_{t+1} through a sigmoid (False, the paper's)"""
+    env_language: bool = False
+    """the environment model reads the instruction through a language encoder of its own (Sec. 3.5), so that s'
+    and r' can depend on the goal (True, our reading of the text), or not (False, the appendix's f_proj)"""
     p_human: float = 0.95
     """randomized teacher: probability of the teacher's action, else a uniform random action (appendix: 0.95)"""
     reward_loss_weight: float = 0.001
@@ -125,9 +128,10 @@ class Config:
 
 PRESETS = {
     "paper": {},
-    # cpu: an hour on 2 cores (README gives the measured time per stage). No weight decay: at lr 1e-3 Adam's coupled L2 outweighs the data gradient of the
-    # word embedding and wipes out the instruction within a few hundred iterations (README, deviations). The
-    # environment model learns without dropout, at lr 1e-3, predicting the change of the state.
+    # cpu: an hour on 2 cores (README gives the measured time per stage). No weight decay: at lr 1e-3 Adam's
+    # coupled L2 outweighs the data gradient of the word embedding and wipes out the instruction within a few
+    # hundred iterations (README, deviations). The environment model learns without dropout, at lr 1e-3,
+    # predicting the change of the state.
     "cpu": dict(hidden=256, enc_hidden=256, traj_hidden=128, lr=1e-3, weight_decay=0.0, iters=2000, w_sl_T=660.0,
                 env_iters=3000, env_lr=1e-3, env_dropout=0.0, env_residual=True, predictor_residual=True,
                 val_every=250, val_max=0, ckpt_every=100),
@@ -213,25 +217,37 @@ class EnvironmentModel(nn.Module):
     a_t)) and the reward r'_t = f_reward(f_proj(s_t, a_t)).
 
     Sec. 3.5 gives the environment model a language encoder of its own, but Appendix B lists no language input
-    for f_proj, f_transition or f_reward; we build what the appendix specifies (a model of the environment,
-    which does not depend on the instruction). With env_residual (our deviation, off in the paper preset)
+    for f_proj, f_transition or f_reward. By default we build what the appendix specifies (a model of the
+    environment, which does not depend on the instruction); with env_language, f_proj also reads g, the mean of
+    the word features of the environment model's own language encoder, so that r'_t can depend on the goal
+    (our reading of Sec. 3.5; the paper gives no form). With env_residual (our deviation, off in the paper preset)
     f_transition's last layer is linear and predicts the change of the state, so that "nothing changes"
     (stop, up at the top) is the easy prediction rather than a sigmoid's to learn.
     """
 
-    def __init__(self, feature_dim, cfg):
+    def __init__(self, feature_dim, cfg, vocab_size):
         super().__init__()
-        self.residual = cfg.env_residual
+        self.residual, self.language = cfg.env_residual, cfg.env_language
         self.action_embedding = nn.Embedding(A, cfg.env_action_emb)
-        self.proj = nn.Linear(feature_dim + cfg.env_action_emb, cfg.env_proj)  # f_proj, then a ReLU
+        if self.language:  # Sec. 3.5: its own language encoder, trained with it, its dropout the model's
+            self.encoder = LanguageEncoder(vocab_size, dataclasses.replace(cfg, dropout=cfg.env_dropout))
+        goal = cfg.hidden if self.language else 0
+        self.proj = nn.Linear(feature_dim + cfg.env_action_emb + goal, cfg.env_proj)  # f_proj, then a ReLU
         self.transition = mlp(cfg.env_proj, 256, 512, feature_dim, out=None if cfg.env_residual else nn.Sigmoid)
         self.reward = mlp(cfg.env_proj, 256, 1)  # f_reward
         self.drop = nn.Dropout(cfg.env_dropout)
 
-    def forward(self, s, a):
-        """s (..., F), a (...) -> s'_{t+1} (..., F), r'_t (...); s broadcasts against a."""
+    def goal(self, instr, lengths):
+        """instr (B, L), lengths (B,) -> g (B, H): the mean of the environment model's own word features."""
+        words, mask = self.encoder(instr, lengths)  # (B, L, H), (B, L)
+        return (words * mask[..., None]).sum(1) / lengths[:, None]  # (B, H)
+
+    def forward(self, s, a, g=None):
+        """s (..., F), a (...), with env_language g (..., H) -> s'_{t+1} (..., F), r'_t (...); s and g broadcast
+        against a."""
         s = s.expand(*a.shape, s.shape[-1])  # (..., F)
-        z = self.drop(torch.relu(self.proj(torch.cat([s, self.action_embedding(a)], -1))))  # (..., env_proj)
+        x = [s, self.action_embedding(a)] + ([g.expand(*a.shape, g.shape[-1])] if self.language else [])
+        z = self.drop(torch.relu(self.proj(torch.cat(x, -1))))  # (..., env_proj)
         s_next = s + self.transition(z) if self.residual else self.transition(z)  # (..., F) Eq. 2
         return s_next, self.reward(z)[..., 0]  # Eq. 3
 
@@ -247,10 +263,10 @@ class LookAhead(nn.Module):
     so the rollouts run without autograd; of this module only the trajectory encoder learns.
     """
 
-    def __init__(self, feature_dim, cfg):
+    def __init__(self, feature_dim, cfg, vocab_size):
         super().__init__()
         self.J, self.M = cfg.J, cfg.depth
-        self.env_model = EnvironmentModel(feature_dim, cfg).requires_grad_(False)  # trained in the first phase
+        self.env_model = EnvironmentModel(feature_dim, cfg, vocab_size).requires_grad_(False)  # trained in phase 1
         self.traj_encoder = nn.LSTMCell(feature_dim + 1, cfg.traj_hidden)  # Appendix B: an LSTM over the M steps
 
     def train(self, mode=True):
@@ -258,16 +274,18 @@ class LookAhead(nn.Module):
         self.env_model.eval()  # frozen: it never drops out
         return self
 
-    def forward(self, policy, words, mask, s, h, cell):
-        """s (B, F), h and cell (B, H) the recurrent policy's state after reading s_t -> tau' (B, J traj_hidden)."""
+    def forward(self, policy, words, mask, s, h, cell, g=None):
+        """s (B, F), h and cell (B, H) the recurrent policy's state after reading s_t, with env_language the
+        environment model's goal encoding g (B, H) -> tau' (B, J traj_hidden)."""
         B, J = s.shape[0], self.J
         with torch.no_grad():
             a = torch.arange(J, device=s.device).expand(B, J)  # (B, J) a'_t = the j-th action
             s_j = s[:, None]  # (B, 1, F): the J rollouts start alike
+            g = None if g is None else g[:, None]  # (B, 1, H)
             h, cell = (x[:, None].expand(B, J, -1) for x in (h, cell))  # (B, J, H)
             states, rewards = [], []
             for d in range(self.M):
-                s_j, r_j = self.env_model(s_j, a)  # (B, J, F), (B, J): s'_{t+d+1}, r'_{t+d}
+                s_j, r_j = self.env_model(s_j, a, g)  # (B, J, F), (B, J): s'_{t+d+1}, r'_{t+d}
                 states.append(s_j)
                 rewards.append(r_j)
                 if d + 1 < self.M:
@@ -285,7 +303,8 @@ class Agent(nn.Module):
     Figure 2(a): the look-ahead module (model-based path) and the action predictor (Sec. 3.4, Appendix B)
     over [tau'_1 .. tau'_J, h_t, c_t].
 
-    act(words, mask, s, a_prev, h, cell) is one decision: the action logits (B, A) and the policy's new state.
+    act(words, mask, s, a_prev, h, cell, g) is one decision: the action logits (B, A) and the policy's new
+    state; g is the environment model's goal encoding (env_language) or None.
     """
 
     def __init__(self, vocab_size, feature_dim, cfg, rpa=False):
@@ -295,14 +314,14 @@ class Agent(nn.Module):
         self.policy = RecurrentPolicy(feature_dim, cfg)
         self.drop = nn.Dropout(cfg.dropout)
         if rpa:
-            self.lookahead = LookAhead(feature_dim, cfg)
+            self.lookahead = LookAhead(feature_dim, cfg, vocab_size)
             self.predictor = mlp(cfg.J * cfg.traj_hidden + 2 * cfg.hidden, 512, 256, A)  # its softmax is in the loss
             if cfg.predictor_residual:  # RPA starts as the model-free policy; the look-ahead learns what to add
                 nn.init.zeros_(self.predictor.fc3.weight)
                 nn.init.zeros_(self.predictor.fc3.bias)
 
-    def act(self, words, mask, s, a_prev, h, cell):
-        """s (B, F), a_prev (B,), h and cell (B, H) -> logits (B, A), h, cell."""
+    def act(self, words, mask, s, a_prev, h, cell, g=None):
+        """s (B, F), a_prev (B,), h and cell (B, H), g (B, H) or None -> logits (B, A), h, cell."""
         feat, h, cell = self.policy.step(words, mask, s[:, None], a_prev[:, None], h[:, None], cell[:, None])
         feat, h, cell = self.drop(feat[:, 0]), h[:, 0], cell[:, 0]  # (B, 2H), (B, H), (B, H)
         if not self.rpa:
@@ -310,7 +329,7 @@ class Agent(nn.Module):
         if self.cfg.imagination == "zeros":  # the control without imagination: tau' = 0, all else as RPA
             tau = feat.new_zeros(len(s), self.cfg.J * self.cfg.traj_hidden)  # (B, J traj_hidden)
         else:
-            tau = self.lookahead(self.policy, words, mask, s, h, cell)  # (B, J traj_hidden)
+            tau = self.lookahead(self.policy, words, mask, s, h, cell, g)  # (B, J traj_hidden)
         logits = self.predictor(torch.cat([tau, feat], -1))  # (B, A) the action predictor
         if self.cfg.predictor_residual:
             logits = logits + self.policy.head(feat)
@@ -395,7 +414,12 @@ def rollout(model, env, obs, mode, device):
     def tensor(x, dtype=torch.float32):
         return torch.as_tensor(x, dtype=dtype, device=device)
 
-    words, mask = model.encoder(tensor(obs["instr"], torch.long), tensor(obs["instr_len"], torch.long))  # (B, L, H)
+    instr, lengths = tensor(obs["instr"], torch.long), tensor(obs["instr_len"], torch.long)  # (B, L), (B,)
+    words, mask = model.encoder(instr, lengths)  # (B, L, H)
+    g = None
+    if model.rpa and model.cfg.env_language and model.cfg.imagination != "zeros":
+        with torch.no_grad():  # the frozen environment model's reading of the instruction, once per episode
+            g = model.lookahead.env_model.goal(instr, lengths)  # (B, H)
     B = len(obs["ended"])
     h = cell = torch.zeros(B, model.cfg.hidden, device=device)  # (B, H)
     a_prev = torch.full((B,), START, dtype=torch.long, device=device)  # (B,)
@@ -403,7 +427,7 @@ def rollout(model, env, obs, mode, device):
     for t in range(model.cfg.max_steps):
         if obs["ended"].all():
             break
-        logits, h, cell = model.act(words, mask, tensor(obs["feature"]), a_prev, h, cell)  # (B, A)
+        logits, h, cell = model.act(words, mask, tensor(obs["feature"]), a_prev, h, cell, g)  # (B, A)
         no_fwd = tensor(~obs["can_forward"], torch.bool)[:, None] & (torch.arange(A, device=device) == E.FORWARD)
         logits = logits.masked_fill(no_fwd, -1e9)  # (B, A) forward is masked where it is not available
         teacher, ended = tensor(obs["teacher"], torch.long), tensor(obs["ended"], torch.bool)  # (B,), (B,)
@@ -444,8 +468,9 @@ def evaluate(model, world, episodes, batch_size, device, limit=0):
 
 def teacher_transitions(cfg, env, obs, rng):
     """(s_t, a_t, s_{t+1}, r_t) of one batch of episodes under the randomized teacher (Algorithm 1 line 4):
-    the teacher's action with probability p_human, else a uniform random action. (N, F), (N,), (N, F), (N,)."""
-    S, Act, S1, R = [], [], [], []
+    the teacher's action with probability p_human, else a uniform random action; and the episode (the row of
+    obs) of each. (N, F), (N,), (N, F), (N,), (N,)."""
+    S, Act, S1, R, Rows = [], [], [], [], []
     while not obs["ended"].all():
         live = ~obs["ended"]
         n = len(live)
@@ -455,15 +480,27 @@ def teacher_transitions(cfg, env, obs, rng):
         Act.append(a[live])
         S1.append(nxt["feature"][live])
         R.append((obs["distance"] - nxt["distance"])[live])  # Eq. 10: r_t = D(s_t) - D(s_{t+1})
+        Rows.append(np.flatnonzero(live))
         obs = nxt
-    return [np.concatenate(x) for x in (S, Act, S1, R)]
+    return [np.concatenate(x) for x in (S, Act, S1, R, Rows)]
 
 
-def envmodel_losses(model, batch, device):
+def predict_transitions(model, obs, batch, device):
+    """The environment model's (s'_{t+1}, r'_t) for the transitions of one batch of episodes (obs at their
+    start, for the instructions of env_language). (N, F), (N,)."""
+    s, a, _, _, rows = (torch.as_tensor(x, device=device) for x in batch)
+    g = None
+    if model.language:
+        instr, lengths = (torch.as_tensor(obs[k], device=device).long() for k in ("instr", "instr_len"))
+        g = model.goal(instr, lengths)[rows]  # (N, H)
+    return model(s.float(), a.long(), g)
+
+
+def envmodel_losses(model, obs, batch, device):
     """l_transition and l_reward (Eqs. 7-8): mean squared errors of the predicted s'_{t+1} and r'_t."""
-    s, a, s1, r = (torch.as_tensor(x, device=device) for x in batch)
-    s_pred, r_pred = model(s.float(), a.long())  # (N, F), (N,)
-    return F.mse_loss(s_pred, s1.float()), F.mse_loss(r_pred, r.float())
+    s_pred, r_pred = predict_transitions(model, obs, batch, device)  # (N, F), (N,)
+    s1, r = (torch.as_tensor(x, device=device).float() for x in batch[2:4])
+    return F.mse_loss(s_pred, s1), F.mse_loss(r_pred, r)
 
 
 def val_transition_losses(cfg, model, world, val_sets, device):
@@ -477,14 +514,19 @@ def val_transition_losses(cfg, model, world, val_sets, device):
         for name, ep in val_sets.items():
             env, rng = E.R2RBatch(world, ep, cfg.batch_size, max_steps=cfg.max_steps), np.random.default_rng(12345)
             n = len(ep) if cfg.val_max <= 0 else min(cfg.val_max, len(ep))
-            batches = [teacher_transitions(cfg, env, env.reset(np.arange(s, min(s + cfg.batch_size, n))), rng)
-                       for s in range(0, n, cfg.batch_size)]
-            s, a, s1, r = (np.concatenate(x) for x in zip(*batches))  # (N, F), (N,), (N, F), (N,)
-            s_pred, r_pred = model(torch.as_tensor(s, device=device).float(), torch.as_tensor(a, device=device).long())
-            err = {"model": ((s_pred.cpu().numpy() - s1) ** 2).mean(1),  # (N,) squared error per transition
+            s, a, s1, r, s_pred, r_pred = [], [], [], [], [], []
+            for start in range(0, n, cfg.batch_size):
+                obs = env.reset(np.arange(start, min(start + cfg.batch_size, n)))
+                batch = teacher_transitions(cfg, env, obs, rng)
+                for x, v in zip((s, a, s1, r), batch):
+                    x.append(v)
+                for x, v in zip((s_pred, r_pred), predict_transitions(model, obs, batch, device)):
+                    x.append(v.cpu().numpy())
+            s, a, s1, r, s_pred, r_pred = map(np.concatenate, (s, a, s1, r, s_pred, r_pred))  # (N, F), (N,), ...
+            err = {"model": ((s_pred - s1) ** 2).mean(1),  # (N,) squared error per transition
                    "mean_state": ((s1.mean(0) - s1) ** 2).mean(1), "copy_state": ((s - s1) ** 2).mean(1)}
             res[name] = {"l_transition": float(err["model"].mean()),
-                         "l_reward": float(((r_pred.cpu().numpy() - r) ** 2).mean()),
+                         "l_reward": float(((r_pred - r) ** 2).mean()), "mean_reward": float(r.var()),
                          "mean_state": float(err["mean_state"].mean()), "copy_state": float(err["copy_state"].mean()),
                          "per_action": {E.ACTIONS[k]: {**{p: float(e[a == k].mean()) for p, e in err.items()},
                                                        "n": int((a == k).sum())}
@@ -500,13 +542,14 @@ def train_envmodel(cfg, world, train_ep, val_sets, vocab, out, resume=False, qui
     env = E.R2RBatch(world, train_ep, cfg.batch_size, seed=cfg.seed, max_steps=cfg.max_steps)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed + 1)  # the randomized teacher's draws
-    model = EnvironmentModel(world.feature_dim, cfg).to(device)
+    model = EnvironmentModel(world.feature_dim, cfg, len(vocab)).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.env_lr, weight_decay=cfg.weight_decay)
     run = R.Run(out, "envmodel", cfg, model, opt, env, rng, vocab, world.feature_dim, cfg.env_iters, resume, quiet)
     model.train()
     row = run.notes.get("row", {})
     for it in range(run.start, cfg.env_iters):
-        l_t, l_r = envmodel_losses(model, teacher_transitions(cfg, env, env.reset(), rng), device)
+        obs = env.reset()
+        l_t, l_r = envmodel_losses(model, obs, teacher_transitions(cfg, env, obs, rng), device)
         loss = l_t + cfg.reward_loss_weight * l_r  # Algorithm 1 line 5, with the appendix's weights 1 and 0.001
         opt.zero_grad()
         loss.backward()
@@ -650,6 +693,9 @@ def main(argv=None):
             U.check_output(args.out, [args.ckpt])
             ckpt = R.load_checkpoint(args.ckpt, Config, ("xe", "rl", "rpa"))
             agent_from_checkpoint(ckpt, args.ckpt)  # its weights fit today's model: keys and shapes
+            if ckpt["phase"] == "rpa" and ckpt["config"].get("env_language"):
+                raise U.DataError("%s: its environment model reads the instruction (env_language), which "
+                                  "infer_numpy.py does not implement; evaluate it with rpa.py eval" % args.ckpt)
             print(json.dumps({"out": args.out, "arrays": R.export(ckpt, args.out), "phase": ckpt["phase"]}))
         sys.stdout.flush()  # here, not at exit: a reader that has gone (| head) is answered by cli_exit
     except (U.DataError, KeyboardInterrupt, BrokenPipeError) as err:

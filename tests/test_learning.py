@@ -451,7 +451,7 @@ def test_environment_model_forward_and_losses_by_hand(residual):
     instead of a mean; the state and reward targets swapped."""
     cfg = rpa.make_config("smoke", env_residual=residual)
     torch.manual_seed(0)
-    em = rpa.EnvironmentModel(4, cfg).eval()
+    em = rpa.EnvironmentModel(4, cfg, 30).eval()
     with torch.no_grad():
         em.transition.fc3.weight.zero_()
         em.transition.fc3.bias.zero_()
@@ -464,7 +464,7 @@ def test_environment_model_forward_and_losses_by_hand(residual):
     torch.testing.assert_close(r_pred, torch.tensor([0.25, 0.25]))
     s1 = np.array([[0.5, 0.5, 0.5, 0.5], [0.0, 1.0, 0.0, 1.0]], dtype=np.float32)
     r = np.array([1.25, -0.75])  # float64, as transitions() gives distances
-    l_t, l_r = rpa.envmodel_losses(em, (s, a, s1, r), CPU)
+    l_t, l_r = rpa.envmodel_losses(em, None, (s, a, s1, r, np.arange(2)), CPU)
     want_t = ((s - s1) ** 2).mean() if residual else ((0.5 - s1) ** 2).mean()
     assert l_t.item() == pytest.approx(want_t, rel=1e-6)
     assert l_r.item() == pytest.approx(((1.25 - 0.25) ** 2 + (-0.75 - 0.25) ** 2) / 2, rel=1e-6)
@@ -478,28 +478,29 @@ def test_randomized_teacher_transitions(synth):
     d, world, eps, vocab = synth
     cfg = smoke(d, p_human=1.0, max_steps=20)
     env = E.R2RBatch(world, eps["val_seen"], 9, max_steps=cfg.max_steps)
-    S, A, S1, R = rpa.teacher_transitions(cfg, env, env.reset(np.arange(9)), np.random.default_rng(0))
+    S, A, S1, R, Rows = rpa.teacher_transitions(cfg, env, env.reset(np.arange(9)), np.random.default_rng(0))
     ref = E.R2RBatch(world, eps["val_seen"], 9, max_steps=cfg.max_steps)
     obs, rows = ref.reset(np.arange(9)), []
     while not obs["ended"].all():
         nxt = ref.step(obs["teacher"])
         for b in np.flatnonzero(~obs["ended"]):
-            rows.append((obs["feature"][b], obs["teacher"][b], nxt["feature"][b], obs["distance"][b] - nxt["distance"][b]))
+            rows.append((obs["feature"][b], obs["teacher"][b], nxt["feature"][b], obs["distance"][b] - nxt["distance"][b], b))
         obs = nxt
     assert len(A) == len(rows) and len(rows) > 9
     np.testing.assert_array_equal(S, np.stack([r[0] for r in rows]))  # step by step, in batch order
     np.testing.assert_array_equal(A, np.array([r[1] for r in rows]))
     np.testing.assert_array_equal(S1, np.stack([r[2] for r in rows]))
     np.testing.assert_allclose(R, np.array([r[3] for r in rows]))
+    np.testing.assert_array_equal(Rows, np.array([r[4] for r in rows]))  # the episode of each transition
     assert R.sum() == pytest.approx(env.world.distance(env.episodes.start[:9], env.episodes.goal[:9]).sum())
     big = E.R2RBatch(world, eps["train"], 64, max_steps=cfg.max_steps)
-    _, A0, _, _ = rpa.teacher_transitions(dataclasses.replace(cfg, p_human=0.0, max_steps=5), big, big.reset(),
+    _, A0, _, _, _ = rpa.teacher_transitions(dataclasses.replace(cfg, p_human=0.0, max_steps=5), big, big.reset(),
                                   np.random.default_rng(1))
     assert set(A0.tolist()) == set(range(E.N_ACTIONS))  # uniform over the six (A0 holds ~150 actions)
     # p_human = 0.5: a coin per episode, not one per step (then a whole step follows the teacher, or none of it)
     obs = big.reset()
     first = obs["teacher"].copy()
-    _, A5, _, _ = rpa.teacher_transitions(dataclasses.replace(cfg, p_human=0.5, max_steps=3), big, obs, np.random.default_rng(2))
+    _, A5, _, _, _ = rpa.teacher_transitions(dataclasses.replace(cfg, p_human=0.5, max_steps=3), big, obs, np.random.default_rng(2))
     assert 0.35 < (A5[:64] == first).mean() < 0.9  # about 0.5 + 0.5 / 6 of the 64 first actions
 
 
@@ -519,7 +520,7 @@ def test_rpa_training_trains_predictor_and_trajectory_encoder_not_the_environmen
     d, world, eps, vocab = synth
     cfg = smoke(d, iters=3, batch_size=4, val_every=100, val_max=4, ckpt_every=100, predictor_residual=residual)
     assert cfg.env_dropout > 0
-    em = rpa.EnvironmentModel(world.feature_dim, cfg)
+    em = rpa.EnvironmentModel(world.feature_dim, cfg, len(vocab))
     R.save_checkpoint(str(tmp_path / "em.pt"), phase="envmodel", model=em.state_dict(), config=dataclasses.asdict(cfg),
                         iteration=0, vocab=vocab, feature_dim=world.feature_dim, notes={})
     made, modes, opts = {}, [], []

@@ -1,4 +1,5 @@
 """rpa.py on the smoke preset, in-process: module sizes, losses, returns, schedules, look-ahead, phases."""
+import dataclasses
 import math
 import os
 
@@ -127,11 +128,11 @@ def test_environment_model_fits_fixed_transitions():
     a = g.integers(0, 6, N)
     s1 = np.clip(np.roll(s, 1, axis=1) * 0.5 + 0.2 * (a[:, None] / 5), 0, 1).astype(np.float32)  # a learnable rule
     r = (a == 4).astype(np.float32) - 0.5
-    model = rpa.EnvironmentModel(F, cfg)
+    model = rpa.EnvironmentModel(F, cfg, 30)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.env_lr)
     first = None
     for _ in range(300):
-        l_t, l_r = rpa.envmodel_losses(model, (s, a, s1, r), torch.device("cpu"))
+        l_t, l_r = rpa.envmodel_losses(model, None, (s, a, s1, r, np.arange(N)), torch.device("cpu"))
         first = first or l_t.item()
         opt.zero_grad()
         (l_t + cfg.reward_loss_weight * l_r).backward()
@@ -211,3 +212,50 @@ def test_bench_gives_each_phase_its_float32_floor():
     for phase in ("xe", "rl", "rpa"):
         assert res["fast_over_plain_" + phase] == pytest.approx(res["s_per_iter_" + phase] /
                                                                  res["s_per_iter_%s_plain" % phase])
+
+
+def test_language_environment_model_reads_the_instruction_and_the_appendix_one_does_not():
+    """env_language (Sec. 3.5): the same (s, a) with two instructions gives two rewards, and the look-ahead of
+    an RPA agent built with it changes tau' with the instruction; the appendix's language-free model gives
+    the same reward for both and has no encoder. Planted bugs caught: g left out of f_proj's input (the
+    rewards equal); the goal not passed from act to the look-ahead (tau' equal)."""
+    V, F, B, L = 50, 16, 2, 6
+    s, a = torch.rand(1, F).expand(B, F), torch.tensor([E.FORWARD, E.FORWARD])
+    instr = torch.tensor([[5, 6, 7, 8, 9, 10], [11, 12, 13, 3, 4, 4]])  # two instructions, one (s, a)
+    lengths = torch.tensor([6, 4])
+    torch.manual_seed(0)
+    for language in (True, False):
+        cfg = rpa.make_config("smoke", env_language=language)
+        agent = rpa.Agent(V, F, cfg, rpa=True).eval()
+        em = agent.lookahead.env_model
+        assert hasattr(em, "encoder") == language
+        with torch.no_grad():
+            g = em.goal(instr, lengths) if language else None
+            r = em(s, a, g)[1]
+            words, mask = agent.encoder(instr[:1].expand(B, L), lengths[:1].expand(B))  # the policy reads one
+            h = torch.zeros(B, cfg.hidden)
+            tau = agent.lookahead(agent.policy, words, mask, s, h, h, g)
+            if language:
+                assert g.shape == (B, cfg.hidden)
+                assert abs(r[0] - r[1]) > 1e-3
+                assert not torch.allclose(tau[0], tau[1])
+                logits = agent.act(words, mask, s, torch.full((B,), rpa.START), h, h, g)[0]
+                assert not torch.allclose(logits[0], logits[1])
+            else:
+                torch.testing.assert_close(r[0], r[1])  # equal up to the rounding of a row's place in a batch
+                torch.testing.assert_close(tau[0], tau[1])
+
+
+def test_export_refuses_a_language_environment_model(tmp_path, capsys):
+    """infer_numpy.py has no language environment model: rpa.py export says so in one line, exit 2, and writes
+    nothing. Planted bug caught: the check removed (an .npz that infer_numpy.py cannot run is written)."""
+    cfg, F = rpa.make_config("smoke", env_language=True), 16
+    vocab = ["<pad>", "<unk>", "<eos>"] + ["w%d" % i for i in range(20)]
+    agent = rpa.Agent(len(vocab), F, cfg, rpa=True)
+    ckpt, out = str(tmp_path / "rpa.pt"), tmp_path / "rpa.npz"
+    R.save_checkpoint(ckpt, phase="rpa", model=agent.state_dict(), config=dataclasses.asdict(cfg), iteration=0,
+                      vocab=vocab, feature_dim=F, notes={})
+    assert rpa.main(["export", ckpt, str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "env_language" in err[0] and err[0].startswith("error:")
+    assert not out.exists() and not list(tmp_path.glob("*.tmp*"))
