@@ -277,25 +277,40 @@ class LookAhead(nn.Module):
     def forward(self, policy, words, mask, s, h, cell, g=None):
         """s (B, F), h and cell (B, H) the recurrent policy's state after reading s_t, with env_language the
         environment model's goal encoding g (B, H) -> tau' (B, J traj_hidden)."""
+        states, rewards, _ = self.imagine(policy, words, mask, s, h, cell, g)
+        return self.encode(states, rewards)
+
+    @torch.no_grad()
+    def imagine(self, policy, words, mask, s, h, cell, g=None, step=None):
+        """Algorithm 1 line 12: the J rollouts of depth M from s_t. step(s, a) -> (s', r') is one imagined step:
+        the frozen environment model unless given (imagine.py passes the simulator's, an analysis).
+        -> states s' (B, J, M, F), rewards r' (B, J, M), actions a' (B, J, M)."""
         B, J = s.shape[0], self.J
-        with torch.no_grad():
-            a = torch.arange(J, device=s.device).expand(B, J)  # (B, J) a'_t = the j-th action
-            s_j = s[:, None]  # (B, 1, F): the J rollouts start alike
-            g = None if g is None else g[:, None]  # (B, 1, H)
-            h, cell = (x[:, None].expand(B, J, -1) for x in (h, cell))  # (B, J, H)
-            states, rewards = [], []
-            for d in range(self.M):
-                s_j, r_j = self.env_model(s_j, a, g)  # (B, J, F), (B, J): s'_{t+d+1}, r'_{t+d}
-                states.append(s_j)
-                rewards.append(r_j)
-                if d + 1 < self.M:
-                    feat, h, cell = policy.step(words, mask, s_j, a, h, cell)  # (B, J, 2H)
-                    a = policy.head(feat).argmax(-1)  # (B, J) a'_{t+d+1}
-            x = torch.cat([torch.stack(states, 2), torch.stack(rewards, 2)[..., None]], -1)  # (B, J, M, F + 1)
+        g = None if g is None else g[:, None]  # (B, 1, H)
+        step = step or (lambda s_j, a: self.env_model(s_j, a, g))
+        a = torch.arange(J, device=s.device).expand(B, J)  # (B, J) a'_t = the j-th action
+        s_j = s[:, None]  # (B, 1, F): the J rollouts start alike
+        h, cell = (x[:, None].expand(B, J, -1) for x in (h, cell))  # (B, J, H)
+        states, rewards, actions = [], [], []
+        for d in range(self.M):
+            actions.append(a)
+            s_j, r_j = step(s_j, a)  # (B, J, F), (B, J): s'_{t+d+1}, r'_{t+d}
+            states.append(s_j)
+            rewards.append(r_j)
+            if d + 1 < self.M:
+                feat, h, cell = policy.step(words, mask, s_j, a, h, cell)  # (B, J, 2H)
+                a = policy.head(feat).argmax(-1)  # (B, J) a'_{t+d+1}
+        return torch.stack(states, 2), torch.stack(rewards, 2), torch.stack(actions, 2)
+
+    def encode(self, states, rewards):
+        """Algorithm 1 line 13: the trajectory encoder reads the imagined steps in time order. states (B, J, M, F),
+        rewards (B, J, M) -> tau' (B, J traj_hidden): [tau'_1 .. tau'_J], concatenated."""
+        B, J, M = rewards.shape
+        x = torch.cat([states, rewards[..., None]], -1)  # (B, J, M, F + 1)
         tau = c = x.new_zeros(B * J, self.traj_encoder.hidden_size)  # (B J, traj_hidden)
-        for d in range(self.M):  # the trajectory encoder reads the imagined steps in time order
+        for d in range(M):
             tau, c = self.traj_encoder(x[:, :, d].reshape(B * J, -1), (tau, c))
-        return tau.reshape(B, -1)  # (B, J traj_hidden): [tau'_1 .. tau'_J], concatenated
+        return tau.reshape(B, -1)  # (B, J traj_hidden)
 
 
 class Agent(nn.Module):

@@ -407,7 +407,7 @@ def test_look_ahead_imagines_action_j_then_the_policy_s_greedy_actions():
                 p.mul_(4.0)
 
     class Imagined(torch.nn.Module):
-        def forward(self, s, a):  # s' = s + a / 10 in every dimension, r' = 100 + a
+        def forward(self, s, a, g=None):  # s' = s + a / 10 in every dimension, r' = 100 + a
             return s + a[..., None].float() / 10, 100 + a.float()
 
     model.lookahead.env_model = Imagined()

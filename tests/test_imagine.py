@@ -1,0 +1,272 @@
+"""imagine.py on the smoke preset and the synthetic data: the oracle look-ahead against the simulator stepped by
+hand, the learned look-ahead with a perfect environment model against the oracle, the per-depth figures by
+hand, and the command line. Each test names, in its docstring, the planted bugs it was seen to catch."""
+import copy
+import dataclasses
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+
+import conftest
+import env_r2r as E
+import imagine
+import rpa
+import runs as R
+
+CPU = torch.device("cpu")
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+@pytest.fixture(scope="module")
+def synth(tmp_path_factory):
+    """The synthetic data of conftest.py, loaded as rpa.py loads it: (data_dir, world, episodes, vocab)."""
+    d = conftest.write_synthetic(tmp_path_factory.mktemp("r2r"))
+    world, eps, vocab = R.load_splits(rpa.make_config("smoke", data_dir=d), ["train", "val_seen", "val_unseen"])
+    return d, world, eps, vocab
+
+
+def spread_agent(vocab, cfg, feature_dim, seed=0, tau_scale=1.0):
+    """An RPA agent whose greedy actions vary with the state (its policy reads s_t with 20 times its initial
+    weights, its head has 4 times its own) and, with tau_scale, with tau' (the action predictor's weights on it)."""
+    torch.manual_seed(seed)
+    model = rpa.Agent(len(vocab), feature_dim, cfg, rpa=True).eval()
+    with torch.no_grad():
+        model.policy.lstm.weight_ih[:, cfg.hidden:cfg.hidden + feature_dim] *= 20.0
+        model.policy.head.fc1.weight.mul_(4.0)
+        model.policy.head.fc2.weight.mul_(4.0)
+        model.predictor.fc1.weight[:, :cfg.J * cfg.traj_hidden] *= tau_scale
+    return model
+
+
+def moved(env, n):
+    """env.reset on the first n episodes, then forward and a turn, so that the batch starts from varied poses."""
+    env.reset(np.arange(n))
+    env.step(np.full(n, E.FORWARD))
+    return env.step(np.arange(n) % 2)  # left or right
+
+
+def decision_inputs(model, obs):
+    """The look-ahead's inputs at a decision: word features, mask, s_t, and the policy's state after reading s_t."""
+    words, mask = model.encoder(torch.as_tensor(obs["instr"]), torch.as_tensor(obs["instr_len"]))
+    s = torch.as_tensor(obs["feature"])
+    h = torch.randn(len(s), model.cfg.hidden)
+    return words, mask, s, h, torch.randn_like(h)
+
+
+def test_oracle_imagines_what_the_simulator_gives_for_the_actions_it_takes(synth):
+    """The oracle's imagined steps, read where its trajectory encoder reads them, are the features and rewards
+    D(s) - D(s') of an R2RBatch stepped by hand from the same poses along the same actions (action j, then the
+    look-ahead policy's argmax), depth 3. Planted bugs caught: the reward's sign flipped; the rollout's pose not
+    carried to the next step (depth 2 from the old pose); the feature read at the pose before the action; every
+    rollout starting with the same action; the trajectory encoder reading the steps in reverse."""
+    d, world, eps, vocab = synth
+    cfg = rpa.make_config("smoke", data_dir=d, depth=3)
+    B, J, M, F = 6, cfg.J, cfg.depth, world.feature_dim
+    model = spread_agent(vocab, cfg, F)
+    env = E.R2RBatch(world, eps["train"], B, max_steps=cfg.max_steps)
+    obs = moved(env, B)
+    oracle = imagine.with_oracle(model).lookahead
+    oracle.env = env
+    reads, taken = [], [torch.arange(J).expand(B, J)]
+
+    class Reading(torch.nn.Module):
+        def __init__(self, cell):
+            super().__init__()
+            self.cell, self.hidden_size = cell, cell.hidden_size
+
+        def forward(self, x, hc):
+            reads.append(x.detach().clone())
+            return self.cell(x, hc)
+
+    oracle.traj_encoder = Reading(oracle.traj_encoder)
+    model.policy.head.register_forward_hook(lambda mod, inp, out: taken.append(out.argmax(-1)))
+    with torch.no_grad():
+        oracle(model.policy, *decision_inputs(model, obs))
+    assert len(reads) == M and len(taken) == M
+    hand = E.R2RBatch(world, eps["train"], B * J, max_steps=100)
+    hand.reset(np.repeat(env.idx, J))
+    hand.vp, hand.view = np.repeat(env.vp, J), np.repeat(env.view, J)
+    before, vps = hand.observe(), [hand.vp]
+    for k in range(M):
+        after = hand.step(taken[k].reshape(-1).numpy())
+        hand.ended[:] = False  # an imagined stop ends nothing: the next action moves on from there
+        x = reads[k].view(B * J, F + 1)
+        np.testing.assert_array_equal(x[:, :F].numpy(), after["feature"])
+        np.testing.assert_allclose(x[:, F].numpy(), before["distance"] - after["distance"], atol=1e-5)
+        before = after
+        vps.append(hand.vp)
+    assert (vps[1] != vps[0]).any() and (vps[3] != vps[1]).any()  # some rollouts move, at depth 1 and later
+    assert (reads[0][:, F] != 0).any() and not torch.equal(taken[1], taken[2])
+    words, mask, s, h, c = decision_inputs(model, obs)
+    with pytest.raises(RuntimeError, match="not the environment"):  # a state that is not env's: refused
+        oracle(model.policy, words, mask, s + 1, h, c)
+
+
+class Perfect(torch.nn.Module):
+    """A perfect environment model: it finds each state's pose by its feature (unique in the test's world) and
+    returns the true next feature and reward D(s) - D(s'), the goals those of env's episodes."""
+
+    def __init__(self, env):
+        super().__init__()
+        self.env, self.table = env, torch.as_tensor(env.world.feats.reshape(-1, env.world.feature_dim))
+
+    def forward(self, s, a, g=None):
+        w, goal = self.env.world, self.env.goal[:, None]
+        s = s.expand(*a.shape, s.shape[-1])
+        z = torch.cdist(s.reshape(-1, s.shape[-1]), self.table).argmin(-1).reshape(a.shape).numpy()
+        assert torch.equal(self.table[z], s)  # the pose is found exactly
+        z1 = w.transition[z, a.numpy()]
+        r = w.distance(z // E.N_VIEWS, goal) - w.distance(z1 // E.N_VIEWS, goal)
+        return self.table[z1], torch.as_tensor(r, dtype=torch.float32)
+
+
+@pytest.fixture
+def unique_world(synth):
+    """The synthetic world with a random feature per state, so that a feature names its pose."""
+    d, world, eps, vocab = synth
+    w = copy.copy(world)
+    w.feats = np.random.default_rng(0).random(world.feats.shape, dtype=np.float32)
+    return d, w, eps, vocab
+
+
+def test_a_perfect_environment_model_gives_the_oracle_s_tau(unique_world):
+    """rpa.LookAhead with a perfect environment model gives the oracle's tau' once the oracle holds the agent's
+    look-ahead weights (and not without them). Planted bugs caught: the trajectory encoder's weights not copied into
+    the oracle; the look-ahead policy fed the first imagined state at every later step; the reward's sign
+    flipped; the pose not carried."""
+    d, world, eps, vocab = unique_world
+    cfg = rpa.make_config("smoke", data_dir=d, depth=3)
+    B, J, M = 6, cfg.J, cfg.depth
+    model = spread_agent(vocab, cfg, world.feature_dim)
+    env = E.R2RBatch(world, eps["train"], B, max_steps=cfg.max_steps)
+    obs = moved(env, B)
+    words, mask, s, h, c = decision_inputs(model, obs)
+    with torch.no_grad():
+        own = model.lookahead(model.policy, words, mask, s, h, c)
+        oracle = imagine.with_oracle(model)
+        oracle.lookahead.env = env
+        fresh = imagine.OracleLookAhead(world.feature_dim, cfg, len(vocab))  # its own initial weights
+        fresh.env = env
+        model.lookahead.env_model = Perfect(env)
+        perfect = model.lookahead(model.policy, words, mask, s, h, c)
+        torch.testing.assert_close(oracle.lookahead(oracle.policy, words, mask, s, h, c), perfect)
+        assert not torch.allclose(fresh(model.policy, words, mask, s, h, c), perfect, atol=1e-3)
+        assert not torch.allclose(perfect, own, atol=1e-3)  # the perfect model imagines otherwise than the agent's
+
+
+def test_recorded_imagination_of_a_perfect_model_is_the_truth(unique_world):
+    """imagine.imagination over the val_seen episodes with a perfect environment model: every imagined reward is
+    the true one and every next-state error 0 (the copy of s_t is not), one record per action taken, and the
+    first decision's probabilities are the rollout's softmax with tau' and Agent.act's with cfg.imagination
+    zeros. Planted bugs caught: the true rollout replayed along other actions than the look-ahead's, or from
+    another pose than the agent's; the true reward's sign flipped; the tau' = 0 probabilities taken from the
+    agent itself; the decisions of ended episodes recorded."""
+    d, world, eps, vocab = unique_world
+    cfg = rpa.make_config("smoke", data_dir=d, max_steps=6)
+    model = spread_agent(vocab, cfg, world.feature_dim, seed=1, tau_scale=30.0)  # some episodes stop early
+    blind = rpa.Agent(len(vocab), world.feature_dim, dataclasses.replace(cfg, imagination="zeros"), rpa=True).eval()
+    blind.load_state_dict(model.state_dict())
+    env = E.R2RBatch(world, eps["val_seen"], 4, max_steps=cfg.max_steps)
+    model.lookahead.env_model = Perfect(env)
+    rec, results = imagine.imagination(model, env, 4, CPU)
+    assert len({len(r["trajectory"]) for r in results[:4]}) > 1  # episodes of a batch that end at different steps
+    assert len(rec["step"]) == sum(len(r["trajectory"]) - 1 for r in results) == len(rec["episode"])
+    assert rec["step"][0] == 0 and rec["episode"][0] == 0 and (np.diff(rec["episode"]) >= 0).all()
+    np.testing.assert_allclose(rec["r_imagined"], rec["r_true"], atol=1e-5)
+    np.testing.assert_allclose(rec["state_error"], 0, atol=1e-10)
+    assert (rec["copy_error"] > 0).any() and (rec["r_true"] != 0).any()
+    rows = imagine.per_depth(rec)
+    assert rows[0]["reward_pearson"] == pytest.approx(1.0)  # (a depth where every true reward is 0 has none)
+    assert all(r["reward_pearson"] in (None, pytest.approx(1.0)) and r["state_error"] < 1e-10 for r in rows)
+    obs = env.reset(np.arange(4))  # the first decision of episode 0, by hand
+    words, mask = model.encoder(torch.as_tensor(obs["instr"]), torch.as_tensor(obs["instr_len"]))
+    h = torch.zeros(4, cfg.hidden)
+    args = (words, mask, torch.as_tensor(obs["feature"]), torch.full((4,), rpa.START), h, h)
+    with torch.no_grad():
+        for key, agent in (("p_tau", model), ("p_zeros", blind)):
+            p = imagine.probabilities(agent.act(*args)[0], obs["can_forward"])[0]
+            np.testing.assert_allclose(rec[key][0], p, atol=1e-6)
+    assert not np.allclose(rec["p_tau"], rec["p_zeros"], atol=1e-3)
+
+
+def test_per_depth_figures_by_hand():
+    """Two decisions, J = 2 rollouts, M = 2, F = 2. s_t = (1, 3); the true next states are (0, 0) at depth 1 and
+    (1, 1) at depth 2, the imagined ones (0, 2) and (1, 1): state errors (0 + 4) / 2 = 2 and 0, copy errors
+    (1 + 9) / 2 = 5 and (0 + 4) / 2 = 2. True rewards 1, 2, 3, 4 at both depths; imagined 2, 4, 6, 8 at depth 1
+    (Pearson 1, MSE (1 + 4 + 9 + 16) / 4 = 7.5) and 1, 3, 2, 4 at depth 2 (centred x = -1.5, -0.5, 0.5, 1.5,
+    y = -1.5, 0.5, -0.5, 1.5: r = 4 / 5 = 0.8, MSE (0 + 1 + 1 + 0) / 4 = 0.5); a constant reward has no r.
+    Planted bugs caught: the correlation pooled over the depths; the copy error against the imagined state;
+    the errors summed rather than averaged over the features."""
+    s = np.array([[1.0, 3.0], [1.0, 3.0]])  # (N, F)
+    s_tr = np.zeros((2, 2, 2, 2))
+    s_tr[:, :, 1] = 1.0
+    s_im = s_tr.copy()
+    s_im[:, :, 0, 1] = 2.0
+    r_tr = np.array([[1.0, 2.0], [3.0, 4.0]])[..., None].repeat(2, -1)  # (N, J, M)
+    r_im = np.stack([2 * r_tr[..., 0], np.array([[1.0, 3.0], [2.0, 4.0]])], -1)
+    rec = imagine.compare(s, s_im, r_im, s_tr, r_tr)
+    np.testing.assert_allclose(rec["state_error"][..., 0], 2.0)
+    np.testing.assert_allclose(rec["state_error"][..., 1], 0.0)
+    np.testing.assert_allclose(rec["copy_error"][..., 0], 5.0)
+    np.testing.assert_allclose(rec["copy_error"][..., 1], 2.0)
+    rows = imagine.per_depth(rec)
+    assert [r["depth"] for r in rows] == [1, 2] and [r["n"] for r in rows] == [4, 4]
+    assert rows[0]["reward_pearson"] == pytest.approx(1.0) and rows[1]["reward_pearson"] == pytest.approx(0.8)
+    assert [r["reward_mse"] for r in rows] == pytest.approx([7.5, 0.5])
+    assert [r["state_error"] for r in rows] == pytest.approx([2.0, 0.0])
+    assert [r["copy_state_error"] for r in rows] == pytest.approx([5.0, 2.0])
+    flat = dict(rec, r_true=np.ones_like(r_tr))
+    assert [r["reward_pearson"] for r in imagine.per_depth(flat)] == [None, None]
+
+
+def save_agent(path, agent, vocab, world, phase="rpa"):
+    R.save_checkpoint(path, phase=phase, model=agent.state_dict(), config=dataclasses.asdict(agent.cfg), iteration=0,
+                      vocab=vocab, feature_dim=world.feature_dim, notes={})
+
+
+def test_command_line_writes_the_picture_and_the_figures_and_refuses_what_it_cannot_analyse(synth, tmp_path,
+                                                                                           capsys):
+    """imagine.py on a smoke RPA checkpoint over the synthetic val_unseen: a PNG and a JSON whose learned row is
+    rpa.evaluate's metrics, with one decision per action taken, M depth rows, the oracle row labelled an
+    analysis, and the decision asked for. Refused with one line and exit 2: an xe checkpoint, one of
+    --imagination zeros, an --out-dir inside the data folder, a --decision past the last. Planted bugs caught:
+    the learned row taken from the oracle's results; --decision ignored; the zeros check left out."""
+    d, world, eps, vocab = synth
+    cfg = rpa.make_config("smoke", data_dir=d)
+    ckpt, out = str(tmp_path / "rpa.pt"), str(tmp_path / "out")
+    agent = spread_agent(vocab, cfg, world.feature_dim, seed=2, tau_scale=10.0)  # its oracle acts otherwise
+    save_agent(ckpt, agent, vocab, world)
+    metrics, results = rpa.evaluate(agent, world, eps["val_unseen"], 100, CPU)
+    assert imagine.main([ckpt, "--data-dir", d, "--out-dir", out, "--decision", "3"]) == 0
+    assert "oracle dynamics (not an agent" in capsys.readouterr().out
+    with open(os.path.join(out, "imagination.png"), "rb") as f:
+        assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+    with open(os.path.join(out, "imagination.json")) as f:
+        res = json.load(f)
+    assert res["split"] == "val_unseen" and res["episodes"] == len(eps["val_unseen"]) == 4
+    assert res["decisions"] == sum(len(r["trajectory"]) - 1 for r in results)
+    oracle = res["oracle_dynamics"]
+    assert res["learned"] == pytest.approx(metrics) and oracle["NE"] != metrics["NE"]  # the oracle acts otherwise
+    assert oracle["label"] == imagine.ORACLE_LABEL and {"SR", "SPL", "NE"} <= set(oracle)
+    assert [r["depth"] for r in res["per_depth"]] == [1, 2]
+    assert all(r["n"] == res["decisions"] * cfg.J for r in res["per_depth"])
+    dec = res["decision"]
+    assert dec["index"] == 3 and len(dec["actions"]) == cfg.J and len(dec["r_true"][0]) == cfg.depth
+    assert [row[0] for row in dec["actions"]] == list(E.ACTIONS[:cfg.J])
+    assert sum(dec["p_tau"]) == pytest.approx(1.0) and sum(dec["p_zeros"]) == pytest.approx(1.0)
+    save_agent(str(tmp_path / "xe.pt"), rpa.Agent(len(vocab), world.feature_dim, cfg), vocab, world, phase="xe")
+    zeros = rpa.Agent(len(vocab), world.feature_dim, dataclasses.replace(cfg, imagination="zeros"), rpa=True)
+    save_agent(str(tmp_path / "zeros.pt"), zeros, vocab, world)
+    for argv, why in (([str(tmp_path / "xe.pt"), "--out-dir", out], "is a xe checkpoint; expected rpa"),
+                      ([str(tmp_path / "zeros.pt"), "--out-dir", out], "--imagination zeros"),
+                      ([ckpt, "--out-dir", os.path.join(d, "x")], "which this command reads"),
+                      ([ckpt, "--out-dir", out, "--decision", "999"], "--decision 999: there are")):
+        assert imagine.main(argv + ["--data-dir", d]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err[-1].startswith("error: ") and why in err[-1], err
+    with pytest.raises(SystemExit) as ex:
+        imagine.main(["--help"])
+    assert ex.value.code == 0 and "oracle dynamics" in capsys.readouterr().out
