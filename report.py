@@ -9,12 +9,10 @@ reproduce the PyTorch metrics of RPA; 2 on bad input (one line, nothing written)
 What each row and table means: docs/results.md, "The report".
 """
 import argparse
-import glob
 import io
 import json
 import math
 import os
-import re
 import shlex
 import subprocess
 import sys
@@ -24,24 +22,19 @@ import numpy as np
 
 import env_r2r as E
 import util as U
+from run_files import (ABLATION_RUNS, ACTION_KINDS, BASELINES, FILES, NUMPY_TOL, POLICY_RUNS, SPLITS, STAGES,
+                       TABLE1_RUNS, get, number, read, read_runs)
 
 matplotlib.use("Agg")  # no display needed
 import matplotlib.pyplot as plt  # noqa: E402
 
-SPLITS = ("val_seen", "val_unseen")
 COLUMNS = ("TL", "NE", "SR", "OSR", "SPL", "nDTW")  # the paper's four, then SPL and nDTW
-PERCENT = ("SR", "OSR", "SPL", "nDTW", "SDTW", "CLS")  # fractions in our files, percent in the tables
-ABLATION_RUNS = ("rl_global", "rl_success", "rl_discounted")
 OPTIONAL_RUNS = ("rpa_zeros", "rpa_untrained", "rpa_plain")  # rows shown only where a run directory has them
 CONTROLS = ("rl_cont", "rpa_zeros", "rpa_untrained")  # "Is it the look-ahead?": RPA minus each
-STAGES = ("xe_teacher", "xe_sample", "rl", "rl_cont", "envmodel", "rpa") + OPTIONAL_RUNS + ABLATION_RUNS
-OUTPUTS = ("results.md", "results.json", "envmodel_loss.png", "val_sr.png", "episode.png")
-NUMPY_TOL = 1e-9
+PLOTS = {"envmodel_loss.png": "Environment model losses (the paper's Figure 3)",
+         "val_sr.png": "Validation SR over iterations",
+         "episode.png": "One val_unseen episode of the RPA model (the paper's Figure 5)"}
 ENVMODEL_TARGET = 0.5  # the environment model's next-state MSE over the better trivial predictor's
-RUN_NAME = re.compile(r"^(?P<preset>[^-]+)-(?P<features>.+)-s(?P<seed>\d+)$")  # train.sh: <preset>-<features>-s<seed>
-RUN_FIELDS = {"features", "data_dir", "seed", "device", "feedback", "reward", "iters", "predictor_residual",
-              "imagination"}  # config fields that train.sh sets per run: the seeds of one preset may differ in them
-BASELINES = ("shortest", "random", "stop")  # the trivial agents of env_r2r.py
 # (row, name): a baseline agent, a training run evaluated at its last and best checkpoints, or None: a row only the
 # paper has (its Teacher- and Student-forcing rows are Anderson et al.'s models, CVPR 2018). A row the paper has
 # not (Stop, the controls) has no paper numbers.
@@ -53,7 +46,7 @@ TABLE1 = [("Shortest", "shortest"), ("Random", "random"), ("Stop", "stop"), ("Te
 TABLE2 = [("Global Distance", "rl_global"), ("Success", "rl_success"), ("Discounted", "rl_discounted"),
           ("Discounted & Success", "rl")]
 LABEL = {name: label for label, name in TABLE1 if name and name not in BASELINES}
-POLICY_RUNS = tuple(dict.fromkeys(n for _, n in TABLE1 + TABLE2 if n and n not in BASELINES))
+assert tuple(LABEL) == TABLE1_RUNS, "run_files.TABLE1_RUNS: the policies of TABLE1, in its order"
 # The paper's numbers as printed, val_seen then val_unseen. Table 1: (TL, NE, SR, OSR); Table 2: (NE, SR, OSR).
 PAPER_TABLE1 = {row: {s: dict(zip(("TL", "NE", "SR", "OSR"), v)) for s, v in zip(SPLITS, p)} for row, p in {
     "Shortest": ((10.19, 0.00, 100, 100), (9.48, 0.00, 100, 100)),
@@ -73,221 +66,12 @@ FEATURES = {"geometry": "geometry: the state features are geometric features com
             "view": "view: the geometric features of what the camera sees alone (forward target, elevation, frustum), "
             "computed from the navigation graphs, NOT the paper's ResNet-152 image features",
             "none": "none: all-zero state features (a language-only ablation, not the paper's setting)"}
-
-
-# --- Reading run directories: every file is checked here, and a malformed one is a U.DataError that names it
-
-
-def get(d, *keys):
-    """d[k1][k2]..., None where a level is missing or not a dict."""
-    for k in keys:
-        d = d.get(k) if isinstance(d, dict) else None
-    return d
-
-
-def number(d, *keys):
-    return get(d, *keys) if U.is_number(get(d, *keys)) else None
-
-
-def is_episode(r):
-    """{"instr_id": str, "trajectory": [[viewpoint, heading, elevation], ...]}, the start pose first."""
-    poses = get(r, "trajectory")
-    return isinstance(get(r, "instr_id"), str) and isinstance(poses, list) and len(poses) > 0 and all(
-        isinstance(p, list) and len(p) == 3 and isinstance(p[0], str) and all(map(U.is_number, p[1:])) for p in poses)
-
-
-def read(path, kind=None):
-    """A JSON file, None when there is none; kind "metrics" ({metric: finite number}) or "results" (episodes)."""
-    x = U.read_json(path) if os.path.isfile(path) else None
-    if x is None or kind is None:
-        return x
-    if kind == "metrics" and isinstance(x, dict):
-        for k, v in x.items():
-            if not U.is_number(v):
-                raise U.DataError("%s: %s is %s, not a finite number" % (path, k, json.dumps(v)[:40]))
-    elif kind == "metrics" or not (isinstance(x, list) and all(map(is_episode, x))):
-        raise U.DataError("%s is not a %s file" % (path, kind))
-    return x
-
-
-def stage_times(run):
-    """Wall seconds (done.json, summed over resumes) and iterations (log.jsonl) of each training stage."""
-    out = {}
-    for name in STAGES:
-        path, log = os.path.join(run, name, "done.json"), U.read_log(os.path.join(run, name, "log.jsonl"))
-        done = read(path)
-        if done is not None and not (isinstance(done, dict) and (done.get("seconds") is None or
-                                                                 U.is_number(done["seconds"]))):
-            raise U.DataError("%s is not a stage's done.json (an object whose seconds is a number)" % path)
-        if done is not None or log:
-            out[name] = {"seconds": number(done, "seconds"), "iterations": log[-1]["iteration"] if log else 0,
-                         "done": done is not None}
-    return out
-
-
-def numpy_check(run):
-    """The RPA best checkpoint by infer_numpy.py against PyTorch: metrics within NUMPY_TOL, the same trajectories."""
-    splits = {}
-    for s in SPLITS:
-        stem = os.path.join(run, "eval", "%srpa_best_" + s)
-        np_m, pt_m = (read(stem % p + ".metrics.json", "metrics") for p in ("numpy_", ""))
-        pt, nq = (sorted(read(stem % p + ".results.json", "results") or [], key=lambda r: r["instr_id"])
-                  for p in ("", "numpy_"))
-        if np_m is None or pt_m is None:
-            splits[s] = "not run" if np_m is None else "no PyTorch metrics to compare with"
-            continue
-        same = [r["instr_id"] for r in pt] == [r["instr_id"] for r in nq] and all(
-            len(a["trajectory"]) == len(b["trajectory"]) and all(p[0] == q[0] and np.allclose(
-                p[1:], q[1:], rtol=0, atol=NUMPY_TOL) for p, q in zip(a["trajectory"], b["trajectory"]))
-            for a, b in zip(pt, nq))
-        splits[s] = {"differ": {k: (pt_m.get(k), np_m.get(k)) for k in sorted(set(pt_m) | set(np_m))
-                                if not (k in pt_m and k in np_m and abs(pt_m[k] - np_m[k]) <= NUMPY_TOL)},
-                     "trajectories": "not compared (a results file is missing)" if not (pt and nq) else
-                     "identical (%d episodes)" % len(pt) if same else "differ"}
-    ok = all(isinstance(v, dict) and not v["differ"] and v["trajectories"] != "differ" for v in splits.values())
-    return {"status": "not run" if all(v == "not run" for v in splits.values()) else "equal" if ok else "differ",
-            "splits": splits}
-
-
-def diagnostics(run, name, split):
-    """action_stats of a run's last checkpoint on a split, with its SR and its SR with the instructions shuffled."""
-    stem = os.path.join(run, "eval", "%s_last_%s" % (name, split))
-    results = read(stem + ".results.json", "results")
-    if results is None:
-        return None
-    try:
-        d = action_stats([derive_actions(r["trajectory"]) for r in results])
-    except U.DataError as err:
-        raise U.DataError("%s.results.json: %s" % (stem, err)) from None
-    for key, suffix in (("SR", ".metrics.json"), ("SR_shuffled", ".shuffled.metrics.json")):
-        d["values"][key] = get(read(stem + suffix, "metrics"), "SR")
-    return dict(d, source=os.path.relpath(stem, run) + ".results.json")
-
-
-def envmodel_check(run):
-    """Next-state MSE on val_unseen at the last validation of envmodel/log.jsonl, of the model, the mean next state
-    and a copy of the current state, overall and per action; ratio: the model's over the better baseline's."""
-    rows = [r for r in U.read_log(os.path.join(run, "envmodel", "log.jsonl"))
-            if isinstance(get(r, "val", "val_unseen"), dict)]
-    if not rows:
-        return None
-
-    def entry(p, model="model"):
-        e = {"model": number(p, model), **{k: number(p, k) for k in ("mean_state", "copy_state", "n")}}
-        base = [b for b in (e["mean_state"], e["copy_state"]) if b is not None]
-        exact = len(base) < 2 or min(base) <= 0  # no ratio: a baseline is missing, or exact
-        return dict(e, ratio=None if e["model"] is None or exact else e["model"] / min(base))
-
-    v = rows[-1]["val"]["val_unseen"]
-    return dict({a: entry(p) for a, p in (get(v, "per_action") or {}).items() if a in E.ACTIONS},
-                iteration=rows[-1]["iteration"], overall=dict(entry(v, "l_transition"), n=None))
-
-
-def metrics_files(name):
-    """{checkpoint: file, %s the split} of a row: a baseline's one, a run's last and best; a paper row's none."""
-    if name in BASELINES:
-        return {"measured": "baseline_%s_%%s.json" % name}
-    return {w: "eval/%s_%s_%%s.metrics.json" % (name, w) for w in ("last", "best")} if name else {}
-
-
-def read_run(run):
-    """What one run directory measured; its preset, features and seed from its checkpoints, else from its name."""
-    import torch
-    ckpts = {}
-    for p in sorted(glob.glob(os.path.join(run, "*", "best.pt")) + glob.glob(os.path.join(run, "*", "last.pt"))):
-        try:
-            ckpt = torch.load(p, map_location="cpu", weights_only=True)
-            ckpts[os.path.relpath(p, run)] = {"config": dict(ckpt["config"]), "iteration": ckpt["iteration"]}
-        except Exception:  # a killed run's half-written checkpoint: report the rest
-            pass
-    configs = [c["config"] for c in ckpts.values()]
-    main = get(ckpts, "rpa/best.pt", "config") or (configs[0] if configs else {})
-    name, seeds = RUN_NAME.match(os.path.basename(os.path.abspath(run))), sorted({c.get("seed") for c in configs})
-    preset = (name and name["preset"]) or "unknown (no checkpoint)"
-    if main:
-        import rpa
-        preset = next((p for p in rpa.PRESETS if all(main.get(k) == v for k, v in rpa.dataclasses.asdict(
-            rpa.make_config(p)).items() if k not in RUN_FIELDS)), "custom (no preset of rpa.py matches its config)")
-    results = {s: sorted(glob.glob(os.path.join(run, "eval", "*_%s.results.json" % s))) for s in SPLITS}
-    return {
-        "run_dir": os.path.abspath(run), "config": main, "val_max": main.get("val_max"), "preset": preset,
-        "present": [n for n in STAGES if os.path.isdir(os.path.join(run, n))], "seeds_in_checkpoints": seeds,
-        "features": main.get("features") or (name and name["features"]),
-        "seed": seeds[0] if len(seeds) == 1 else (int(name["seed"]) if name and not seeds else None),
-        "checkpoints": {n: {"%s_iteration" % w: get(ckpts, "%s/%s.pt" % (n, w), "iteration") for w in ("best", "last")}
-                        for n in POLICY_RUNS},
-        "cells": {(label, w, s): {"source": f % s, "metrics": read(os.path.join(run, f % s), "metrics")}
-                  for label, n in TABLE1 + TABLE2 for w, f in metrics_files(n).items() for s in SPLITS},
-        "stages": stage_times(run), "numpy_check": numpy_check(run), "envmodel": envmodel_check(run),
-        "episodes": {s: len(read(f[0], "results")) for s, f in results.items() if f},  # instructions of each split
-        "diagnostics": {(n, s): diagnostics(run, n, s) for n in LABEL for s in SPLITS}}
-
-
-def read_runs(dirs, out):
-    """The report's folder, checked before any work (--out, else the one run directory, else the common name of
-    several without -s<seed>), and read_run of each directory, sorted by seed: several must be the seeds of one."""
-    for d in dirs:
-        if not os.path.isdir(d):
-            raise U.DataError("%s is not a run directory" % d)
-    stems = {re.sub(r"-s\d+$", "", os.path.normpath(d)) for d in dirs}
-    named = len(stems) == 1 and all(re.search(r"-s\d+$", os.path.normpath(d)) for d in dirs)
-    if not out and len(dirs) > 1 and not named:
-        raise U.DataError("several run directories not all named <name>-s<seed>: give --out")
-    out = out or (dirs[0] if len(dirs) == 1 else stems.pop())
-    for name in OUTPUTS:
-        U.check_output(os.path.join(out, name))
-    runs = [read_run(d) for d in dirs]
-    seeds, configs = [r["seed"] for r in runs], [r["config"] for r in runs if r["config"]]
-    differ = sorted({k for c in configs for k in set(c) | set(configs[0])
-                     if k not in RUN_FIELDS and c.get(k) != configs[0].get(k)})
-    problems = ["cannot tell the seed of %s (checkpoints: %s; name not <preset>-<features>-s<seed>)" % (
-        r["run_dir"], r["seeds_in_checkpoints"] or "none") for r in runs if r["seed"] is None]
-    problems += ["the runs differ in %s: %s" % (key, ", ".join("%s %s" % (r["run_dir"], r[key]) for r in runs))
-                 for key in ("preset", "features") if len({r[key] for r in runs}) > 1]
-    problems += ["the runs' checkpoints differ in %s" % ", ".join(differ)] if differ else []
-    problems += ["seed %s repeats: %s" % (s, ", ".join("%s seed %s" % (r["run_dir"], r["seed"]) for r in runs))
-                 for s in sorted({s for s in seeds if seeds.count(s) > 1}, key=str)]
-    if problems and len(runs) > 1:
-        raise U.DataError(problems[0])
-    return sorted(runs, key=lambda r: r["seed"] or 0), out
-
-
-# --- Diagnostics of a trained policy, from its trajectories
-
-NO_OP = "no-op"  # a pose that does not change in mid-episode: camera up at the top or down at the bottom
-ACTION_KINDS = E.ACTIONS + (NO_OP,)
-MOVES = {(1, 0): "right", (-1, 0): "left", (0, 1): "up", (0, -1): "down"}  # (heading, elevation) in steps
-UNDO = {"left": "right", "right": "left"}
-
-
-def derive_actions(trajectory, tol=1e-6):
-    """The actions of one episode from its poses (the start, then one after each action): another viewpoint is
-    forward, heading +-30 degrees right or left, elevation +-30 up or down; the same pose is stop when it is the
-    last, else NO_OP; anything else is not one action (U.DataError)."""
-    actions = []
-    for k, (p, q) in enumerate(zip(trajectory[:-1], trajectory[1:])):
-        dh, de = float(E.wrap(q[1] - p[1])), q[2] - p[2]
-        move = [a for (h, e), a in MOVES.items()
-                if abs(dh - h * E.HEADING_STEP) <= tol and abs(de - e * E.HEADING_STEP) <= tol]
-        if q[0] == p[0] and not move and not (abs(dh) <= tol and abs(de) <= tol):
-            raise U.DataError("poses %d and %d (%r -> %r) are not one action" % (k, k + 1, p, q))
-        last = k + 2 == len(trajectory)
-        actions.append("forward" if q[0] != p[0] else move[0] if move else "stop" if last else NO_OP)
-    return actions
-
-
-def action_stats(episodes):
-    """Shares of each action, of turns that undo the previous one, of episodes that stop within two; lengths."""
-    flat, lengths = [a for acts in episodes for a in acts], np.array([len(acts) for acts in episodes], dtype=float)
-    turns = [(prev, a) for acts in episodes for prev, a in zip([None] + acts[:-1], acts) if a in UNDO]
-    values = {"share_%s" % a: (flat.count(a) / len(flat) if flat else None) for a in ACTION_KINDS}
-    values["turn_undo_share"] = sum(prev == UNDO[a] for prev, a in turns) / len(turns) if turns else None
-    values["stop_within_2"] = float(np.mean(["stop" in acts[:2] for acts in episodes])) if episodes else None
-    for name, q in (("length_mean", None), ("length_median", 50), ("length_p10", 10), ("length_p90", 90)):
-        values[name] = None if not episodes else float(lengths.mean() if q is None else np.percentile(lengths, q))
-    hist = {str(n): int(c) for n, c in zip(*np.unique(lengths.astype(int), return_counts=True))}
-    return {"episodes": len(episodes), "actions": len(flat), "turns": len(turns), "length_histogram": hist,
-            "values": values}
+PCT, F1, F2, F4 = (lambda v: "%.1f" % (100 * v)), "%.1f".__mod__, "%.2f".__mod__, "%.4f".__mod__
+SHARES = [("share_" + a, a, PCT) for a in ACTION_KINDS]  # (key, column, format) of the diagnostics' tables
+BEHAVIOUR = [("turn_undo_share", "turns undoing the previous action", PCT), ("length_mean", "mean length", F2),
+             ("length_median", "median", F1), ("length_p10", "p10", F1), ("length_p90", "p90", F1),
+             ("stop_within_2", "stops within 2 actions", PCT), ("SR", "SR", PCT),
+             ("SR_shuffled", "SR, instructions shuffled", PCT)]
 
 
 # --- Over the seeds: results.json
@@ -314,17 +98,18 @@ def build_table(runs, rows, paper):
         if name in OPTIONAL_RUNS and not any(name in r["present"] for r in runs):
             continue
         ours = {}
-        for (lab, w, s), cell in runs[0]["cells"].items():
-            if lab == label:
-                ms = [r["cells"][lab, w, s]["metrics"] for r in runs]
+        for w, f in FILES.get(name, {}).items():
+            for s in SPLITS:
+                ms = [r["cells"][name, w, s] for r in runs]
                 st = summaries(ms)
                 mean = {k: v["mean"] for k, v in st.items()} if any(m is not None for m in ms) else None
                 ours.setdefault(w, {})[s] = {
-                    "source": cell["source"], "metrics": ms[0] if len(ms) == 1 else mean,
+                    "source": f % s, "metrics": ms[0] if len(ms) == 1 else mean,
                     "std": {k: v["std"] for k, v in st.items()}, "n": {k: v["n"] for k, v in st.items()},
                     "per_seed": [{"seed": r["seed"], "metrics": m} for r, m in zip(runs, ms)]}
-        table.append({"row": label, "name": name, "ours": ours, "paper": {  # the paper's SR-like cells as fractions
-            s: {k: v / 100.0 if k in PERCENT else v for k, v in c.items()} for s, c in paper.get(label, {}).items()}})
+        cells = paper.get(label, {})  # the paper's, SR and OSR as fractions
+        table.append({"row": label, "name": name, "ours": ours, "paper": {
+            s: {k: v / 100 if k in ("SR", "OSR") else v for k, v in c.items()} for s, c in cells.items()}})
     return table
 
 
@@ -343,23 +128,6 @@ def paired_t(diffs):
     return out
 
 
-def lookahead(runs):
-    """RPA minus each control on the last checkpoints, paired by seed, in percentage points of SR and SPL."""
-    out = {}
-    for ctrl in CONTROLS:
-        out[ctrl] = {"row": LABEL[ctrl], "sources": {}}
-        for s in ("val_unseen", "val_seen"):
-            cells = [[r["cells"][LABEL[n], "last", s] for n in ("rpa", ctrl)] for r in runs]
-            out[ctrl]["sources"][s] = [c["source"] for c in cells[0]]
-            for col in ("SR", "SPL"):
-                pairs = [{"seed": r["seed"], "rpa": number(a, "metrics", col), "control": number(b, "metrics", col)}
-                         for r, (a, b) in zip(runs, cells)]
-                pairs = [p for p in pairs if p["rpa"] is not None and p["control"] is not None]
-                out[ctrl]["%s %s" % (s, col)] = dict(paired_t([100 * (p["rpa"] - p["control"]) for p in pairs]),
-                                                     pairs=pairs)
-    return out
-
-
 def collect(runs, wall=None, commit=None, report_command=None):
     """Everything the report says, as one JSON-able dict (results.json)."""
     first, seeds, env = runs[0], [r["seed"] for r in runs], [r["envmodel"] for r in runs]
@@ -372,6 +140,17 @@ def collect(runs, wall=None, commit=None, report_command=None):
     status = "differ" if "differ" in status else status.pop() if len(status) == 1 else "not run for seed %s" % (
         ", ".join(str(r["seed"]) for r in runs if r["numpy_check"]["status"] != "equal"))
     has = lambda n: any(n in r["present"] for r in runs)  # noqa: E731
+    lookahead = {}  # RPA minus each control on the last checkpoints, paired by seed, in points of SR and SPL
+    for ctrl in CONTROLS:
+        lookahead[ctrl] = {"row": LABEL[ctrl], "sources": {}}
+        for s in ("val_unseen", "val_seen"):
+            lookahead[ctrl]["sources"][s] = [FILES[n]["last"] % s for n in ("rpa", ctrl)]
+            for col in ("SR", "SPL"):
+                pairs = [{"seed": r["seed"], "rpa": number(r["cells"]["rpa", "last", s], col),
+                          "control": number(r["cells"][ctrl, "last", s], col)} for r in runs]
+                pairs = [p for p in pairs if p["rpa"] is not None and p["control"] is not None]
+                lookahead[ctrl]["%s %s" % (s, col)] = dict(
+                    paired_t([100 * (p["rpa"] - p["control"]) for p in pairs]), pairs=pairs)
     features = first["features"] or ""
     res = {"run_dirs": [r["run_dir"] for r in runs], "seeds_of_runs": seeds, "preset": first["preset"],
            "features": first["features"], "val_max": first["val_max"], "episodes": first["episodes"],
@@ -381,7 +160,7 @@ def collect(runs, wall=None, commit=None, report_command=None):
            "seeds": (first["seeds_in_checkpoints"] or [s for s in seeds if s is not None]) if len(runs) == 1 else seeds,
            "checkpoints": {n: {k: [r["checkpoints"][n][k] for r in runs] for k in ("best_iteration", "last_iteration")}
                            for n in POLICY_RUNS if any(any(r["checkpoints"][n].values()) for r in runs)},
-           "table1": build_table(runs, TABLE1, PAPER_TABLE1), "lookahead": lookahead(runs),
+           "table1": build_table(runs, TABLE1, PAPER_TABLE1), "lookahead": lookahead,
            "table2": build_table(runs, TABLE2, PAPER_TABLE2) if any(map(has, ABLATION_RUNS)) else None,
            "envmodel": {"split": "val_unseen", "target_ratio": ENVMODEL_TARGET, "per_seed": with_seeds(runs, env),
                         "summary": {k: summaries([get(p, k) for p in env], ("model", "mean_state", "copy_state",
@@ -425,15 +204,15 @@ def plot_envmodel(runs):
         return "no envmodel/log.jsonl"
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
     for ax, key in zip(axes, ("l_transition", "l_reward")):
+        curves = [((key,), "-", "0.6", "train (per iteration)")] + [
+            (("val", s, what), style, "C%d" % k, "%s, %s" % (s, what)) for k, s in enumerate(SPLITS)
+            for what, style in ((key, "os"[k] + "-"), ("mean_state", "--"), ("copy_state", ":"))
+            if what == key or key == "l_transition"]  # the trivial predictors predict the next state only
         for j, rows in enumerate(logs):  # one set of lines per seed, the first labelled
-            curves = [((key,), "-", "0.6", "train (per iteration)")] + [
-                (("val", s, what), style, "C%d" % k, "%s, %s" % (s, what)) for k, s in enumerate(SPLITS)
-                for what, style in ((key, "os"[k] + "-"), ("mean_state", "--"), ("copy_state", ":"))
-                if what == key or key == "l_transition"]  # the trivial predictors predict the next state only
             for keys, style, color, label in curves:
-                if series(rows, *keys)[0]:
-                    ax.plot(*series(rows, *keys), style, color=color, alpha=0.5 if j else 1.0,
-                            label=None if j else label)
+                its, values = series(rows, *keys)
+                if its:
+                    ax.plot(its, values, style, color=color, alpha=0.5 if j else 1.0, label=None if j else label)
         ax.set(xlabel="iteration", ylabel=key, title=key)
         ax.legend(fontsize=7)
     return fig
@@ -505,16 +284,14 @@ def figures(runs, val_max, data_dir):
     """{png name: (status, PNG bytes)} and the episode; a plot without data is a placeholder that says why."""
     episode_fig, episode = plot_episode(runs[0]["run_dir"], data_dir)
     out = {}
-    for name, fig in (("envmodel_loss.png", plot_envmodel(runs)), ("val_sr.png", plot_val_sr(runs, val_max)),
-                      ("episode.png", episode_fig)):
-        status = "ok" if not isinstance(fig, str) else "not run: " + fig
+    for name, fig in zip(PLOTS, (plot_envmodel(runs), plot_val_sr(runs, val_max), episode_fig)):
+        status = "not run: " + fig if isinstance(fig, str) else "ok"
         if isinstance(fig, str):
-            fig, ax = plt.subplots(figsize=(6, 2.5))
-            ax.axis("off")
-            ax.text(0.5, 0.5, "%s\n%s" % (name, status), ha="center", va="center", wrap=True)
+            fig = plt.figure(figsize=(6, 2.5))
+            fig.text(0.5, 0.5, "%s\n%s" % (name, status), ha="center", va="center", wrap=True)
         buf = io.BytesIO()
         fig.tight_layout()
-        fig.savefig(buf, format="png", dpi=100 if status == "ok" else 80)
+        fig.savefig(buf, format="png", dpi=100)
         plt.close(fig)
         out[name] = (status, buf.getvalue())
     return out, episode
@@ -526,9 +303,6 @@ def figures(runs, val_max, data_dir):
 def fmt(v, col):
     """TL, NE: metres, two decimals. SR-like (fractions): percent, one decimal."""
     return "–" if v is None else "%.2f" % v if col in ("TL", "NE") else "%.1f" % (100 * v)
-
-
-PCT, F1, F2, F4 = (lambda v: "%.1f" % (100 * v)), "%.1f".__mod__, "%.2f".__mod__, "%.4f".__mod__
 
 
 def stat_md(s, f, of):
@@ -558,28 +332,23 @@ def table_md(table, checkpoints):
         for variant, cells in row["ours"].items():
             label = "ours" if variant == "measured" else "ours, %s%s" % (variant, iterations(
                 get(checkpoints, row["name"], "%s_iteration" % variant) or []))
-            rows.append([row["row"], label] + ["not run" if cells[s]["metrics"] is None else stat_md(
-                {k: cells[s][v].get(c) for k, v in (("mean", "metrics"), ("std", "std"), ("n", "n"))},
-                lambda v, c=c: fmt(v, c), len(cells[s]["per_seed"])) for s in SPLITS for c in COLUMNS])
+            rows.append([row["row"], label] + ["not run" if cell["metrics"] is None else stat_md(
+                {"mean": cell["metrics"].get(c), "std": cell["std"].get(c), "n": cell["n"].get(c)},
+                lambda v, c=c: fmt(v, c), len(cell["per_seed"])) for cell in map(cells.get, SPLITS) for c in COLUMNS])
     head = ["model", "row"] + ["%s %s" % (s.replace("val_", ""), c) for s in SPLITS for c in COLUMNS]
     return md_table(head, "ll" + "r" * len(SPLITS) * len(COLUMNS), rows)
 
 
-SHARES = [("share_" + a, a, PCT) for a in ACTION_KINDS]
-BEHAVIOUR = [("turn_undo_share", "turns undoing the previous action", PCT), ("length_mean", "mean length", F2),
-             ("length_median", "median", F1), ("length_p10", "p10", F1), ("length_p90", "p90", F1),
-             ("stop_within_2", "stops within 2 actions", PCT), ("SR", "SR", PCT),
-             ("SR_shuffled", "SR, instructions shuffled", PCT)]
-
-
-def sections_md(res, n):
-    """The tables of the look-ahead, the diagnostics (actions, behaviour), the environment model, wall time."""
-    la = [[per["row"]] + key.split() + [
+def render(res):
+    """results.md; what each row and table means is in docs/results.md, "The report"."""
+    nc, n, ep, wall = res["numpy_check"], len(res["seeds_of_runs"]), res["episode"], res["wall"]["train_sh_seconds"]
+    seed_list, seed_word = ", ".join(map(str, res["seeds"])) or "unknown", "seed" + "s" * (len(res["seeds"]) > 1)
+    lookahead = [[per["row"]] + key.split() + [
         ", ".join("seed %s %+.2f" % (p["seed"], d) for p, d in zip(st["pairs"], st["differences"])) or "not run",
         "–" if st["mean"] is None else "%+.2f" % st["mean"], "–" if st["sd"] is None else "%.2f" % st["sd"],
         "[%.2f, %.2f]" % tuple(st["ci"]) if st["ci"] else "–", st["test"] if st["n"] else "–", st["verdict"]]
         for per in res["lookahead"].values() for key, st in per.items() if key not in ("row", "sources")]
-    diag = [md_table(["model", "split"] + [h for _, h, _ in cols], "ll" + "r" * len(cols), [
+    shares, behaviour = [md_table(["model", "split"] + [h for _, h, _ in cols], "ll" + "r" * len(cols), [
         [name, s] + ["not run" if not sm or key == "SR_shuffled" and not sm[key]["n"] else stat_md(sm[key], f, n)
                      for key, _, f in cols]
         for name, splits in res["diagnostics"].items() for s in SPLITS for sm in [splits[s]["summary"]]])
@@ -593,22 +362,9 @@ def sections_md(res, n):
             "– (a baseline is exact)" if exact else stat_md(st["ratio"], F2, n),
             "–" if ratio is None else "met" if ratio <= ENVMODEL_TARGET else "not met",
             "–" if st["n"]["mean"] is None else "%d" % round(st["n"]["mean"])])
-    wall = [[name + " (not finished)" * (not st["done"]), "%d" % st["iterations"],
-             "not measured" if st["seconds"] is None else "%d s" % st["seconds"]]
-            for name, st in res["wall"]["stages"].items()]
-    return (md_table(["RPA minus", "split", "metric", "each seed", "mean", "sd", "95 % interval", "test", "verdict"],
-                     "llllrrrll", la), *diag,
-            md_table(["transitions", "model", "mean next state", "copy of current state", "model / min(baselines)",
-                      "target <= %g" % ENVMODEL_TARGET, "n"], "lrrrrlr", env) if env else
-            ["not run (no validation in envmodel/log.jsonl)."],
-            md_table(["stage", "iterations", "wall"], "lrr", wall))
-
-
-def render(res):
-    """results.md; what each row and table means is in docs/results.md, "The report"."""
-    nc, n, ep, wall = res["numpy_check"], len(res["seeds_of_runs"]), res["episode"], res["wall"]["train_sh_seconds"]
-    seed_list, seed_word = ", ".join(map(str, res["seeds"])) or "unknown", "seed" + "s" * (len(res["seeds"]) > 1)
-    lookahead_t, shares_t, behaviour_t, env_t, wall_t = sections_md(res, n)
+    stages = [[name + " (not finished)" * (not st["done"]), "%d" % st["iterations"],
+               "not measured" if st["seconds"] is None else "%d s" % st["seconds"]]
+              for name, st in res["wall"]["stages"].items()]
     lines = ["# Results: %s preset, %s features, %s %s" % (res["preset"], res["features"] or "unknown", seed_word,
                                                            seed_list), ""]
     if nc["status"] == "differ":
@@ -634,22 +390,25 @@ def render(res):
         "", "## Is it the look-ahead?", "",
         "RPA minus each control, last checkpoints, paired by seed, in points; the mean's 95 % interval by Student's "
         "t over the seeds, mean ± t_{0.975, n-1} · sd / √n; \"RPA ahead\" only when it lies above 0, \"RPA behind\" "
-        "when below.", "", *lookahead_t,
+        "when below.", "",
+        *md_table(["RPA minus", "split", "metric", "each seed", "mean", "sd", "95 % interval", "test", "verdict"],
+                  "llllrrrll", lookahead),
         "", "## Diagnostics of the trained policies", "",
-        "Last checkpoints, actions read from their trajectories. Share of each action, percent:", "", *shares_t,
-        "", "Behaviour:", "", *behaviour_t,
+        "Last checkpoints, actions read from their trajectories. Share of each action, percent:", "", *shares,
+        "", "Behaviour:", "", *behaviour,
         "", "## Environment model: next-state MSE against two trivial predictors", "",
         "val_unseen, last validation%s; the target: at most %g of the better trivial predictor." % (
-            iterations([p.get("iteration") for p in res["envmodel"]["per_seed"]]), ENVMODEL_TARGET), "", *env_t,
+            iterations([p.get("iteration") for p in res["envmodel"]["per_seed"]]), ENVMODEL_TARGET), "",
+        *(md_table(["transitions", "model", "mean next state", "copy of current state", "model / min(baselines)",
+                    "target <= %g" % ENVMODEL_TARGET, "n"], "lrrrrlr", env) if env else
+          ["not run (no validation in envmodel/log.jsonl)."]),
         "", "## NumPy inference (infer_numpy.py) of the RPA best checkpoint", "", {
             "equal": "NumPy metrics equal PyTorch (every metric within %g on %s)." % (NUMPY_TOL, " and ".join(SPLITS)),
             "differ": "**FAIL: NumPy metrics or trajectories differ from PyTorch's** (results.json, numpy_check).",
             "not run": "not run (no eval/numpy_rpa_best_*.metrics.json)."}.get(nc["status"], nc["status"]),
-        "", "## Wall time", "", "train.sh: %s." % ("not measured" if wall is None else "%d s" % wall), "", *wall_t,
-        "", "## Plots", ""]
-    for name, what in (("envmodel_loss.png", "Environment model losses (the paper's Figure 3)"),
-                       ("val_sr.png", "Validation SR over iterations"),
-                       ("episode.png", "One val_unseen episode of the RPA model (the paper's Figure 5)")):
+        "", "## Wall time", "", "train.sh: %s." % ("not measured" if wall is None else "%d s" % wall), "",
+        *md_table(["stage", "iterations", "wall"], "lrr", stages), "", "## Plots", ""]
+    for name, what in PLOTS.items():
         lines += ["- %s, `%s`: %s" % (what, name, res["plots"][name])]
         if name == "episode.png" and ep:
             lines += ["  %s%s: %s (scan %s), NE %.2f m, %s." % (ep["why"], " (seed %s)" % res["seeds_of_runs"][0] * (
@@ -671,7 +430,7 @@ def main(argv=None):
     p.add_argument("--strict", action="store_true", help="exit 2 when a cell of ours has no measurement")
     args = p.parse_args(argv)
     try:  # everything is read, checked and drawn before the first file is written
-        runs, out = read_runs(args.runs, args.out)
+        runs, out = read_runs(args.runs, args.out, ("results.md", "results.json", *PLOTS))
         res = collect(runs, args.wall, args.commit, "python report.py " + shlex.join(argv))
         pngs, episode = figures(runs, res["val_max"], args.data_dir)
         res.update(out_dir=os.path.abspath(out), plots={k: status for k, (status, _) in pngs.items()}, episode=episode)
