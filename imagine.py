@@ -172,6 +172,22 @@ def imagination(agent, env, batch_size, device):
     return {k: v[order] for k, v in rec.items()}, results
 
 
+def pearson(x, y):
+    """The Pearson correlation of x and y, None where either is constant."""
+    return float(np.corrcoef(x, y)[0, 1]) if x.std() > 0 and y.std() > 0 else None
+
+
+def forward_first_step(rec):
+    """The first imagined step of the rollout that starts with forward, split by whether forward is available:
+    the number of decisions, the mean imagined and true rewards and their correlation."""
+    out = {}
+    for name, m in (("forward available", rec["can_forward"]), ("forward not available", ~rec["can_forward"])):
+        r_im, r_tr = rec["r_imagined"][m, E.FORWARD, 0], rec["r_true"][m, E.FORWARD, 0]  # (n,)
+        out[name] = {"n": int(m.sum()), "r_imagined_mean": float(r_im.mean()) if m.any() else None,
+                     "r_true_mean": float(r_tr.mean()) if m.any() else None, "reward_pearson": pearson(r_im, r_tr)}
+    return out
+
+
 def per_depth(rec):
     """Over all decisions and rollouts, per depth d = 1..M: the Pearson correlation of r' with r (None where
     either is constant), the mean squared reward error, the mean next-state errors of the model and of
@@ -179,9 +195,7 @@ def per_depth(rec):
     out = []
     for d in range(rec["r_true"].shape[2]):
         r_im, r_tr = rec["r_imagined"][:, :, d].ravel(), rec["r_true"][:, :, d].ravel()  # (N J,)
-        defined = r_im.std() > 0 and r_tr.std() > 0
-        out.append({"depth": d + 1, "n": len(r_tr),
-                    "reward_pearson": float(np.corrcoef(r_im, r_tr)[0, 1]) if defined else None,
+        out.append({"depth": d + 1, "n": len(r_tr), "reward_pearson": pearson(r_im, r_tr),
                     "reward_mse": float(((r_im - r_tr) ** 2).mean()),
                     "state_error": float(rec["state_error"][:, :, d].mean()),
                     "copy_state_error": float(rec["copy_error"][:, :, d].mean())})
@@ -290,7 +304,8 @@ def main(argv=None):
         depths, learned_m = per_depth(rec), E.score(world, episodes, results)[0]
         oracle_m = E.score(world, episodes, oracle_results)[0]
         res = {"checkpoint": args.ckpt, "split": args.split, "episodes": len(episodes), "decisions": len(rec["step"]),
-               "J": cfg.J, "M": cfg.depth, "per_depth": depths, "learned": learned_m,
+               "J": cfg.J, "M": cfg.depth, "per_depth": depths, "forward_first_step": forward_first_step(rec),
+               "learned": learned_m,
                "oracle_dynamics": dict(oracle_m, label=ORACLE_LABEL), "decision": one_decision(rec, k, episodes)}
         png = picture(res["decision"], depths, learned_m["SR"], oracle_m["SR"])
         U.atomic_save(outs[0], lambda f: f.write(png))

@@ -222,6 +222,23 @@ def test_per_depth_figures_by_hand():
     assert [r["reward_pearson"] for r in imagine.per_depth(flat)] == [None, None]
 
 
+def test_forward_first_step_by_hand():
+    """The rollout that starts with forward (j = 4), depth 1, split by forward's availability: three decisions
+    with forward available (imagined 2, 2, 2 against true 1, -1, 3: means 2 and 1, no correlation, r' being
+    constant) and one without (imagined 0.5, true 0). Planted bugs caught: another rollout than forward's; the
+    split inverted; depth 2 read."""
+    N, J, M = 4, 5, 2
+    r_im, r_tr = np.full((N, J, M), 9.0), np.full((N, J, M), -9.0)  # other rollouts and depth 2: never read
+    r_im[:, 4, 0], r_tr[:, 4, 0] = [2.0, 2.0, 2.0, 0.5], [1.0, -1.0, 3.0, 0.0]
+    rec = {"r_imagined": r_im, "r_true": r_tr, "can_forward": np.array([True, True, True, False])}
+    out = imagine.forward_first_step(rec)
+    assert out["forward available"] == {"n": 3, "r_imagined_mean": 2.0, "r_true_mean": 1.0, "reward_pearson": None}
+    assert out["forward not available"] == {"n": 1, "r_imagined_mean": 0.5, "r_true_mean": 0.0,
+                                            "reward_pearson": None}
+    r_im[:, 4, 0] = [1.0, 0.0, 2.0, 0.5]  # now r' = r / 2 + 0.5 where forward is available
+    assert imagine.forward_first_step(rec)["forward available"]["reward_pearson"] == pytest.approx(1.0)
+
+
 def save_agent(path, agent, vocab, world, phase="rpa"):
     R.save_checkpoint(path, phase=phase, model=agent.state_dict(), config=dataclasses.asdict(agent.cfg), iteration=0,
                       vocab=vocab, feature_dim=world.feature_dim, notes={})
