@@ -177,3 +177,13 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(saved)
+
+
+@pytest.fixture(scope="module")
+def synth(tmp_path_factory):
+    """The synthetic data, loaded as rpa.py loads it: (data_dir, world, episodes, vocab)."""
+    import rpa
+    import runs
+    d = write_synthetic(tmp_path_factory.mktemp("r2r"))
+    world, eps, vocab = runs.load_splits(rpa.make_config("smoke", data_dir=d), ["train", "val_seen", "val_unseen"])
+    return d, world, eps, vocab

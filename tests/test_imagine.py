@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 import torch
 
-import conftest
 import env_r2r as E
 import imagine
 import rpa
@@ -18,14 +17,6 @@ import runs as R
 
 CPU = torch.device("cpu")
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
-
-@pytest.fixture(scope="module")
-def synth(tmp_path_factory):
-    """The synthetic data of conftest.py, loaded as rpa.py loads it: (data_dir, world, episodes, vocab)."""
-    d = conftest.write_synthetic(tmp_path_factory.mktemp("r2r"))
-    world, eps, vocab = R.load_splits(rpa.make_config("smoke", data_dir=d), ["train", "val_seen", "val_unseen"])
-    return d, world, eps, vocab
 
 
 def spread_agent(vocab, cfg, feature_dim, seed=0, tau_scale=1.0):

@@ -34,14 +34,6 @@ L4, L2, L1 = math.log(0.4), math.log(0.2), math.log(0.1)  # log-probabilities of
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-@pytest.fixture(scope="module")
-def synth(tmp_path_factory):
-    """The synthetic data of conftest.py, loaded as rpa.py loads it: (data_dir, world, episodes, vocab)."""
-    d = conftest.write_synthetic(tmp_path_factory.mktemp("r2r"))
-    world, eps, vocab = R.load_splits(rpa.make_config("smoke", data_dir=d), ["train", "val_seen", "val_unseen"])
-    return d, world, eps, vocab
-
-
 def smoke(d, **kw):
     return rpa.make_config("smoke", data_dir=d, **kw)
 
