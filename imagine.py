@@ -151,7 +151,7 @@ def imagination(agent, env, batch_size, device):
     cols = collections.defaultdict(list)
 
     def act(words, mask, s, a_prev, h, cell, g=None):
-        logits, h1, c1 = rpa.Agent.act(agent, words, mask, s, a_prev, h, cell, g)  # (B, A): the decision
+        logits, h1, c1, feat = rpa.Agent.act(agent, words, mask, s, a_prev, h, cell, g)  # (B, A): the decision
         blind = rpa.Agent.act(zeros, words, mask, s, a_prev, h, cell, g)[0]  # (B, A) with tau' = 0
         s_im, r_im, a_im = agent.lookahead.imagine(agent.policy, words, mask, s, h1, c1, g)  # (B, J, M, F), ...
         a_im = a_im.cpu().numpy()
@@ -162,7 +162,7 @@ def imagination(agent, env, batch_size, device):
                    p_tau=probabilities(logits, fwd), p_zeros=probabilities(blind, fwd))
         for k, v in row.items():
             cols[k].append(v[~env.ended])
-        return logits, h1, c1
+        return logits, h1, c1, feat
 
     watched = copy.copy(agent)  # the same modules, its act recording
     watched.act = act

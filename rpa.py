@@ -318,8 +318,8 @@ class Agent(nn.Module):
     Figure 2(a): the look-ahead module (model-based path) and the action predictor (Sec. 3.4, Appendix B)
     over [tau'_1 .. tau'_J, h_t, c_t].
 
-    act(words, mask, s, a_prev, h, cell, g) is one decision: the action logits (B, A) and the policy's new
-    state; g is the environment model's goal encoding (env_language) or None.
+    act(words, mask, s, a_prev, h, cell, g) is one decision: the action logits (B, A), the policy's new
+    state and its feature [h_t; c_t]; g is the environment model's goal encoding (env_language) or None.
     """
 
     def __init__(self, vocab_size, feature_dim, cfg, rpa=False):
@@ -336,11 +336,11 @@ class Agent(nn.Module):
                 nn.init.zeros_(self.predictor.fc3.bias)
 
     def act(self, words, mask, s, a_prev, h, cell, g=None):
-        """s (B, F), a_prev (B,), h and cell (B, H), g (B, H) or None -> logits (B, A), h, cell."""
+        """s (B, F), a_prev (B,), h and cell (B, H), g (B, H) or None -> logits (B, A), h, cell, feat (B, 2H)."""
         feat, h, cell = self.policy.step(words, mask, s[:, None], a_prev[:, None], h[:, None], cell[:, None])
         feat, h, cell = self.drop(feat[:, 0]), h[:, 0], cell[:, 0]  # (B, 2H), (B, H), (B, H)
         if not self.rpa:
-            return self.policy.head(feat), h, cell  # the model-free agent
+            return self.policy.head(feat), h, cell, feat  # the model-free agent
         if self.cfg.imagination == "zeros":  # the control without imagination: tau' = 0, all else as RPA
             tau = feat.new_zeros(len(s), self.cfg.J * self.cfg.traj_hidden)  # (B, J traj_hidden)
         else:
@@ -348,7 +348,7 @@ class Agent(nn.Module):
         logits = self.predictor(torch.cat([tau, feat], -1))  # (B, A) the action predictor
         if self.cfg.predictor_residual:
             logits = logits + self.policy.head(feat)
-        return logits, h, cell
+        return logits, h, cell, feat
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -400,13 +400,19 @@ def losses(cfg, roll, iteration, rl):
     over the steps is the original R2R code's normalisation; it sets how strongly Adam's coupled L2 decay
     pulls against the data (a mean over all steps would make the decay ten to twenty times stronger).
     The baseline b_t (our deviation, for variance) is the mean return of the batch's running episodes at
-    step t.
+    step t. With the stand-alone predictor (predictor_residual false) no term reaches the model-free head,
+    which the look-ahead policy acts by: roll["head"] then holds its logits over the detached feature, and
+    their -J_sl is added, so that the head follows the LSTM beneath it (our deviation 10).
     """
     active = roll["active"]  # (T, B)
     n_t = active.sum(1).clamp(min=1)  # (T,) running episodes per step
+
+    def neg_j_sl(logp):  # (T, B, A) log-probabilities -> -J_sl
+        log_pi_h = logp.gather(-1, roll["teacher"][..., None])[..., 0]  # (T, B) log pi(a_h)
+        return -((log_pi_h * active).sum(1) / n_t).sum()
+
     logp = torch.log_softmax(roll["logits"], -1)  # (T, B, A)
-    log_pi_h = logp.gather(-1, roll["teacher"][..., None])[..., 0]  # (T, B) log pi(a_h)
-    xe = -((log_pi_h * active).sum(1) / n_t).sum()  # -J_sl
+    xe = neg_j_sl(logp)
     if not rl:
         return xe, {"xe": xe.item()}
     R = returns(cfg, roll["dist"], active)  # (T, B) R(s_t, a_t) of Eq. 11, or another reward of Table 2
@@ -414,8 +420,12 @@ def losses(cfg, roll, iteration, rl):
     log_pi_a = logp.gather(-1, roll["actions"][..., None])[..., 0]  # (T, B) log pi(a_t)
     pg = -((log_pi_a * (R - b) * active).sum(1) / n_t).sum()  # -J_rl
     w = w_sl(cfg, iteration)
-    return w * xe + (1 - w) * pg, {"xe": xe.item(), "rl": pg.item(), "w_sl": w,
-                                   "reward": (R[0] * active[0]).sum().item() / max(active[0].sum().item(), 1)}
+    loss, terms = w * xe + (1 - w) * pg, {"xe": xe.item(), "rl": pg.item(), "w_sl": w,
+                                          "reward": (R[0] * active[0]).sum().item() / max(active[0].sum().item(), 1)}
+    if "head" in roll:  # the look-ahead policy's head, trained on its own (deviation 10)
+        xe_head = neg_j_sl(torch.log_softmax(roll["head"], -1))
+        loss, terms["xe_head"] = loss + xe_head, xe_head.item()
+    return loss, terms
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -439,12 +449,16 @@ def rollout(model, env, obs, mode, device):
     h = cell = torch.zeros(B, model.cfg.hidden, device=device)  # (B, H)
     a_prev = torch.full((B,), START, dtype=torch.long, device=device)  # (B,)
     out = {k: [] for k in ("logits", "actions", "teacher", "active", "dist")}
+    if model.rpa and not model.cfg.predictor_residual:
+        out["head"] = []  # the look-ahead policy's own logits, for its head's loss (losses, deviation 10)
     for t in range(model.cfg.max_steps):
         if obs["ended"].all():
             break
-        logits, h, cell = model.act(words, mask, tensor(obs["feature"]), a_prev, h, cell, g)  # (B, A)
+        logits, h, cell, feat = model.act(words, mask, tensor(obs["feature"]), a_prev, h, cell, g)  # (B, A)
         no_fwd = tensor(~obs["can_forward"], torch.bool)[:, None] & (torch.arange(A, device=device) == E.FORWARD)
         logits = logits.masked_fill(no_fwd, -1e9)  # (B, A) forward is masked where it is not available
+        if "head" in out:
+            out["head"].append(model.policy.head(feat.detach()).masked_fill(no_fwd, -1e9))  # (B, A)
         teacher, ended = tensor(obs["teacher"], torch.long), tensor(obs["ended"], torch.bool)  # (B,), (B,)
         if mode == "teacher":
             a = teacher

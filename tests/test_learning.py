@@ -508,7 +508,8 @@ def test_rpa_training_trains_predictor_and_trajectory_encoder_not_the_environmen
     runs in eval mode (no dropout) at every call although the smoke preset gives it dropout 0.5.
     Planted bugs caught: the predictor (or the trajectory encoder) left out of the optimizer; the
     environment model in the optimizer or learning; its dropout left on during RPA (Agent.train not
-    keeping it in eval mode)."""
+    keeping it in eval mode); without residual, the head's own term left out of the loss (the head, which the
+    look-ahead policy acts by, stays as --init gave it)."""
     d, world, eps, vocab = synth
     cfg = smoke(d, iters=3, batch_size=4, val_every=100, val_max=4, ckpt_every=100, predictor_residual=residual)
     assert cfg.env_dropout > 0
@@ -542,8 +543,8 @@ def test_rpa_training_trains_predictor_and_trajectory_encoder_not_the_environmen
     for k, v in init.items():
         if k.startswith("lookahead.env_model."):
             assert torch.equal(after[k], v), k
-        elif k.startswith(("predictor.", "lookahead.traj_encoder.", "policy.lstm.")) or (residual and k == "policy.head.fc2.weight"):
-            assert not torch.equal(after[k], v), k  # every tensor of them learned
+        elif k.startswith(("predictor.", "lookahead.traj_encoder.", "policy.lstm.")) or k == "policy.head.fc2.weight":
+            assert not torch.equal(after[k], v), k  # every tensor of them learned; the head by its own term without residual
     np.testing.assert_array_equal(after["lookahead.env_model.proj.weight"].numpy(), em.proj.weight.detach().numpy())
 
 
@@ -566,10 +567,42 @@ def test_the_rl_term_of_rpa_reaches_the_action_predictor_and_the_trajectory_enco
     b = (R * active).sum(1, keepdim=True) / n[:, None]  # (T, 1)
     hand = -sum(((logp[t].gather(-1, roll["actions"][t][:, None])[:, 0] * (R[t] - b[t]) * active[t]).sum() / n[t])
                 for t in range(len(active)))
-    assert terms["rl"] == pytest.approx(hand.item(), rel=1e-5) and loss.item() == pytest.approx(hand.item(), rel=1e-5)
+    assert terms["rl"] == pytest.approx(hand.item(), rel=1e-5)
+    assert loss.item() == pytest.approx(hand.item() + terms["xe_head"], rel=1e-5)  # and the head's own term
     loss.backward()
     for part in (model.predictor, model.lookahead.traj_encoder):
         assert sum(p.grad.abs().sum() for p in part.parameters()) > 0
+
+
+@pytest.mark.parametrize("residual", [False, True])
+def test_the_look_ahead_policy_s_head_learns_by_its_own_term_and_it_alone(residual, synth):
+    """With the stand-alone predictor the model-free head is the look-ahead policy's only: its term, -J_sl of
+    its logits over the detached feature (deviation 10), gives the head the gradient of that term alone, and
+    every other parameter the gradient it gets without the term. With the residual predictor the head is in
+    the decision's logits already, and there is no such term. Planted bugs caught: the feature not detached
+    (the LSTM's gradient changes); the term's logits taken from the decision (the head's gradient differs)."""
+    d, world, eps, vocab = synth
+    cfg = smoke(d, max_steps=10, predictor_residual=residual)
+    model = agent(vocab, cfg, rpa_=True).train()
+    env = E.R2RBatch(world, eps["train"], 8, seed=0, max_steps=cfg.max_steps)
+    torch.manual_seed(3)
+    roll = rpa.rollout(model, env, env.reset(), "sample", CPU)
+    assert ("head" in roll) == (not residual)
+    if residual:
+        return
+
+    def grads(loss):
+        model.zero_grad()
+        loss.backward(retain_graph=True)
+        return {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+
+    with_term = grads(rpa.losses(cfg, roll, 5, rl=True)[0])
+    without = grads(rpa.losses(cfg, {k: v for k, v in roll.items() if k != "head"}, 5, rl=True)[0])
+    alone = grads(rpa.losses(cfg, {**roll, "logits": roll["head"]}, 0, rl=False)[0])  # -J_sl of the head's logits
+    assert not any(n.startswith("policy.head.") for n in without)  # nothing else reaches the head
+    assert set(alone) == {n for n in with_term if n.startswith("policy.head.")}
+    for n, g in with_term.items():
+        torch.testing.assert_close(g, alone[n] if n.startswith("policy.head.") else without[n], rtol=1e-5, atol=1e-7)
 
 
 def test_the_control_without_imagination_feeds_zeros_as_tau_and_trains_what_rpa_trains(synth):
