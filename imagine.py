@@ -110,6 +110,17 @@ def with_oracle(agent):
 # Greedy decisions, recorded
 
 
+def with_envmodel(ckpt, em):
+    """The RPA checkpoint ckpt with the environment model of the envmodel checkpoint em in place of its own:
+    its weights and the config fields that build it (env_*, p_human). An analysis of that environment model on
+    the agent's decisions: the action predictor learned on its own model's imagination, so the agent's SR
+    with another model is not a result."""
+    model = {k: v for k, v in ckpt["model"].items() if not k.startswith("lookahead.env_model.")}
+    model.update({"lookahead.env_model." + k: v for k, v in em["model"].items()})
+    fields = {k: v for k, v in em["config"].items() if k.startswith("env_") or k == "p_human"}
+    return dict(ckpt, model=model, config=dict(ckpt["config"], **fields))
+
+
 def greedy(model, env, batch_size, device, what):
     """rpa.evaluate's greedy decoding over env's episodes, on an env that the caller holds (the oracle and the
     recording read its state): the results list."""
@@ -269,12 +280,17 @@ def main(argv=None):
     p.add_argument("--out-dir", required=True, help="write imagination.png and imagination.json here")
     p.add_argument("--decision", type=U.bounded(int, 0), help="the decision to picture, numbered in the order "
                    "(episode, step) from 0 (default: the first where forward is available)")
+    p.add_argument("--envmodel", help="analyse this environment model checkpoint (rpa.py train --phase envmodel) "
+                   "in the agent's look-ahead instead of its own; the learned row's SR is then not a result")
     p.add_argument("--batch", type=U.bounded(int, 1), default=100)
     p.add_argument("--data-dir", default="")
     p.add_argument("--device", default="auto")
     args = p.parse_args(argv)
     try:
         ckpt = R.load_checkpoint(args.ckpt, rpa.Config, ("rpa",))
+        if args.envmodel:
+            em = R.load_checkpoint(args.envmodel, rpa.Config, ("envmodel",), ckpt["vocab"], ckpt["feature_dim"])
+            ckpt = with_envmodel(ckpt, em)
         cfg = R.config_from(ckpt, rpa.Config, args.ckpt)
         if cfg.imagination == "zeros":
             raise U.DataError("%s was trained with --imagination zeros: its look-ahead never runs, so nothing "
@@ -284,7 +300,7 @@ def main(argv=None):
         outs = [os.path.join(args.out_dir, "imagination." + ext) for ext in ("png", "json")]
         data_dir = E.resolve_data_dir(args.data_dir or None)
         for out in outs:
-            U.check_output(out, [args.ckpt, *E.inputs_of(data_dir, [cfg.features])])
+            U.check_output(out, [args.ckpt, args.envmodel or args.ckpt, *E.inputs_of(data_dir, [cfg.features])])
         world, eps, _ = R.load_splits(cfg, [args.split], ckpt["vocab"], log=U.progress)
         if world.feature_dim != ckpt["feature_dim"]:
             raise U.DataError("%s has feature dimension %d; %s gives %d"
@@ -303,7 +319,7 @@ def main(argv=None):
                                                                                 len(rec["step"]) - 1))
         depths, learned_m = per_depth(rec), E.score(world, episodes, results)[0]
         oracle_m = E.score(world, episodes, oracle_results)[0]
-        res = {"checkpoint": args.ckpt, "split": args.split, "episodes": len(episodes), "decisions": len(rec["step"]),
+        res = {"checkpoint": args.ckpt, "envmodel": args.envmodel, "split": args.split, "episodes": len(episodes), "decisions": len(rec["step"]),
                "J": cfg.J, "M": cfg.depth, "per_depth": depths, "forward_first_step": forward_first_step(rec),
                "learned": learned_m,
                "oracle_dynamics": dict(oracle_m, label=ORACLE_LABEL), "decision": one_decision(rec, k, episodes)}
@@ -316,7 +332,8 @@ def main(argv=None):
             print("| %d | %s | %.4f | %.4f | %.4f |" % (row["depth"], r, row["reward_mse"], row["state_error"],
                                                          row["copy_state_error"]))
         print("\n| %s | SR | SPL | NE |\n|---|---:|---:|---:|" % args.split)
-        for name, m in (("learned look-ahead", learned_m), (ORACLE_LABEL, oracle_m)):
+        learned = "learned look-ahead" + (" with --envmodel (not a result)" if args.envmodel else "")
+        for name, m in ((learned, learned_m), (ORACLE_LABEL, oracle_m)):
             print("| %s | %.3f | %.3f | %.2f |" % (name, m["SR"], m["SPL"], m["NE"]))
         print("\nwrote %s and %s" % tuple(outs))
         sys.stdout.flush()  # here, not at exit: a reader that has gone (| head) is answered by cli_exit

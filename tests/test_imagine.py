@@ -278,3 +278,33 @@ def test_command_line_writes_the_picture_and_the_figures_and_refuses_what_it_can
     with pytest.raises(SystemExit) as ex:
         imagine.main(["--help"])
     assert ex.value.code == 0 and "oracle dynamics" in capsys.readouterr().out
+
+
+def test_envmodel_swaps_in_another_environment_model_and_keeps_the_rest(synth, tmp_path, capsys):
+    """imagine.py --envmodel: the agent analysed holds the given environment model's weights (a language one in a
+    language-free RPA, its config fields with it) and every other weight of the RPA checkpoint; the JSON names
+    it; an xe checkpoint as --envmodel is refused in one line, exit 2. Planted bugs caught: the config fields
+    not copied (the language model's weights do not load); the old environment model's weights kept."""
+    d, world, eps, vocab = synth
+    cfg = rpa.make_config("smoke", data_dir=d)
+    agent = spread_agent(vocab, cfg, world.feature_dim, seed=2)
+    ckpt_path, em_path, out = str(tmp_path / "rpa.pt"), str(tmp_path / "em.pt"), str(tmp_path / "out")
+    save_agent(ckpt_path, agent, vocab, world)
+    torch.manual_seed(5)
+    lang = dataclasses.replace(cfg, env_language=True, p_human=0.5)
+    em = rpa.EnvironmentModel(world.feature_dim, lang, len(vocab))
+    R.save_checkpoint(em_path, phase="envmodel", model=em.state_dict(), config=dataclasses.asdict(lang),
+                      iteration=0, vocab=vocab, feature_dim=world.feature_dim, notes={})
+    ckpt = R.load_checkpoint(ckpt_path, rpa.Config, ("rpa",))
+    swapped = rpa.agent_from_checkpoint(imagine.with_envmodel(ckpt, R.load_checkpoint(em_path, rpa.Config)))
+    assert swapped.cfg.env_language and swapped.cfg.p_human == 0.5 and swapped.cfg.hidden == cfg.hidden
+    for k, v in swapped.state_dict().items():
+        want = em.state_dict()[k[len("lookahead.env_model."):]] if k.startswith("lookahead.env_model.") \
+            else agent.state_dict()[k]
+        assert torch.equal(v, want), k
+    assert imagine.main([ckpt_path, "--envmodel", em_path, "--data-dir", d, "--out-dir", out]) == 0
+    assert "with --envmodel (not a result)" in capsys.readouterr().out
+    with open(os.path.join(out, "imagination.json")) as f:
+        assert json.load(f)["envmodel"] == em_path
+    assert imagine.main([ckpt_path, "--envmodel", ckpt_path, "--data-dir", d, "--out-dir", out]) == 2
+    assert "expected envmodel" in capsys.readouterr().err.strip().splitlines()[-1]
