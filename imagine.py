@@ -184,8 +184,8 @@ def imagination(agent, env, batch_size, device):
 
 
 def pearson(x, y):
-    """The Pearson correlation of x and y, None where either is constant."""
-    return float(np.corrcoef(x, y)[0, 1]) if x.std() > 0 and y.std() > 0 else None
+    """The Pearson correlation of x and y, None where either is constant or there are fewer than two."""
+    return float(np.corrcoef(x, y)[0, 1]) if len(x) > 1 and x.std() > 0 and y.std() > 0 else None
 
 
 def forward_first_step(rec):

@@ -5,6 +5,7 @@ import copy
 import dataclasses
 import json
 import os
+import warnings
 
 import numpy as np
 import pytest
@@ -217,7 +218,7 @@ def test_forward_first_step_by_hand():
     """The rollout that starts with forward (j = 4), depth 1, split by forward's availability: three decisions
     with forward available (imagined 2, 2, 2 against true 1, -1, 3: means 2 and 1, no correlation, r' being
     constant) and one without (imagined 0.5, true 0). Planted bugs caught: another rollout than forward's; the
-    split inverted; depth 2 read."""
+    split inverted; depth 2 read; the correlation of an empty row computed (numpy warns)."""
     N, J, M = 4, 5, 2
     r_im, r_tr = np.full((N, J, M), 9.0), np.full((N, J, M), -9.0)  # other rollouts and depth 2: never read
     r_im[:, 4, 0], r_tr[:, 4, 0] = [2.0, 2.0, 2.0, 0.5], [1.0, -1.0, 3.0, 0.0]
@@ -228,6 +229,11 @@ def test_forward_first_step_by_hand():
                                             "reward_pearson": None}
     r_im[:, 4, 0] = [1.0, 0.0, 2.0, 0.5]  # now r' = r / 2 + 0.5 where forward is available
     assert imagine.forward_first_step(rec)["forward available"]["reward_pearson"] == pytest.approx(1.0)
+    rec["can_forward"][:] = True  # no decision without forward: its row is empty, with no numpy warning
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert imagine.forward_first_step(rec)["forward not available"] == {
+            "n": 0, "r_imagined_mean": None, "r_true_mean": None, "reward_pearson": None}
 
 
 def save_agent(path, agent, vocab, world, phase="rpa"):
