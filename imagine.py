@@ -300,7 +300,7 @@ def main(argv=None):
         outs = [os.path.join(args.out_dir, "imagination." + ext) for ext in ("png", "json")]
         data_dir = E.resolve_data_dir(args.data_dir or None)
         for out in outs:
-            U.check_output(out, [args.ckpt, args.envmodel or args.ckpt, *E.inputs_of(data_dir, [cfg.features])])
+            U.check_output(out, [p for p in (args.ckpt, args.envmodel) if p] + E.inputs_of(data_dir, [cfg.features]))
         world, eps, _ = R.load_splits(cfg, [args.split], ckpt["vocab"], log=U.progress)
         if world.feature_dim != ckpt["feature_dim"]:
             raise U.DataError("%s has feature dimension %d; %s gives %d"
@@ -319,9 +319,9 @@ def main(argv=None):
                                                                                 len(rec["step"]) - 1))
         depths, learned_m = per_depth(rec), E.score(world, episodes, results)[0]
         oracle_m = E.score(world, episodes, oracle_results)[0]
-        res = {"checkpoint": args.ckpt, "envmodel": args.envmodel, "split": args.split, "episodes": len(episodes), "decisions": len(rec["step"]),
-               "J": cfg.J, "M": cfg.depth, "per_depth": depths, "forward_first_step": forward_first_step(rec),
-               "learned": learned_m,
+        res = {"checkpoint": args.ckpt, "envmodel": args.envmodel, "split": args.split, "episodes": len(episodes),
+               "decisions": len(rec["step"]), "J": cfg.J, "M": cfg.depth, "per_depth": depths,
+               "forward_first_step": forward_first_step(rec), "learned": learned_m,
                "oracle_dynamics": dict(oracle_m, label=ORACLE_LABEL), "decision": one_decision(rec, k, episodes)}
         png = picture(res["decision"], depths, learned_m["SR"], oracle_m["SR"])
         U.atomic_save(outs[0], lambda f: f.write(png))
