@@ -3,6 +3,8 @@ with its source file), envmodel_loss.png (Figure 3), val_sr.png and episode.png 
 
     python report.py runs/cpu-geometry-s0 [--wall 3600] [--strict]        # one run: writes into its directory
     python report.py runs/cpu-geometry-s0 runs/cpu-geometry-s1 [--out runs/cpu-geometry]   # seeds: mean ± sd
+    python report.py runs/cpu-geometry-s1 --record results/cpu-geometry-s1   # a record to keep in git, then
+    python report.py results/cpu-geometry-s0 results/cpu-geometry-s1         # the report from the records
 
 Reads only what the pipeline measured; a missing file is "not run". Exit 0; 1 when infer_numpy.py does not
 reproduce the PyTorch metrics of RPA; 2 on bad input (one line, nothing written) or, with --strict, an empty cell.
@@ -23,7 +25,7 @@ import numpy as np
 import env_r2r as E
 import util as U
 from run_files import (ABLATION_RUNS, ACTION_KINDS, BASELINES, FILES, NUMPY_TOL, POLICY_RUNS, SPLITS, STAGES,
-                       TABLE1_RUNS, get, number, read, read_runs)
+                       TABLE1_RUNS, get, number, read, read_runs, write_record)
 
 matplotlib.use("Agg")  # no display needed
 import matplotlib.pyplot as plt  # noqa: E402
@@ -428,8 +430,17 @@ def main(argv=None):
     p.add_argument("--commit", help="the commit to name (default: git describe --always --dirty)")
     p.add_argument("--data-dir", help="R2R data for the episode plot (default: $R2R_DATA, else ./data/r2r)")
     p.add_argument("--strict", action="store_true", help="exit 2 when a cell of ours has no measurement")
+    p.add_argument("--record", metavar="DIR", help="write no report: copy the one run's metrics, logs and done.json "
+                   "files into the new folder DIR with record.json (its checkpoints' configs, the NumPy check, the "
+                   "actions read from its trajectories), a record small enough for git that report.py reads as a run")
     args = p.parse_args(argv)
-    try:  # everything is read, checked and drawn before the first file is written
+    if args.record and len(args.runs) > 1:
+        p.error("--record: name one run directory")
+    try:
+        if args.record:
+            write_record(args.runs[0], args.record)
+            print(json.dumps({"record": args.record}))
+            return 0  # everything is read, checked and drawn before the first file is written
         runs, out = read_runs(args.runs, args.out, ("results.md", "results.json", *PLOTS))
         res = collect(runs, args.wall, args.commit, "python report.py " + shlex.join(argv))
         pngs, episode = figures(runs, res["val_max"], args.data_dir)

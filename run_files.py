@@ -6,6 +6,8 @@ import glob
 import json
 import os
 import re
+import shutil
+import tempfile
 
 import numpy as np
 
@@ -27,6 +29,10 @@ NUMPY_TOL = 1e-9  # infer_numpy.py against PyTorch: each metric and pose within 
 RUN_NAME = re.compile(r"^(?P<preset>[^-]+)-(?P<features>.+)-s(?P<seed>\d+)$")  # train.sh: <preset>-<features>-s<seed>
 RUN_FIELDS = {"features", "data_dir", "seed", "device", "feedback", "reward", "iters", "predictor_residual",
               "imagination"}  # config fields that train.sh sets per run: the seeds of one preset may differ in them
+RECORD = "record.json"  # a record's stand-in for the large files it leaves out (write_record, read_large)
+LARGE = {"checkpoints", "numpy_check", "episodes", "diagnostics"}  # its keys
+KEPT = re.compile(  # the files of a run that its record copies: each stage's log, done.json and metrics, the baselines
+    r"^(baseline_\w+\.json|[\w.-]+/(done\.json|log\.jsonl|wall_s|[\w.-]+\.metrics\.json|log\w*\.txt))$")
 NO_OP = "no-op"  # a pose that does not change in mid-episode: camera up at the top or down at the bottom
 ACTION_KINDS = E.ACTIONS + (NO_OP,)
 MOVES = {(1, 0): "right", (-1, 0): "left", (0, 1): "up", (0, -1): "down"}  # (heading, elevation) in steps
@@ -103,8 +109,10 @@ def mse_entry(p, model="model"):
     return dict(e, ratio=None if e["model"] is None or exact else e["model"] / min(base))
 
 
-def read_run(run):
-    """What one run directory measured; its preset, features and seed from its checkpoints, else from its name."""
+def read_large(run, cells):
+    """What the report reads from a run's large files, which a record (write_record) leaves out: each checkpoint's
+    config and iteration; infer_numpy.py against PyTorch on the RPA model's trajectories; the instructions of each
+    split; and each policy's actions, read from the trajectories of its last checkpoint ("name split": stats)."""
     import torch
     ckpts = {}
     for p in sorted(glob.glob(os.path.join(run, "*", "best.pt")) + glob.glob(os.path.join(run, "*", "last.pt"))):
@@ -113,25 +121,6 @@ def read_run(run):
             ckpts[os.path.relpath(p, run)] = {"config": dict(ckpt["config"]), "iteration": ckpt["iteration"]}
         except Exception:  # a killed run's half-written checkpoint: report the rest
             pass
-    configs = [c["config"] for c in ckpts.values()]
-    main = get(ckpts, "rpa/best.pt", "config") or (configs[0] if configs else {})
-    name, seeds = RUN_NAME.match(os.path.basename(os.path.abspath(run))), sorted({c.get("seed") for c in configs})
-    preset = (name and name["preset"]) or "unknown (no checkpoint)"
-    if main:
-        import rpa
-        preset = next((p for p in rpa.PRESETS if all(main.get(k) == v for k, v in rpa.dataclasses.asdict(
-            rpa.make_config(p)).items() if k not in RUN_FIELDS)), "custom (no preset of rpa.py matches its config)")
-    cells = {(n, w, s): read(os.path.join(run, f % s), "metrics")  # (run, checkpoint, split): its metrics
-             for n, files in FILES.items() for w, f in files.items() for s in SPLITS}
-    stages = {}  # wall seconds (done.json, summed over resumes) and iterations (log.jsonl) of each training stage
-    for n in STAGES:
-        path, log = os.path.join(run, n, "done.json"), U.read_log(os.path.join(run, n, "log.jsonl"))
-        done = read(path)
-        seconds = get(done, "seconds")
-        if done is not None and not (isinstance(done, dict) and (seconds is None or U.is_number(seconds))):
-            raise U.DataError("%s is not a stage's done.json (an object whose seconds is a number)" % path)
-        if done is not None or log:
-            stages[n] = {"seconds": seconds, "iterations": log[-1]["iteration"] if log else 0, "done": done is not None}
     splits = {}  # infer_numpy.py against PyTorch on the RPA best checkpoint: metrics within NUMPY_TOL, trajectories
     for s in SPLITS:
         stem = os.path.join(run, "eval", "%srpa_best_" + s)
@@ -152,13 +141,6 @@ def read_run(run):
     ok = all(isinstance(v, dict) and not v["differ"] and v["trajectories"] != "differ" for v in splits.values())
     numpy = {"status": "not run" if all(v == "not run" for v in splits.values()) else "equal" if ok else "differ",
              "splits": splits}
-    envmodel = None  # the environment model at its last validation on val_unseen, overall and per action
-    rows = [r for r in U.read_log(os.path.join(run, "envmodel", "log.jsonl"))
-            if isinstance(get(r, "val", "val_unseen"), dict)]
-    if rows:
-        v = rows[-1]["val"]["val_unseen"]
-        envmodel = dict({a: mse_entry(p) for a, p in (get(v, "per_action") or {}).items() if a in E.ACTIONS},
-                        iteration=rows[-1]["iteration"], overall=dict(mse_entry(v, "l_transition"), n=None))
     listed = {s: sorted(glob.glob(os.path.join(run, "eval", "*_%s.results.json" % s))) for s in SPLITS}
     episodes = {s: len(read(f[0], "results")) for s, f in listed.items() if f}  # instructions of each split
     diagnostics = {}  # the actions of each policy's last checkpoint, read from its trajectories
@@ -166,7 +148,7 @@ def read_run(run):
         for s in SPLITS:
             stem = os.path.join(run, "eval", "%s_last_%s" % (n, s))
             results = read(stem + ".results.json", "results")
-            diagnostics[n, s] = None
+            diagnostics["%s %s" % (n, s)] = None
             if results is not None:
                 try:
                     d = action_stats([derive_actions(r["trajectory"]) for r in results])
@@ -174,15 +156,84 @@ def read_run(run):
                     raise U.DataError("%s.results.json: %s" % (stem, err)) from None
                 d["values"].update(SR=get(cells[n, "last", s], "SR"),
                                    SR_shuffled=get(read(stem + ".shuffled.metrics.json", "metrics"), "SR"))
-                diagnostics[n, s] = dict(d, source=os.path.relpath(stem, run) + ".results.json")
+                diagnostics["%s %s" % (n, s)] = dict(d, source=os.path.relpath(stem, run) + ".results.json")
+    return {"checkpoints": ckpts, "numpy_check": numpy, "episodes": episodes, "diagnostics": diagnostics}
+
+
+def read_run(run):
+    """What one run directory, or a record of one (write_record), measured; its preset, features and seed from its
+    checkpoints, else from its name."""
+    cells = {(n, w, s): read(os.path.join(run, f % s), "metrics")  # (run, checkpoint, split): its metrics
+             for n, files in FILES.items() for w, f in files.items() for s in SPLITS}
+    large = read(os.path.join(run, RECORD))
+    if large is None:
+        large = read_large(run, cells)
+    elif not (isinstance(large, dict) and set(large) == LARGE and all(isinstance(large[k], dict) for k in LARGE)):
+        raise U.DataError("%s is not a record's %s (an object of %s)" % (run, RECORD, ", ".join(sorted(LARGE))))
+    ckpts = large["checkpoints"]
+    configs = [c["config"] for c in ckpts.values()]
+    main = get(ckpts, "rpa/best.pt", "config") or (configs[0] if configs else {})
+    name, seeds = RUN_NAME.match(os.path.basename(os.path.abspath(run))), sorted({c.get("seed") for c in configs})
+    preset = (name and name["preset"]) or "unknown (no checkpoint)"
+    if main:
+        import rpa
+        preset = next((p for p in rpa.PRESETS if all(main.get(k) == v for k, v in rpa.dataclasses.asdict(
+            rpa.make_config(p)).items() if k not in RUN_FIELDS)), "custom (no preset of rpa.py matches its config)")
+    stages = {}  # wall seconds (done.json, summed over resumes) and iterations (log.jsonl) of each training stage
+    for n in STAGES:
+        path, log = os.path.join(run, n, "done.json"), U.read_log(os.path.join(run, n, "log.jsonl"))
+        done = read(path)
+        seconds = get(done, "seconds")
+        if done is not None and not (isinstance(done, dict) and (seconds is None or U.is_number(seconds))):
+            raise U.DataError("%s is not a stage's done.json (an object whose seconds is a number)" % path)
+        if done is not None or log:
+            stages[n] = {"seconds": seconds, "iterations": log[-1]["iteration"] if log else 0, "done": done is not None}
+    envmodel = None  # the environment model at its last validation on val_unseen, overall and per action
+    rows = [r for r in U.read_log(os.path.join(run, "envmodel", "log.jsonl"))
+            if isinstance(get(r, "val", "val_unseen"), dict)]
+    if rows:
+        v = rows[-1]["val"]["val_unseen"]
+        envmodel = dict({a: mse_entry(p) for a, p in (get(v, "per_action") or {}).items() if a in E.ACTIONS},
+                        iteration=rows[-1]["iteration"], overall=dict(mse_entry(v, "l_transition"), n=None))
     return {"run_dir": os.path.abspath(run), "config": main, "val_max": main.get("val_max"), "preset": preset,
             "present": [n for n in STAGES if os.path.isdir(os.path.join(run, n))], "seeds_in_checkpoints": seeds,
             "features": main.get("features") or (name and name["features"]),
             "seed": seeds[0] if len(seeds) == 1 else (int(name["seed"]) if name and not seeds else None),
             "checkpoints": {n: {w + "_iteration": get(ckpts, "%s/%s.pt" % (n, w), "iteration")
                                 for w in ("best", "last")} for n in POLICY_RUNS},
-            "cells": cells, "stages": stages, "numpy_check": numpy, "envmodel": envmodel, "episodes": episodes,
-            "diagnostics": diagnostics}
+            "cells": cells, "stages": stages, "numpy_check": large["numpy_check"], "envmodel": envmodel,
+            "episodes": large["episodes"], "large": large,
+            "diagnostics": {(n, s): large["diagnostics"].get("%s %s" % (n, s)) for n in TABLE1_RUNS for s in SPLITS}}
+
+
+def write_record(run, dest):
+    """A record of a run folder, small enough to keep in git: its metrics, logs, done.json and baseline files
+    copied into dest (a new folder), with RECORD in place of its checkpoints and trajectories (read_large).
+    report.py reads it as it reads the run; only the episode plot, which needs the trajectories, is not drawn."""
+    if not os.path.isdir(run):
+        raise U.DataError("%s is not a run directory" % run)
+    if os.path.exists(dest):
+        raise U.DataError("%s exists: a record goes into a new folder" % dest)
+    U.check_output(dest, [run])
+    large = read_run(run)["large"]  # read and checked before anything is written
+    tmp = None
+    try:
+        os.makedirs(os.path.dirname(os.path.abspath(dest)), exist_ok=True)
+        tmp = tempfile.mkdtemp(dir=os.path.dirname(os.path.abspath(dest)), prefix=U.TMP_PREFIX)
+        for folder, _, files in os.walk(run):
+            for f in files:
+                rel = os.path.relpath(os.path.join(folder, f), run)
+                if KEPT.match(rel):
+                    os.makedirs(os.path.join(tmp, os.path.dirname(rel)), exist_ok=True)
+                    shutil.copy2(os.path.join(run, rel), os.path.join(tmp, rel))
+        U.write_json(os.path.join(tmp, RECORD), large)
+        os.rename(tmp, dest)
+    except BaseException as err:
+        if tmp:
+            shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(err, OSError):
+            raise U.DataError("cannot write the record %s: %s" % (dest, err.strerror or err)) from None
+        raise
 
 
 def read_runs(dirs, out, outputs):

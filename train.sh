@@ -7,7 +7,8 @@
 #                         ABLATION="rewards predictor" (Table 2's rewards; RPA with the paper's action predictor), 1: both
 #                         EVAL_LIMIT=N: evaluate the first N instructions of each split (0: all; smoke: 200)
 #                         CONT_ITERS=N: iterations of RPA, its two controls and "RL, continued" (0: the preset's; cpu: 1000)
-#                         JOBS=N: with several seeds, how many train side by side, one torch thread each (default 2)
+#                         JOBS=N: with several seeds, how many train side by side, one torch thread each (default 2);
+#                                 with one seed and JOBS >= 2, its stages run in two lanes, one thread each
 # Every setting is checked before any work: a mistake is one line "error: ..." on stderr and exit 2.
 # Per seed: the baselines; XE; model-free RL from it; the environment model; RPA from model-free RL; two controls
 # of RPA from the same start for as many iterations (rpa_zeros: the imagined trajectories tau' replaced by zeros;
@@ -152,6 +153,18 @@ evaluate() {
   if [ ${#shuf[@]} -gt 0 ]; then "${ev[@]}" --shuffle-instructions "${shuf[@]}" > "$RUN/eval/log_shuffled.txt"; fi
 }
 
+# together F G: the stages of F beside those of G when LANES=2, else F's then G's. A failing stage stops its
+# lane; the other goes on to its end, then train.sh stops with the failure's exit status.
+together() {
+  if [ "$LANES" = 1 ]; then "$1"; "$2"; return; fi
+  local rc=0 a b
+  ( "$1" ) & a=$!
+  ( "$2" ) & b=$!
+  wait "$a" || rc=$?
+  wait "$b" || rc=$?
+  [ $rc = 0 ] || exit $rc
+}
+
 # pipeline SEED: every stage of one seed into $RUN.
 pipeline() {
   RUN=$RUNS/$PRESET-$FTAG-s$1
@@ -172,15 +185,19 @@ pipeline() {
   # iterations with the same reward: RPA with its imagined trajectories tau' replaced by zeros (the same agent,
   # predictor and training, only the model-based input removed), RPA with an untrained environment model, and
   # "model-free RL, continued" (more training of RPA's start).
+  # With LANES=2 the stages run in two lanes, side by side, in two steps: the chain to model-free RL beside the
+  # environment model and teacher forcing; then RPA and tau' = 0 beside the untrained environment model and RL
+  # continued. Each stage's result does not depend on the order.
   local rpa=(--phase rpa --reward discounted_success --init "$RUN/rl/last.pt")
-  train xe_sample --phase xe --feedback sample
-  train rl --phase rl --reward discounted_success --init "$RUN/xe_sample/last.pt"
-  train envmodel --phase envmodel
-  train rpa "${rpa[@]}" --envmodel "$RUN/envmodel/last.pt" "${CONT[@]}"
-  train rpa_zeros "${rpa[@]}" --imagination zeros --envmodel "$RUN/envmodel/last.pt" "${CONT[@]}"
-  train rpa_untrained "${rpa[@]}" --imagination untrained "${CONT[@]}"
-  train rl_cont --phase rl --reward discounted_success --init "$RUN/rl/last.pt" "${CONT[@]}"
-  train xe_teacher --phase xe --feedback teacher
+  chain() { train xe_sample --phase xe --feedback sample
+            train rl --phase rl --reward discounted_success --init "$RUN/xe_sample/last.pt"; }
+  beside_chain() { train envmodel --phase envmodel; train xe_teacher --phase xe --feedback teacher; }
+  lookahead() { train rpa "${rpa[@]}" --envmodel "$RUN/envmodel/last.pt" "${CONT[@]}"
+                train rpa_zeros "${rpa[@]}" --imagination zeros --envmodel "$RUN/envmodel/last.pt" "${CONT[@]}"; }
+  beside_lookahead() { train rpa_untrained "${rpa[@]}" --imagination untrained "${CONT[@]}"
+                       train rl_cont --phase rl --reward discounted_success --init "$RUN/rl/last.pt" "${CONT[@]}"; }
+  together chain beside_chain
+  together lookahead beside_lookahead
   local names=(xe_teacher xe_sample rl rl_cont rpa rpa_zeros rpa_untrained) r
   if [[ " $ABLATION " =~ " "(1|rewards)" " ]]; then  # Table 2: the other three rewards, from the same XE model
     for r in global success discounted; do train "rl_$r" --phase rl --reward "$r" --init "$RUN/xe_sample/last.pt"; names+=("rl_$r"); done
@@ -203,7 +220,13 @@ pipeline() {
   say "done: $RUN/results.md"
 }
 
-if [ ${#seeds[@]} -eq 1 ] || [ "$JOBS" -eq 1 ]; then
+LANES=1
+if [ ${#seeds[@]} -eq 1 ] && [ "$JOBS" -ge 2 ]; then
+  # One seed, JOBS >= 2: its stages in two lanes (together), one torch thread each unless OMP_NUM_THREADS says
+  # otherwise, as the seeds of a study run; about 2 h on the 2-core machine, against 3 h one stage at a time.
+  LANES=2; export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
+  pipeline "${seeds[0]}"
+elif [ ${#seeds[@]} -eq 1 ] || [ "$JOBS" -eq 1 ]; then
   for seed in "${seeds[@]}"; do pipeline "$seed"; done
 else
   # JOBS seeds side by side, one torch thread each unless OMP_NUM_THREADS says otherwise: on the 2-core machine

@@ -266,6 +266,43 @@ def test_preset_and_features_come_from_the_checkpoints(tmp_path, synth_dir):
     assert read(os.path.join(run, "results.json"))["preset"].startswith("custom")
 
 
+def test_a_record_reports_as_its_run_and_is_refused_where_it_would_overwrite(tmp_path, synth_dir, capsys):
+    """report.py --record: a new folder with the run's metrics, logs and done.json files and record.json, no
+    checkpoint or trajectory; the report read from it equals the run's in every number (only the episode plot,
+    which needs trajectories, is not drawn). Refused, nothing written: an existing folder, a folder inside the
+    run, two runs, a malformed record.json. Planted bugs caught: read_run ignoring record.json (preset unknown);
+    the diagnostics stored under other keys; the logs not copied (no environment model row)."""
+    run = make_run(tmp_path / "smoke-geometry-s0")
+    write(os.path.join(run, "eval", "rpa_last_val_unseen.results.json"),
+          [{"instr_id": i, "trajectory": [[v, 0.0, 0.0] for v in t]} for i, t in TRAJ.items()])
+    assert run_report(run, "--strict", data_dir=synth_dir) == 0
+    rec = str(tmp_path / "kept" / "smoke-geometry-s0")
+    assert report.main([run, "--record", rec]) == 0
+    kept = sorted(os.path.relpath(os.path.join(d, f), rec) for d, _, fs in os.walk(rec) for f in fs)
+    assert "record.json" in kept and "envmodel/log.jsonl" in kept and "eval/rpa_last_val_unseen.metrics.json" in kept
+    assert not [f for f in kept if f.endswith((".pt", ".results.json", ".png", ".md"))], kept
+    assert run_report(rec, "--strict", data_dir=synth_dir) == 0
+    ours, theirs = read(os.path.join(run, "results.json")), read(os.path.join(rec, "results.json"))
+    assert ours["preset"] == "smoke" and ours["envmodel"]["per_seed"][0]["iteration"] == 4
+    assert ours["diagnostics"]["rpa"]["val_unseen"]["summary"]["length_mean"]["n"] == 1
+    assert theirs["plots"]["episode.png"] != "ok" and theirs["plots"]["val_sr.png"] == "ok"
+    for key in ("run_dirs", "out_dir", "command", "plots", "episode"):
+        ours.pop(key), theirs.pop(key)
+    assert theirs == ours
+    capsys.readouterr()
+    for argv in ([run, "--record", rec], [run, "--record", os.path.join(run, "rec")],
+                 [run, rec, "--record", str(tmp_path / "new")]):
+        before = sorted(os.walk(tmp_path))
+        try:
+            code = report.main(argv)
+        except SystemExit as exit:  # argparse's usage error
+            code = exit.code
+        assert code == 2 and capsys.readouterr().err.startswith("error:")
+        assert sorted(os.walk(tmp_path)) == before
+    write(os.path.join(rec, "record.json"), {"checkpoints": {}})
+    assert run_report(rec, data_dir=synth_dir) == 2 and "record.json" in capsys.readouterr().err
+
+
 def test_help():
     out = subprocess.run([sys.executable, os.path.join(ROOT, "report.py"), "--help"], capture_output=True, text=True)
     assert out.returncode == 0 and "--strict" in out.stdout and "results.md" in out.stdout

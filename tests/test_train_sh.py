@@ -17,15 +17,16 @@ import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SETTINGS = ("PRESET", "FEATURES", "SEED", "SEEDS", "DEVICE", "ABLATION", "CONT_ITERS", "EVAL_LIMIT", "RUNS",
-            "R2R_DATA", "PYTHON", "FAKE_LOG", "FAKE_FAIL", "JOBS", "OMP_NUM_THREADS", "FAKE_OMP_LOG")
-TRAINED = ["xe_sample", "rl", "envmodel", "rpa", "rpa_zeros", "rpa_untrained", "rl_cont", "xe_teacher"]
+            "R2R_DATA", "PYTHON", "FAKE_LOG", "FAKE_FAIL", "JOBS", "OMP_NUM_THREADS", "FAKE_OMP_LOG", "FAKE_WAIT")
+TRAINED = ["xe_sample", "rl", "envmodel", "xe_teacher", "rpa", "rpa_zeros", "rpa_untrained", "rl_cont"]  # JOBS=1's order
 EVALUATED = {"xe_teacher", "xe_sample", "rl", "rl_cont", "rpa", "rpa_zeros", "rpa_untrained"}
 
 FAKE = '''#!{python}
 """PYTHON for train.sh: appends each call's arguments to $FAKE_LOG and fakes the step in a moment; the set-up's
 import check passes, other `-c` code runs for real. The call whose arguments, joined by spaces, match the regular
 expression $FAKE_FAIL prints a line and fails with exit status 7 (a training run leaves its last.pt first, as
-a killed one does)."""
+a killed one does). With $FAKE_WAIT=A:B, training run A waits (up to a minute) until run B of the same seed has
+started, and fails with exit status 9 if it never does."""
 import json, os, re, sys
 args = sys.argv[1:]
 if args[0] == "-c" and args[1].startswith("import numpy"):
@@ -47,6 +48,16 @@ if args[:2] == ["rpa.py", "train"]:
         sys.exit("error: %s holds a killed run's log.jsonl or best.pt and no last.pt" % out)  # as rpa.py refuses
     os.makedirs(out, exist_ok=True)
     touch(os.path.join(out, "last.pt"))
+    me, _, other = os.environ.get("FAKE_WAIT", "").partition(":")
+    if os.path.basename(out) == me:
+        import time
+        for _ in range(600):
+            if os.path.exists(os.path.join(os.path.dirname(out), other, "last.pt")):
+                break
+            time.sleep(0.1)
+        else:
+            sys.stderr.write("error: %s never started beside %s\\n" % (other, me))
+            sys.exit(9)
 if os.environ.get("FAKE_FAIL") and re.search(os.environ["FAKE_FAIL"], " ".join(args)):
     print('{{"partial": 1}}')
     sys.stderr.write("error: a fake failure\\n")
@@ -228,7 +239,7 @@ def test_the_stages_their_arguments_and_a_rerun_that_skips_them(fake, synth_dir,
     assert p.returncode == 0, p.stderr[-3000:]
     run = runs / "cpu-geometry-s3"
     t = trainings(fake[1])
-    assert list(t) == TRAINED and all(len(c) == 1 for c in t.values())
+    assert sorted(t) == sorted(TRAINED) and all(len(c) == 1 for c in t.values())
     args = {name: without(c[0][2:], "--out") for name, c in t.items()}
     for name in ("rpa", "rpa_zeros", "rpa_untrained", "rl_cont"):
         assert " ".join(args[name]).count("--iters 1000") == 1, args[name]
@@ -299,6 +310,36 @@ def test_several_seeds_train_side_by_side_at_one_thread_each(jobs, omp, fake, sy
     assert leftovers(tmp_path) == [], leftovers(tmp_path)
 
 
+@pytest.mark.parametrize("jobs", ["2", "1"])
+def test_one_seed_trains_in_two_lanes_at_one_thread_each(jobs, fake, synth_dir, tmp_path):
+    """One seed with JOBS=2 (the default): the chain to model-free RL trains beside the environment model and
+    teacher forcing, each call with OMP_NUM_THREADS=1, and every stage once, each lane in its order; JOBS=1 one
+    stage at a time in TRAINED's order, the user's threads. A stage failing in one lane stops train.sh with its
+    status after the other lane's stages end: nothing of the next step starts, no report, no .tmp. Planted bugs
+    caught: LANES never 2 (rl waited in vain for xe_teacher); the lanes' statuses not collected (RPA trained
+    after the failure)."""
+    env = {"RUNS": str(tmp_path / "runs"), "R2R_DATA": synth_dir, "PYTHON": fake[0], "FAKE_LOG": str(fake[1]),
+           "PRESET": "smoke", "SEED": "5", "JOBS": jobs, "FAKE_OMP_LOG": str(tmp_path / "omp.txt")}
+    p = train_sh(env, FAKE_WAIT="rl:xe_teacher" if jobs == "2" else "")
+    assert p.returncode == 0, p.stderr[-3000:]
+    order = list(trainings(fake[1]))
+    assert sorted(order) == sorted(TRAINED) and calls(fake[1])[-1][0] == "report.py"
+    if jobs == "1":
+        assert order == TRAINED and set((tmp_path / "omp.txt").read_text().split()) == {"unset"}
+        return
+    assert set((tmp_path / "omp.txt").read_text().split()) == {"1"}
+    for lane in (["xe_sample", "rl"], ["envmodel", "xe_teacher"], ["rpa", "rpa_zeros"], ["rpa_untrained", "rl_cont"]):
+        assert [n for n in order if n in lane] == lane
+    assert max(map(order.index, TRAINED[:4])) < min(map(order.index, TRAINED[4:])), order  # two steps
+    again = {**env, "RUNS": str(tmp_path / "runs2"), "FAKE_LOG": str(tmp_path / "calls2.jsonl")}
+    p = train_sh(again, FAKE_FAIL=r"^rpa.py train .*/rl( |$)")
+    run = tmp_path / "runs2" / "smoke-geometry-s5"
+    assert p.returncode == 7, (p.returncode, p.stderr[-3000:])
+    assert (run / "xe_teacher" / "done.json").exists() and not (run / "rl" / "done.json").exists()
+    assert [c for c in calls(tmp_path / "calls2.jsonl") if "rpa" in c or c[0] == "report.py"] == []
+    assert not (run / "rpa").exists() and leftovers(tmp_path) == [], leftovers(tmp_path)
+
+
 FAILS = [  # (the call that fails, the file its stage would have written, the call made again by the rerun)
     (r"^env_r2r.py eval --agent random --split val_seen", "baseline_random_val_seen.json",
      "env_r2r.py eval --agent random --split val_seen"),
@@ -320,7 +361,7 @@ def test_a_failing_stage_stops_train_sh_with_its_status_and_leaves_no_tmp(fail, 
     run_phase without `|| return` (done.json written for a failed run); run_phase without `--resume` (the
     rerun refused); the evaluation's failure answered with `|| say ...` (went on)."""
     env = {"RUNS": str(tmp_path / "runs"), "R2R_DATA": synth_dir, "PYTHON": fake[0], "FAKE_LOG": str(fake[1]),
-           "PRESET": "smoke"}
+           "PRESET": "smoke", "JOBS": "1"}  # one stage at a time: nothing may run after the failing one
     p = train_sh(env, FAKE_FAIL=fail)
     run = tmp_path / "runs" / "smoke-geometry-s0"
     made = calls(fake[1])
