@@ -196,16 +196,18 @@ pipeline() {
                 train rpa_zeros "${rpa[@]}" --imagination zeros --envmodel "$RUN/envmodel/last.pt" "${CONT[@]}"; }
   beside_lookahead() { train rpa_untrained "${rpa[@]}" --imagination untrained "${CONT[@]}"
                        train rl_cont --phase rl --reward discounted_success --init "$RUN/rl/last.pt" "${CONT[@]}"; }
+  # The ablations, the two beside each other: Table 2's other three rewards, from the same XE model; RPA with
+  # the paper's stand-alone action predictor.
+  local names=(xe_teacher xe_sample rl rl_cont rpa rpa_zeros rpa_untrained) rewards=() predictor=() r
+  if [[ " $ABLATION " =~ " "(1|rewards)" " ]]; then rewards=(rl_global rl_success rl_discounted); fi
+  if [[ " $ABLATION " =~ " "(1|predictor)" " ]]; then predictor=(rpa_plain); fi
+  table2() { for r in "${rewards[@]}"; do train "$r" --phase rl --reward "${r#rl_}" --init "$RUN/xe_sample/last.pt"; done; }
+  plain() { [ ${#predictor[@]} = 0 ] || train rpa_plain "${rpa[@]}" --envmodel "$RUN/envmodel/last.pt" \
+              --predictor-residual false "${CONT[@]}"; }
   together chain beside_chain
   together lookahead beside_lookahead
-  local names=(xe_teacher xe_sample rl rl_cont rpa rpa_zeros rpa_untrained) r
-  if [[ " $ABLATION " =~ " "(1|rewards)" " ]]; then  # Table 2: the other three rewards, from the same XE model
-    for r in global success discounted; do train "rl_$r" --phase rl --reward "$r" --init "$RUN/xe_sample/last.pt"; names+=("rl_$r"); done
-  fi
-  if [[ " $ABLATION " =~ " "(1|predictor)" " ]]; then  # RPA with the paper's stand-alone action predictor
-    train rpa_plain "${rpa[@]}" --envmodel "$RUN/envmodel/last.pt" --predictor-residual false "${CONT[@]}"
-    names+=(rpa_plain)
-  fi
+  together table2 plain
+  names+=("${rewards[@]}" "${predictor[@]}")
   say "evaluation of ${names[*]} (best and last checkpoints; last with shuffled instructions)"
   evaluate "${names[@]}"
 

@@ -25,8 +25,8 @@ FAKE = '''#!{python}
 """PYTHON for train.sh: appends each call's arguments to $FAKE_LOG and fakes the step in a moment; the set-up's
 import check passes, other `-c` code runs for real. The call whose arguments, joined by spaces, match the regular
 expression $FAKE_FAIL prints a line and fails with exit status 7 (a training run leaves its last.pt first, as
-a killed one does). With $FAKE_WAIT=A:B, training run A waits (up to a minute) until run B of the same seed has
-started, and fails with exit status 9 if it never does."""
+a killed one does). With $FAKE_WAIT=A:B,C:D..., training run A waits (up to a minute) until run B of the same
+seed has started, and fails with exit status 9 if it never does."""
 import json, os, re, sys
 args = sys.argv[1:]
 if args[0] == "-c" and args[1].startswith("import numpy"):
@@ -48,8 +48,9 @@ if args[:2] == ["rpa.py", "train"]:
         sys.exit("error: %s holds a killed run's log.jsonl or best.pt and no last.pt" % out)  # as rpa.py refuses
     os.makedirs(out, exist_ok=True)
     touch(os.path.join(out, "last.pt"))
-    me, _, other = os.environ.get("FAKE_WAIT", "").partition(":")
-    if os.path.basename(out) == me:
+    waits = dict(pair.split(":") for pair in os.environ.get("FAKE_WAIT", "").split(",") if pair)
+    me, other = os.path.basename(out), waits.get(os.path.basename(out))
+    if other:
         import time
         for _ in range(600):
             if os.path.exists(os.path.join(os.path.dirname(out), other, "last.pt")):
@@ -313,24 +314,26 @@ def test_several_seeds_train_side_by_side_at_one_thread_each(jobs, omp, fake, sy
 @pytest.mark.parametrize("jobs", ["2", "1"])
 def test_one_seed_trains_in_two_lanes_at_one_thread_each(jobs, fake, synth_dir, tmp_path):
     """One seed with JOBS=2 (the default): the chain to model-free RL trains beside the environment model and
-    teacher forcing, each call with OMP_NUM_THREADS=1, and every stage once, each lane in its order; JOBS=1 one
-    stage at a time in TRAINED's order, the user's threads. A stage failing in one lane stops train.sh with its
+    teacher forcing, Table 2's rewards beside the stand-alone predictor, each call with OMP_NUM_THREADS=1, and
+    every stage once, each lane in its order; JOBS=1 one stage at a time in TRAINED's order, the user's threads. A stage failing in one lane stops train.sh with its
     status after the other lane's stages end: nothing of the next step starts, no report, no .tmp. Planted bugs
     caught: LANES never 2 (rl waited in vain for xe_teacher); the lanes' statuses not collected (RPA trained
     after the failure)."""
     env = {"RUNS": str(tmp_path / "runs"), "R2R_DATA": synth_dir, "PYTHON": fake[0], "FAKE_LOG": str(fake[1]),
-           "PRESET": "smoke", "SEED": "5", "JOBS": jobs, "FAKE_OMP_LOG": str(tmp_path / "omp.txt")}
-    p = train_sh(env, FAKE_WAIT="rl:xe_teacher" if jobs == "2" else "")
+           "PRESET": "smoke", "SEED": "5", "JOBS": jobs, "FAKE_OMP_LOG": str(tmp_path / "omp.txt"), "ABLATION": "1"}
+    p = train_sh(env, FAKE_WAIT="rl:xe_teacher,rl_success:rpa_plain" if jobs == "2" else "")
     assert p.returncode == 0, p.stderr[-3000:]
-    order = list(trainings(fake[1]))
-    assert sorted(order) == sorted(TRAINED) and calls(fake[1])[-1][0] == "report.py"
+    order, everything = list(trainings(fake[1])), TRAINED + ["rl_global", "rl_success", "rl_discounted", "rpa_plain"]
+    assert sorted(order) == sorted(everything) and calls(fake[1])[-1][0] == "report.py"
     if jobs == "1":
-        assert order == TRAINED and set((tmp_path / "omp.txt").read_text().split()) == {"unset"}
+        assert order == everything and set((tmp_path / "omp.txt").read_text().split()) == {"unset"}
         return
     assert set((tmp_path / "omp.txt").read_text().split()) == {"1"}
-    for lane in (["xe_sample", "rl"], ["envmodel", "xe_teacher"], ["rpa", "rpa_zeros"], ["rpa_untrained", "rl_cont"]):
+    for lane in (["xe_sample", "rl"], ["envmodel", "xe_teacher"], ["rpa", "rpa_zeros"], ["rpa_untrained", "rl_cont"],
+                 everything[8:11]):
         assert [n for n in order if n in lane] == lane
-    assert max(map(order.index, TRAINED[:4])) < min(map(order.index, TRAINED[4:])), order  # two steps
+    for step, after in ((everything[:4], everything[4:]), (everything[:8], everything[8:])):  # three steps
+        assert max(map(order.index, step)) < min(map(order.index, after)), order
     again = {**env, "RUNS": str(tmp_path / "runs2"), "FAKE_LOG": str(tmp_path / "calls2.jsonl")}
     p = train_sh(again, FAKE_FAIL=r"^rpa.py train .*/rl( |$)")
     run = tmp_path / "runs2" / "smoke-geometry-s5"
