@@ -159,6 +159,7 @@ def collect(runs, wall=None, commit=None, report_command=None):
            "feature_note": "%s: ResNet-152 image features, the paper's setting" % features if features.startswith(
                "resnet") else FEATURES.get(features, "unknown (no checkpoint to read it from)"),
            "commit": commit or "unknown", "command": report_command,
+           "machines": [{"seed": r["seed"], "invocations": r["machines"]} for r in runs],
            "seeds": (first["seeds_in_checkpoints"] or [s for s in seeds if s is not None]) if len(runs) == 1 else seeds,
            "checkpoints": {n: {k: [r["checkpoints"][n][k] for r in runs] for k in ("best_iteration", "last_iteration")}
                            for n in POLICY_RUNS if any(any(r["checkpoints"][n].values()) for r in runs)},
@@ -376,6 +377,8 @@ def render(res):
         "- **Features:** %s" % res["feature_note"],
         "- **Preset:** %s; **%s:** %s; **commit:** %s; **this report:** `%s`" % (
             res["preset"], seed_word, seed_list, res["commit"], res["command"]),
+        "- **Machine** (machines.txt): %s" % "; ".join("seed %s: %s" % (m["seed"], ", then ".join(dict.fromkeys(
+            line.split(" ", 1)[-1] for line in m["invocations"])) or "not recorded") for m in res["machines"]),
         "- Greedy decoding on every instruction (%s). **last**: the checkpoint at the end of training, the main "
         "result; **best**: the highest val_unseen SR of the validations%s, optimistic there." % (
             ", ".join("%s %s" % (s, res["episodes"].get(s, "?")) for s in SPLITS),

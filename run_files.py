@@ -32,7 +32,7 @@ RUN_FIELDS = {"features", "data_dir", "seed", "device", "feedback", "reward", "i
 RECORD = "record.json"  # a record's stand-in for the large files it leaves out (write_record, read_large)
 LARGE = {"checkpoints", "numpy_check", "episodes", "diagnostics"}  # its keys
 KEPT = re.compile(  # the files of a run that its record copies: each stage's log, done.json and metrics, the baselines
-    r"^(baseline_\w+\.json|[\w.-]+/(done\.json|log\.jsonl|wall_s|[\w.-]+\.metrics\.json|log\w*\.txt))$")
+    r"^(baseline_\w+\.json|machines\.txt|[\w.-]+/(done\.json|log\.jsonl|wall_s|[\w.-]+\.metrics\.json|log\w*\.txt))$")
 NO_OP = "no-op"  # a pose that does not change in mid-episode: camera up at the top or down at the bottom
 ACTION_KINDS = E.ACTIONS + (NO_OP,)
 MOVES = {(1, 0): "right", (-1, 0): "left", (0, 1): "up", (0, -1): "down"}  # (heading, elevation) in steps
@@ -195,7 +195,10 @@ def read_run(run):
         v = rows[-1]["val"]["val_unseen"]
         envmodel = dict({a: mse_entry(p) for a, p in (get(v, "per_action") or {}).items() if a in E.ACTIONS},
                         iteration=rows[-1]["iteration"], overall=dict(mse_entry(v, "l_transition"), n=None))
-    return {"run_dir": os.path.abspath(run), "config": main, "val_max": main.get("val_max"), "preset": preset,
+    machines = os.path.join(run, "machines.txt")  # train.sh: a line per invocation, its time and CPU
+    machines = open(machines, errors="replace").read().splitlines() if os.path.isfile(machines) else []
+    return {"run_dir": os.path.abspath(run), "config": main, "machines": machines, "val_max": main.get("val_max"),
+            "preset": preset,
             "present": [n for n in STAGES if os.path.isdir(os.path.join(run, n))], "seeds_in_checkpoints": seeds,
             "features": main.get("features") or (name and name["features"]),
             "seed": seeds[0] if len(seeds) == 1 else (int(name["seed"]) if name and not seeds else None),

@@ -165,11 +165,22 @@ together() {
   [ $rc = 0 ] || exit $rc
 }
 
+# machine: one line for $RUN/machines.txt, where each invocation appends it: a seed reproduces, bit for bit, only
+# on the same kind of CPU with the same threads (docs/reliability.md).
+machine() {
+  local cpu simd="no AVX2"
+  cpu=$(sed -n 's/^model name[[:space:]]*: //p' /proc/cpuinfo 2>/dev/null | head -n 1) || true
+  if grep -qw avx512f /proc/cpuinfo 2>/dev/null; then simd=AVX-512
+  elif grep -qw avx2 /proc/cpuinfo 2>/dev/null; then simd=AVX2; fi
+  echo "$(date -u +%FT%TZ) ${cpu:-unknown CPU}, $simd, $(nproc) cores, OMP_NUM_THREADS=${OMP_NUM_THREADS:-unset}"
+}
+
 # pipeline SEED: every stage of one seed into $RUN.
 pipeline() {
   RUN=$RUNS/$PRESET-$FTAG-s$1
   COMMON=(--preset "$PRESET" --features "$FEATURES" --seed "$1" --device "$DEVICE")
   mkdir -p "$RUN"
+  machine >> "$RUN/machines.txt"
   local t_seed; t_seed=$(date +%s)
   say "seed $1 into $RUN: baselines (shortest, random, stop) on val_seen and val_unseen"
   local split agent
@@ -201,7 +212,8 @@ pipeline() {
   local names=(xe_teacher xe_sample rl rl_cont rpa rpa_zeros rpa_untrained) rewards=() predictor=() r
   if [[ " $ABLATION " =~ " "(1|rewards)" " ]]; then rewards=(rl_global rl_success rl_discounted); fi
   if [[ " $ABLATION " =~ " "(1|predictor)" " ]]; then predictor=(rpa_plain); fi
-  table2() { for r in "${rewards[@]}"; do train "$r" --phase rl --reward "${r#rl_}" --init "$RUN/xe_sample/last.pt"; done; }
+  table2() { for r in "${rewards[@]}"; do
+               train "$r" --phase rl --reward "${r#rl_}" --init "$RUN/xe_sample/last.pt"; done; }
   plain() { [ ${#predictor[@]} = 0 ] || train rpa_plain "${rpa[@]}" --envmodel "$RUN/envmodel/last.pt" \
               --predictor-residual false "${CONT[@]}"; }
   together chain beside_chain

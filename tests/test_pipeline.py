@@ -275,11 +275,15 @@ def test_a_record_reports_as_its_run_and_is_refused_where_it_would_overwrite(tmp
     run = make_run(tmp_path / "smoke-geometry-s0")
     write(os.path.join(run, "eval", "rpa_last_val_unseen.results.json"),
           [{"instr_id": i, "trajectory": [[v, 0.0, 0.0] for v in t]} for i, t in TRAJ.items()])
+    with open(os.path.join(run, "machines.txt"), "w") as f:
+        f.write("2026-01-01T00:00:00Z Some CPU, AVX2, 2 cores, OMP_NUM_THREADS=1\n2026-01-02T00:00:00Z Other\n")
     assert run_report(run, "--strict", data_dir=synth_dir) == 0
+    md = open(os.path.join(run, "results.md")).read()
+    assert "**Machine** (machines.txt): seed 0: Some CPU, AVX2, 2 cores, OMP_NUM_THREADS=1, then Other" in md
     rec = str(tmp_path / "kept" / "smoke-geometry-s0")
     assert report.main([run, "--record", rec]) == 0
     kept = sorted(os.path.relpath(os.path.join(d, f), rec) for d, _, fs in os.walk(rec) for f in fs)
-    assert "record.json" in kept and "envmodel/log.jsonl" in kept and "eval/rpa_last_val_unseen.metrics.json" in kept
+    assert "record.json" in kept and "machines.txt" in kept and "envmodel/log.jsonl" in kept and "eval/rpa_last_val_unseen.metrics.json" in kept
     assert not [f for f in kept if f.endswith((".pt", ".results.json", ".png", ".md"))], kept
     assert run_report(rec, "--strict", data_dir=synth_dir) == 0
     ours, theirs = read(os.path.join(run, "results.json")), read(os.path.join(rec, "results.json"))
