@@ -172,7 +172,7 @@ machine() {
   cpu=$(sed -n 's/^model name[[:space:]]*: //p' /proc/cpuinfo 2>/dev/null | head -n 1) || true
   if grep -qw avx512f /proc/cpuinfo 2>/dev/null; then simd=AVX-512
   elif grep -qw avx2 /proc/cpuinfo 2>/dev/null; then simd=AVX2; fi
-  echo "$(date -u +%FT%TZ) ${cpu:-unknown CPU}, $simd, $(nproc) cores, OMP_NUM_THREADS=${OMP_NUM_THREADS:-unset}"
+  echo "$(date -u +%FT%TZ) ${cpu:-unknown CPU}, $simd, $(nproc --all) cores, OMP_NUM_THREADS=${OMP_NUM_THREADS:-unset}"
 }
 
 # pipeline SEED: every stage of one seed into $RUN.

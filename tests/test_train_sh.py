@@ -266,8 +266,8 @@ def test_the_stages_their_arguments_and_a_rerun_that_skips_them(fake, synth_dir,
     assert later == [["rpa.py", "export"], ["report.py", run.as_posix()]], later  # nothing else runs again
     assert all("%s: done, skipped" % name in again.stderr for name in TRAINED)
     machines = (run / "machines.txt").read_text().splitlines()  # one line per invocation: its time and CPU
-    assert len(machines) == 2 and all(re.match(r"^\d{4}-\d\d-\d\dT\S+Z .+, \d+ cores, OMP_NUM_THREADS=1$", m)
-                                      for m in machines), machines
+    assert len(machines) == 2 and all(re.match(r"^\d{4}-\d\d-\d\dT\S+Z .+, %d cores, OMP_NUM_THREADS=1$" % (
+        os.cpu_count()), m) for m in machines), machines  # every core, not nproc's OMP_NUM_THREADS
 
 
 def test_settings_at_their_limits_are_accepted(fake, synth_dir, tmp_path):
