@@ -953,8 +953,9 @@ def test_train_sh_resumes_a_killed_stage(killed_and_resumed, tmp_path):
     # the resumed stage ends as the same stage run without a kill
     args = rl_calls[0].split()[1:]
     args[args.index("--out") + 1] = str(tmp_path / "rl_whole")
-    p = subprocess.run([sys.executable, "rpa.py"] + args, cwd=ROOT, env=k["env"], capture_output=True, text=True,
-                       timeout=300)
+    threads = k["env"].get("OMP_NUM_THREADS", "1")  # train.sh's one seed trains in lanes, one thread each
+    p = subprocess.run([sys.executable, "rpa.py"] + args, cwd=ROOT, env=dict(k["env"], OMP_NUM_THREADS=threads),
+                       capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-2000:]
     a = R.load_checkpoint(str(k["run"] / "rl" / "last.pt"), rpa.Config)
     b = R.load_checkpoint(str(tmp_path / "rl_whole" / "last.pt"), rpa.Config)
