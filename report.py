@@ -439,11 +439,11 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.record and len(args.runs) > 1:
         p.error("--record: name one run directory")
-    try:
+    try:  # everything is read, checked and drawn before the first file is written
         if args.record:
             write_record(args.runs[0], args.record)
             print(json.dumps({"record": args.record}))
-            return 0  # everything is read, checked and drawn before the first file is written
+            return 0
         runs, out = read_runs(args.runs, args.out, ("results.md", "results.json", *PLOTS))
         res = collect(runs, args.wall, args.commit, "python report.py " + shlex.join(argv))
         pngs, episode = figures(runs, res["val_max"], args.data_dir)

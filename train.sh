@@ -196,9 +196,9 @@ pipeline() {
   # iterations with the same reward: RPA with its imagined trajectories tau' replaced by zeros (the same agent,
   # predictor and training, only the model-based input removed), RPA with an untrained environment model, and
   # "model-free RL, continued" (more training of RPA's start).
-  # With LANES=2 the stages run in two lanes, side by side, in two steps: the chain to model-free RL beside the
+  # With LANES=2 the stages run in two lanes, side by side, in three steps: the chain to model-free RL beside the
   # environment model and teacher forcing; then RPA and tau' = 0 beside the untrained environment model and RL
-  # continued. Each stage's result does not depend on the order.
+  # continued; then the ablations. Each stage's result does not depend on the order.
   local rpa=(--phase rpa --reward discounted_success --init "$RUN/rl/last.pt")
   chain() { train xe_sample --phase xe --feedback sample
             train rl --phase rl --reward discounted_success --init "$RUN/xe_sample/last.pt"; }
@@ -237,10 +237,11 @@ pipeline() {
 LANES=1
 if [ ${#seeds[@]} -eq 1 ] && [ "$JOBS" -ge 2 ]; then
   # One seed, JOBS >= 2: its stages in two lanes (together), one torch thread each unless OMP_NUM_THREADS says
-  # otherwise, as the seeds of a study run; about 2 h on the 2-core machine, against 3 h one stage at a time.
+  # otherwise, as the seeds of a study run: 91 min on the 2-core machine (docs/speed.md), against 156 min of
+  # stage times one after the other.
   LANES=2; export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
   pipeline "${seeds[0]}"
-elif [ ${#seeds[@]} -eq 1 ] || [ "$JOBS" -eq 1 ]; then
+elif [ "$JOBS" -eq 1 ]; then
   for seed in "${seeds[@]}"; do pipeline "$seed"; done
 else
   # JOBS seeds side by side, one torch thread each unless OMP_NUM_THREADS says otherwise: on the 2-core machine

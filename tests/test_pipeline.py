@@ -283,7 +283,7 @@ def test_a_record_reports_as_its_run_and_is_refused_where_it_would_overwrite(tmp
     rec = str(tmp_path / "kept" / "smoke-geometry-s0")
     assert report.main([run, "--record", rec]) == 0
     kept = sorted(os.path.relpath(os.path.join(d, f), rec) for d, _, fs in os.walk(rec) for f in fs)
-    assert "record.json" in kept and "machines.txt" in kept and "envmodel/log.jsonl" in kept and "eval/rpa_last_val_unseen.metrics.json" in kept
+    assert {"record.json", "machines.txt", "envmodel/log.jsonl", "eval/rpa_last_val_unseen.metrics.json"} <= set(kept)
     assert not [f for f in kept if f.endswith((".pt", ".results.json", ".png", ".md"))], kept
     assert run_report(rec, "--strict", data_dir=synth_dir) == 0
     ours, theirs = read(os.path.join(run, "results.json")), read(os.path.join(rec, "results.json"))

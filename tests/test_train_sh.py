@@ -18,7 +18,7 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SETTINGS = ("PRESET", "FEATURES", "SEED", "SEEDS", "DEVICE", "ABLATION", "CONT_ITERS", "EVAL_LIMIT", "RUNS",
             "R2R_DATA", "PYTHON", "FAKE_LOG", "FAKE_FAIL", "JOBS", "OMP_NUM_THREADS", "FAKE_OMP_LOG", "FAKE_WAIT")
-TRAINED = ["xe_sample", "rl", "envmodel", "xe_teacher", "rpa", "rpa_zeros", "rpa_untrained", "rl_cont"]  # JOBS=1's order
+TRAINED = ["xe_sample", "rl", "envmodel", "xe_teacher", "rpa", "rpa_zeros", "rpa_untrained", "rl_cont"]  # JOBS=1
 EVALUATED = {"xe_teacher", "xe_sample", "rl", "rl_cont", "rpa", "rpa_zeros", "rpa_untrained"}
 
 FAKE = '''#!{python}
@@ -318,10 +318,10 @@ def test_several_seeds_train_side_by_side_at_one_thread_each(jobs, omp, fake, sy
 def test_one_seed_trains_in_two_lanes_at_one_thread_each(jobs, fake, synth_dir, tmp_path):
     """One seed with JOBS=2 (the default): the chain to model-free RL trains beside the environment model and
     teacher forcing, Table 2's rewards beside the stand-alone predictor, each call with OMP_NUM_THREADS=1, and
-    every stage once, each lane in its order; JOBS=1 one stage at a time in TRAINED's order, the user's threads. A stage failing in one lane stops train.sh with its
-    status after the other lane's stages end: nothing of the next step starts, no report, no .tmp. Planted bugs
-    caught: LANES never 2 (rl waited in vain for xe_teacher); the lanes' statuses not collected (RPA trained
-    after the failure)."""
+    every stage once, each lane in its order; JOBS=1 one stage at a time in TRAINED's order, the user's threads.
+    A stage failing in one lane stops train.sh with its status after the other lane's stages end: nothing of the
+    next step starts, no report, no .tmp. Planted bugs caught: LANES never 2 (rl waited in vain for xe_teacher); the
+    lanes' statuses not collected (RPA trained after the failure)."""
     env = {"RUNS": str(tmp_path / "runs"), "R2R_DATA": synth_dir, "PYTHON": fake[0], "FAKE_LOG": str(fake[1]),
            "PRESET": "smoke", "SEED": "5", "JOBS": jobs, "FAKE_OMP_LOG": str(tmp_path / "omp.txt"), "ABLATION": "1"}
     p = train_sh(env, FAKE_WAIT="rl:xe_teacher,rl_success:rpa_plain" if jobs == "2" else "")
