@@ -317,23 +317,25 @@ def test_several_seeds_train_side_by_side_at_one_thread_each(jobs, omp, fake, sy
 @pytest.mark.parametrize("jobs", ["2", "1"])
 def test_one_seed_trains_in_two_lanes_at_one_thread_each(jobs, fake, synth_dir, tmp_path):
     """One seed with JOBS=2 (the default): the chain to model-free RL trains beside the environment model and
-    teacher forcing, Table 2's rewards beside the stand-alone predictor, each call with OMP_NUM_THREADS=1, and
-    every stage once, each lane in its order; JOBS=1 one stage at a time in TRAINED's order, the user's threads.
+    teacher forcing, two of Table 2's rewards beside the stand-alone predictor and the third, each call with
+    OMP_NUM_THREADS=1, and every stage once, each lane in its order; JOBS=1 one stage at a time in TRAINED's
+    order, the user's threads.
     A stage failing in one lane stops train.sh with its status after the other lane's stages end: nothing of the
     next step starts, no report, no .tmp. Planted bugs caught: LANES never 2 (rl waited in vain for xe_teacher); the
-    lanes' statuses not collected (RPA trained after the failure)."""
+    three rewards in one lane (rl_success waited in vain for rl_discounted); the lanes' statuses not collected
+    (RPA trained after the failure)."""
     env = {"RUNS": str(tmp_path / "runs"), "R2R_DATA": synth_dir, "PYTHON": fake[0], "FAKE_LOG": str(fake[1]),
            "PRESET": "smoke", "SEED": "5", "JOBS": jobs, "FAKE_OMP_LOG": str(tmp_path / "omp.txt"), "ABLATION": "1"}
-    p = train_sh(env, FAKE_WAIT="rl:xe_teacher,rl_success:rpa_plain" if jobs == "2" else "")
+    p = train_sh(env, FAKE_WAIT="rl:xe_teacher,rl_success:rl_discounted" if jobs == "2" else "")
     assert p.returncode == 0, p.stderr[-3000:]
-    order, everything = list(trainings(fake[1])), TRAINED + ["rl_global", "rl_success", "rl_discounted", "rpa_plain"]
+    order, everything = list(trainings(fake[1])), TRAINED + ["rl_global", "rl_success", "rpa_plain", "rl_discounted"]
     assert sorted(order) == sorted(everything) and calls(fake[1])[-1][0] == "report.py"
     if jobs == "1":
         assert order == everything and set((tmp_path / "omp.txt").read_text().split()) == {"unset"}
         return
     assert set((tmp_path / "omp.txt").read_text().split()) == {"1"}
     for lane in (["xe_sample", "rl"], ["envmodel", "xe_teacher"], ["rpa", "rpa_zeros"], ["rpa_untrained", "rl_cont"],
-                 everything[8:11]):
+                 everything[8:10], everything[10:]):
         assert [n for n in order if n in lane] == lane
     for step, after in ((everything[:4], everything[4:]), (everything[:8], everything[8:])):  # three steps
         assert max(map(order.index, step)) < min(map(order.index, after)), order
