@@ -208,9 +208,9 @@ pipeline() {
   beside_lookahead() { train rpa_untrained "${rpa[@]}" --imagination untrained "${CONT[@]}"
                        train rl_cont --phase rl --reward discounted_success --init "$RUN/rl/last.pt" "${CONT[@]}"; }
   # The ablations: Table 2's other three rewards, from the same XE model; RPA with the paper's stand-alone
-  # action predictor. Two rewards beside the predictor and the third: the lanes' stage times are closest so
+  # action predictor. Two rewards beside the third and the predictor: the lanes' stage times are closest so
   # (a reward's RL 22 min, the predictor's RPA 30 min on the 2-core machine, against 65 and 30 with the three
-  # rewards in one lane).
+  # rewards in one lane), and Table 2's row is complete before the predictor's RPA ends.
   local names=(xe_teacher xe_sample rl rl_cont rpa rpa_zeros rpa_untrained) rewards=() predictor=()
   if [[ " $ABLATION " =~ " "(1|rewards)" " ]]; then rewards=(rl_global rl_success rl_discounted); fi
   if [[ " $ABLATION " =~ " "(1|predictor)" " ]]; then predictor=(rpa_plain); fi
@@ -218,10 +218,10 @@ pipeline() {
     rpa_plain) train rpa_plain "${rpa[@]}" --envmodel "$RUN/envmodel/last.pt" --predictor-residual false "${CONT[@]}";;
     *) train "$name" --phase rl --reward "${name#rl_}" --init "$RUN/xe_sample/last.pt";; esac; done; }
   two_rewards() { ablate "${rewards[@]:0:2}"; }
-  predictor_and_third() { ablate "${predictor[@]}" "${rewards[@]:2}"; }
+  third_and_predictor() { ablate "${rewards[@]:2}" "${predictor[@]}"; }
   together chain beside_chain
   together lookahead beside_lookahead
-  together two_rewards predictor_and_third
+  together two_rewards third_and_predictor
   names+=("${rewards[@]}" "${predictor[@]}")
   say "evaluation of ${names[*]} (best and last checkpoints; last with shuffled instructions)"
   evaluate "${names[@]}"

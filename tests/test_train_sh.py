@@ -317,7 +317,7 @@ def test_several_seeds_train_side_by_side_at_one_thread_each(jobs, omp, fake, sy
 @pytest.mark.parametrize("jobs", ["2", "1"])
 def test_one_seed_trains_in_two_lanes_at_one_thread_each(jobs, fake, synth_dir, tmp_path):
     """One seed with JOBS=2 (the default): the chain to model-free RL trains beside the environment model and
-    teacher forcing, two of Table 2's rewards beside the stand-alone predictor and the third, each call with
+    teacher forcing, two of Table 2's rewards beside the third and the stand-alone predictor, each call with
     OMP_NUM_THREADS=1, and every stage once, each lane in its order; JOBS=1 one stage at a time in TRAINED's
     order, the user's threads.
     A stage failing in one lane stops train.sh with its status after the other lane's stages end: nothing of the
@@ -328,7 +328,7 @@ def test_one_seed_trains_in_two_lanes_at_one_thread_each(jobs, fake, synth_dir, 
            "PRESET": "smoke", "SEED": "5", "JOBS": jobs, "FAKE_OMP_LOG": str(tmp_path / "omp.txt"), "ABLATION": "1"}
     p = train_sh(env, FAKE_WAIT="rl:xe_teacher,rl_success:rl_discounted" if jobs == "2" else "")
     assert p.returncode == 0, p.stderr[-3000:]
-    order, everything = list(trainings(fake[1])), TRAINED + ["rl_global", "rl_success", "rpa_plain", "rl_discounted"]
+    order, everything = list(trainings(fake[1])), TRAINED + ["rl_global", "rl_success", "rl_discounted", "rpa_plain"]
     assert sorted(order) == sorted(everything) and calls(fake[1])[-1][0] == "report.py"
     if jobs == "1":
         assert order == everything and set((tmp_path / "omp.txt").read_text().split()) == {"unset"}
