@@ -138,7 +138,8 @@ run_phase() {
 
 # evaluate NAME...: greedy val_seen / val_unseen metrics of each run's best and last checkpoints, in one
 # process; then the last checkpoints again with the instructions shuffled across episodes. rpa.py eval writes
-# each metrics file through a temporary file itself.
+# each metrics file through a temporary file itself; its logs are appended to, a later invocation's (an ablation
+# on a finished seed) after the first's.
 evaluate() {
   local todo=() shuf=() name which
   for name in "$@"; do
@@ -149,8 +150,8 @@ evaluate() {
   done
   mkdir -p "$RUN/eval"
   local ev=("$PY" rpa.py eval --split val_seen,val_unseen --limit "$EVAL_LIMIT" --device "$DEVICE" --out-dir "$RUN/eval")
-  if [ ${#todo[@]} -gt 0 ]; then "${ev[@]}" "${todo[@]}" > "$RUN/eval/log.txt"; fi
-  if [ ${#shuf[@]} -gt 0 ]; then "${ev[@]}" --shuffle-instructions "${shuf[@]}" > "$RUN/eval/log_shuffled.txt"; fi
+  if [ ${#todo[@]} -gt 0 ]; then "${ev[@]}" "${todo[@]}" >> "$RUN/eval/log.txt"; fi
+  if [ ${#shuf[@]} -gt 0 ]; then "${ev[@]}" --shuffle-instructions "${shuf[@]}" >> "$RUN/eval/log_shuffled.txt"; fi
 }
 
 # together F G: the stages of F beside those of G when LANES=2, else F's then G's. A failing stage stops its
