@@ -232,8 +232,8 @@ def test_the_stages_their_arguments_and_a_rerun_that_skips_them(fake, synth_dir,
     """The cpu preset's chain; rpa_zeros and rpa_untrained train from RPA's start with RPA's arguments and
     iterations (rpa_zeros: --imagination zeros, rpa_untrained: --imagination untrained and no --envmodel), and
     are evaluated; a rerun starts no stage again. Planted bugs caught: rpa_untrained given --envmodel; a control
-    without "${CONT[@]}"; a control left out of the evaluated names; a stage no longer skipped when done; a later invocation's evaluation
-    log written over the first's (ABLATION=predictor on a finished seed)."""
+    without "${CONT[@]}"; a control left out of the evaluated names; a stage no longer skipped when done; a later
+    invocation's evaluation log written over the first's (ABLATION=predictor on a finished seed)."""
     runs = tmp_path / "runs" / "new" / "nested"
     env = {"RUNS": str(runs), "R2R_DATA": synth_dir, "PYTHON": fake[0], "FAKE_LOG": str(fake[1]), "PRESET": "cpu",
            "SEED": "3"}
@@ -269,9 +269,11 @@ def test_the_stages_their_arguments_and_a_rerun_that_skips_them(fake, synth_dir,
     machines = (run / "machines.txt").read_text().splitlines()  # one line per invocation: its time and CPU
     assert len(machines) == 2 and all(re.match(r"^\d{4}-\d\d-\d\dT\S+Z .+, %d cores, OMP_NUM_THREADS=1$" % (
         os.cpu_count()), m) for m in machines), machines  # every core, not nproc's OMP_NUM_THREADS
-    first = (run / "eval" / "log.txt").read_text()
+    log = run / "eval" / "log.txt"
+    first = log.read_text()
     assert train_sh({**env, "ABLATION": "predictor"}).returncode == 0  # a later invocation evaluates rpa_plain
-    assert (run / "eval" / "log.txt").read_text().startswith(first) and len((run / "eval" / "log.txt").read_text()) > len(first)
+    after = log.read_text()
+    assert after.startswith(first) and len(after) > len(first)
 
 
 def test_settings_at_their_limits_are_accepted(fake, synth_dir, tmp_path):
