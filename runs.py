@@ -118,7 +118,7 @@ def config_overrides(args, config_cls):
 
 
 RUN_FILES = ("log.jsonl", "last.pt", "best.pt")  # what a run writes into its --out, beside .lock and temp files
-TRAIN_SH_FILES = ("done.json", "done.json.tmp", "wall_s")  # what train.sh keeps in a stage's run folder
+TRAIN_SH_FILES = ("done.json", "done.json.tmp", "wall_s", "started")  # what train.sh keeps in a stage's run folder
 
 
 def check_train_args(args, cfg):

@@ -123,15 +123,22 @@ train() {
 # done.json: the seconds it took, summed over the runs that resumed it, and its last log row.
 run_phase() {
   local dir=$1; shift
-  local resume=() t0 final prev=0
-  # A stage killed after a checkpoint resumes; one killed before its first starts afresh, its partial files
-  # removed, unless a run holds the folder's lock (then rpa.py refuses it, naming that run).
+  local resume=() t0 final prev=0 since
+  [ ! -f "$dir/wall_s" ] || prev=$(cat "$dir/wall_s")
+  # A stage killed after a checkpoint resumes, and the killed run's time up to that checkpoint counts (from its
+  # start, in DIR/started, to last.pt's time; what came after it is trained again). One killed before its first
+  # checkpoint starts afresh, its partial files removed, unless a run holds the folder's lock (then rpa.py
+  # refuses it, naming that run).
   if [ -f "$dir/last.pt" ]; then resume=(--resume)
+    if [ -f "$dir/started" ]; then
+      since=$(( $(stat -c %Y "$dir/last.pt") - $(cat "$dir/started") ))  # <= 0: killed before a new checkpoint
+      (( since <= 0 )) || prev=$(( prev + since ))
+    fi
   else flock -n "$dir/.lock" rm -f -- "$dir/log.jsonl" "$dir/best.pt" || true; fi
   t0=$(date +%s)
+  echo "$prev" > "$dir/wall_s" && echo "$t0" > "$dir/started" || return
   final=$("$PY" rpa.py train "${COMMON[@]}" --out "$dir" "${resume[@]}" "$@" | tail -n 1) || return
-  [ ! -f "$dir/wall_s" ] || prev=$(cat "$dir/wall_s")
-  echo $(( prev + $(date +%s) - t0 )) > "$dir/wall_s" || return
+  echo $(( prev + $(date +%s) - t0 )) > "$dir/wall_s" && rm -f -- "$dir/started" || return
   "$PY" -c 'import json, sys; print(json.dumps({"seconds": int(sys.argv[1]), "final": json.loads(sys.argv[2])}))' \
     "$(cat "$dir/wall_s")" "$final"
 }

@@ -413,6 +413,29 @@ def test_a_stage_killed_before_its_first_checkpoint_starts_afresh(fake, synth_di
     assert len(rl) == 1 and "--resume" not in rl[0]
 
 
+def test_a_killed_stage_counts_its_time_up_to_its_last_checkpoint(fake, synth_dir, tmp_path):
+    """done.json's seconds sum, over the runs of a stage, each killed run's time from its start (DIR/started)
+    to its last checkpoint, and the finished run's whole time; a run killed before a new checkpoint adds
+    nothing. The kills are the fake's failures after it writes last.pt; their times are set by hand (a run
+    1,000 s long, then one killed before a new checkpoint). Planted bugs caught: the old run_phase (the killed
+    runs' time lost: seconds 0); the difference added when negative (seconds below 1,000); started kept."""
+    env = {"RUNS": str(tmp_path / "runs"), "R2R_DATA": synth_dir, "PYTHON": fake[0], "FAKE_LOG": str(fake[1]),
+           "PRESET": "smoke", "JOBS": "1"}
+    stage = tmp_path / "runs" / "smoke-geometry-s0" / "rl"
+    fail = r"^rpa.py train .*/rl( |$)"
+    assert train_sh(env, FAKE_FAIL=fail).returncode == 7
+    checkpoint = (stage / "last.pt").stat().st_mtime
+    (stage / "started").write_text("%d\n" % (checkpoint - 1000))  # the killed run started 1,000 s earlier
+    assert train_sh(env, FAKE_FAIL=fail).returncode == 7
+    assert int((stage / "wall_s").read_text()) == 1000  # counted when the stage resumed
+    started = int((stage / "started").read_text())
+    os.utime(stage / "last.pt", (started - 50, started - 50))  # this run made no checkpoint of its own
+    p = train_sh(env)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert 1000 <= json.load(open(stage / "done.json"))["seconds"] <= 1000 + 300
+    assert not (stage / "started").exists()
+
+
 @pytest.mark.skipif(os.path.isfile(os.path.join(ROOT, "data", "r2r", "connectivity", "scans.txt")),
                     reason="data/r2r is there: train.sh downloads nothing")
 def test_a_failed_download_stops_train_sh(fake, tmp_path):
