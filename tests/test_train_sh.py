@@ -418,7 +418,7 @@ def test_a_killed_stage_counts_its_time_up_to_its_last_checkpoint(fake, synth_di
     to its last checkpoint, and the finished run's whole time; a run killed before a new checkpoint adds
     nothing. The kills are the fake's failures after it writes last.pt; their times are set by hand (a run
     1,000 s long, then one killed before a new checkpoint). Planted bugs caught: the old run_phase (the killed
-    runs' time lost: seconds 0); the difference added when negative (seconds below 1,000); started kept."""
+    runs' time lost: no wall_s after the kills); the difference added when negative (seconds below 1,000); started kept."""
     env = {"RUNS": str(tmp_path / "runs"), "R2R_DATA": synth_dir, "PYTHON": fake[0], "FAKE_LOG": str(fake[1]),
            "PRESET": "smoke", "JOBS": "1"}
     stage = tmp_path / "runs" / "smoke-geometry-s0" / "rl"
