@@ -23,8 +23,9 @@ def bench(cfg, iters=5, log=None, plain=False):
     language encoder, the simulator, the rest of the forward pass: the decoder steps, the backward pass, the
     optimizer step); the iteration's matmul work in GFLOP and its float32 floor, the seconds that work takes
     at this machine's matmul rate; and greedy evaluation of val_unseen per phase. The environment model is
-    untrained: speed does not depend on its weights. With plain, each phase is also timed with the plain form of
-    the speed-only form (LanguageEncoder.fast off), interleaved with the others: <phase>_plain."""
+    untrained: speed does not depend on its weights. With plain, each phase is also timed with the plain forms of
+    the speed-only forms (LanguageEncoder.fast and RecurrentPolicy.fast off), interleaved with the others:
+    <phase>_plain."""
     device = R.pick_device(cfg)
     world, eps, vocab = R.load_splits(cfg, ["train", "val_unseen"], log=log)
     env = E.R2RBatch(world, eps["train"], cfg.batch_size, seed=cfg.seed, max_steps=cfg.max_steps)
@@ -32,7 +33,7 @@ def bench(cfg, iters=5, log=None, plain=False):
     phases = [p + form for p in ("xe", "rl", "rpa") for form in ("", "_plain")[:1 + plain]]
     models = {p: rpa.Agent(len(vocab), world.feature_dim, cfg, rpa=p.startswith("rpa")).to(device) for p in phases}
     for p, model in models.items():
-        model.encoder.fast = not p.endswith("_plain")
+        model.encoder.fast = model.policy.fast = not p.endswith("_plain")
     opts = {p: torch.optim.Adam([q for q in m.parameters() if q.requires_grad], lr=cfg.lr) for p, m in models.items()}
     spent = {}
 
@@ -153,6 +154,6 @@ def main(args):
     print("float32 floor: the iteration's matmul work at this machine's best float32 matmul rate, %.0f GFLOP/s; "
           "rpa / rl in GFLOP = %.2fx" % (res["matmul_gflop_per_s"], res["rpa_over_rl_gflop"]))
     if args.plain:
-        print("the speed-only form against its plain form (LanguageEncoder.fast), whole iterations: %s" % ", ".join(
-            "%s %.2fx" % (p, res["fast_over_plain_" + p]) for p in ("xe", "rl", "rpa")))
+        print("the speed-only forms against their plain forms (LanguageEncoder.fast, RecurrentPolicy.fast), whole "
+              "iterations: %s" % ", ".join("%s %.2fx" % (p, res["fast_over_plain_" + p]) for p in ("xe", "rl", "rpa")))
     print(json.dumps(res))

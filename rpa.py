@@ -192,6 +192,27 @@ def attend(h, words, mask):
     return torch.bmm(torch.softmax(e, -1), words)  # (B, K, H) Eq. 4
 
 
+class FastAttend(torch.autograd.Function):
+    """Speed only, beside attend (RecurrentPolicy.fast): the same forward, its backward written out. Autograd
+    gives the word features their gradient as two outer products (bmm of inner size K = 1, slow on the CPU),
+    each transposed into place; here it is one bmm of inner size 2K. Equal to attend to float rounding."""
+
+    @staticmethod
+    def forward(ctx, h, words, mask):
+        e = torch.bmm(h, words.transpose(1, 2)).masked_fill(~mask[:, None, :], float("-inf"))  # (B, K, L) Eq. 5
+        alpha = torch.softmax(e, -1)  # (B, K, L)
+        ctx.save_for_backward(h, words, alpha)
+        return torch.bmm(alpha, words)  # (B, K, H) Eq. 4
+
+    @staticmethod
+    def backward(ctx, dc):
+        h, words, alpha = ctx.saved_tensors
+        d_alpha = torch.bmm(dc, words.transpose(1, 2))  # (B, K, L)
+        de = alpha * (d_alpha - (d_alpha * alpha).sum(-1, keepdim=True))  # (B, K, L) the softmax's; 0 where masked
+        dw = torch.bmm(torch.cat([alpha, de], 1).transpose(1, 2), torch.cat([dc, h], 1))  # (B, L, H)
+        return torch.bmm(de, words), dw, None  # dh (B, K, H), dw
+
+
 class RecurrentPolicy(nn.Module):
     """Sec. 3.4 and Appendix B: h_t = LSTM(h_{t-1}, [c_t, s_t, a_{t-1}]) (Eq. 6), whose feature is [h_t; c_t],
     and its projection to action logits when it acts alone (the model-free agent and the look-ahead policy)."""
@@ -201,11 +222,12 @@ class RecurrentPolicy(nn.Module):
         self.action_embedding = nn.Embedding(A + 1, cfg.action_emb)  # + <start>
         self.lstm = nn.LSTMCell(cfg.hidden + feature_dim + cfg.action_emb, cfg.hidden)
         self.head = mlp(2 * cfg.hidden, cfg.hidden, A, act=nn.Tanh)
+        self.fast = True  # attention by FastAttend: its backward written out, same values
 
     def step(self, words, mask, s, a_prev, h, cell):
         """s (B, K, F), a_prev (B, K), h and cell (B, K, H) -> [h_t; c_t] (B, K, 2H), h, cell (B, K, H)."""
         B, K, H = h.shape
-        c = attend(h, words, mask)  # (B, K, H) Eqs. 4-5 on h_{t-1}
+        c = (FastAttend.apply if self.fast else attend)(h, words, mask)  # (B, K, H) Eqs. 4-5 on h_{t-1}
         x = torch.cat([c, s, self.action_embedding(a_prev)], -1)  # (B, K, H + F + action_emb)
         h, cell = self.lstm(x.reshape(B * K, -1), (h.reshape(B * K, H), cell.reshape(B * K, H)))  # Eq. 6
         h, cell = h.reshape(B, K, H), cell.reshape(B, K, H)

@@ -399,8 +399,8 @@ def add_bench_flags(b):
     b.add_argument("--against", metavar="TREE", help="also time TREE's rpa.py bench (e.g. a git worktree of an older "
                    "commit), alternating with this one in subprocesses, and print this / TREE per figure")
     b.add_argument("--rounds", type=U.bounded(int, 1), default=2, help="--against: runs of each tree (medians)")
-    b.add_argument("--plain", action="store_true", help="also time each phase with the plain form of the speed-only "
-                   "form (LanguageEncoder.fast off), interleaved, and print fast / plain")
+    b.add_argument("--plain", action="store_true", help="also time each phase with the plain forms of the speed-only "
+                   "forms (LanguageEncoder.fast, RecurrentPolicy.fast off), interleaved, and print fast / plain")
 
 
 def eval_outputs(args, path, split):

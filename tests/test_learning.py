@@ -321,7 +321,7 @@ def test_the_policy_feature_drops_out_in_training_only(kind, synth):
 
 
 def test_length_sorted_encoder_equals_one_lstm_over_the_padded_batch():
-    """The one speed-only form of rpa.py against its plain form (LanguageEncoder.fast off: one LSTM over the
+    """The encoder's speed-only form against its plain form (LanguageEncoder.fast off: one LSTM over the
     padded batch): the same word features and weight gradients, to float rounding. Planted bugs caught: a
     quarter cut one word short; the rows of a quarter put back in the wrong order."""
     torch.manual_seed(0)
@@ -362,6 +362,62 @@ def test_length_sorted_encoder_keeps_every_greedy_action(synth):
             rolls.append(rpa.rollout(model, env, env.reset(np.arange(n)), "greedy", CPU))
     assert torch.equal(rolls[0]["actions"], rolls[1]["actions"]) and len(set(rolls[0]["actions"].flatten().tolist())) > 2
     torch.testing.assert_close(rolls[0]["logits"], rolls[1]["logits"], rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("K", [1, 3])
+def test_written_out_attention_equals_autograd_s(K):
+    """The attention's speed-only form (FastAttend, RecurrentPolicy.fast) against attend under autograd, with K
+    rows per episode and masked words: the same c_t bit for bit, the same gradients of h and of the word
+    features to float rounding, and none on a masked word. Planted bugs caught: the softmax's backward without
+    its sum term; the word features' gradient without its d_e h part; d_alpha taken from h instead of dc."""
+    torch.manual_seed(0)
+    lengths = torch.tensor([5, 1, 7, 3])
+    mask = torch.arange(7)[None] < lengths[:, None]  # (B, L)
+    weight = torch.randn(4, K, 6)  # the gradient of c_t
+    outs = []
+    for f in (rpa.FastAttend.apply, rpa.attend):
+        torch.manual_seed(1)
+        h, words = torch.randn(4, K, 6, requires_grad=True), torch.randn(4, 7, 6, requires_grad=True)
+        c = f(h, words, mask)
+        outs.append((c,) + torch.autograd.grad((c * weight).sum(), (h, words)))
+    (c_fast, dh_fast, dw_fast), (c_plain, dh_plain, dw_plain) = outs
+    assert torch.equal(c_fast, c_plain)
+    torch.testing.assert_close(dh_fast, dh_plain, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(dw_fast, dw_plain, rtol=1e-5, atol=1e-6)
+    assert not dw_fast[~mask].any() and dw_fast[mask].abs().min() > 0
+
+
+def test_written_out_attention_trains_and_acts_as_the_plain_one(synth):
+    """Three rl iterations of the same agent from the same seed and batches, the attention's speed-only form on
+    and off: the weights stay equal to float rounding, and greedy rollouts of the two take the same actions.
+    Planted bug caught: FastAttend's word gradient left out (returned as None)."""
+    d, world, eps, vocab = synth
+    cfg = smoke(d)
+    torch.manual_seed(0)
+    start = rpa.Agent(len(vocab), world.feature_dim, cfg)
+    trained = []
+    for fast in (True, False):
+        model = copy.deepcopy(start).train()
+        model.policy.fast = fast
+        opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+        env = E.R2RBatch(world, eps["train"], cfg.batch_size, seed=0, max_steps=cfg.max_steps)
+        torch.manual_seed(1)
+        for it in range(3):
+            loss, _ = rpa.losses(cfg, rpa.rollout(model, env, env.reset(), "sample", CPU), it, rl=True)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        trained.append(model.eval())
+    weights = [m.state_dict() for m in trained]
+    for k, v in weights[0].items():
+        assert not torch.equal(v, start.state_dict()[k]), k  # every tensor learned
+        torch.testing.assert_close(v, weights[1][k], rtol=1e-4, atol=1e-6)
+    n = len(eps["train"])
+    env = E.R2RBatch(world, eps["train"], n)
+    with torch.no_grad():
+        rolls = [rpa.rollout(m, env, env.reset(np.arange(n)), "greedy", CPU) for m in trained]
+    assert torch.equal(rolls[0]["actions"], rolls[1]["actions"]) and len(set(rolls[0]["actions"].flatten().tolist())) > 2
+    torch.testing.assert_close(rolls[0]["logits"], rolls[1]["logits"], rtol=1e-4, atol=1e-5)
 
 
 # ----------------------------------------------------------------------------------------------------------

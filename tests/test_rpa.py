@@ -201,7 +201,8 @@ def test_iteration_flops_counts_the_matmuls_and_the_encoder_lstm():
 
 @needs_data
 def test_bench_gives_each_phase_its_float32_floor():
-    """Each phase's float32 floor; with plain, each phase also beside its plain form (LanguageEncoder.fast off)."""
+    """Each phase's float32 floor; with plain, each phase also beside its plain forms (LanguageEncoder.fast and
+    RecurrentPolicy.fast off)."""
     cfg = rpa.make_config("smoke")
     res = bench.bench(cfg, iters=1, plain=True)
     for phase in ("xe", "rl", "rpa"):
