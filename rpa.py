@@ -195,7 +195,8 @@ def attend(h, words, mask):
 class FastAttend(torch.autograd.Function):
     """Speed only, beside attend (RecurrentPolicy.fast): the same forward, its backward written out. Autograd
     gives the word features their gradient as two outer products (bmm of inner size K = 1, slow on the CPU),
-    each transposed into place; here it is one bmm of inner size 2K. Equal to attend to float rounding."""
+    each transposed into place; here it is one bmm of inner size 2K. Equal to attend to float rounding; 0.88x of
+    an rl iteration of the cpu preset at one thread (docs/speed.md)."""
 
     @staticmethod
     def forward(ctx, h, words, mask):
