@@ -88,6 +88,7 @@ def bench(cfg, iters=5, log=None, plain=False):
     for phase, model in models.items():
         out["gflop_%s" % phase] = iteration_flops(lambda: iteration(phase, iters + 1), model.encoder.lstm) / 1e9
         out["floor_s_%s" % phase] = out["gflop_%s" % phase] / out["matmul_gflop_per_s"]
+        out["over_floor_%s" % phase] = out["s_per_iter_%s" % phase] / out["floor_s_%s" % phase]
     out["rpa_over_rl_gflop"] = out["gflop_rpa"] / out["gflop_rl"]
     for phase in ("rl", "rpa"):
         t0 = time.perf_counter()
@@ -145,12 +146,12 @@ def main(args):
               args.preset, R.pick_device(cfg), torch.get_num_threads(), res["s_per_iter_xe"],
               res["s_per_iter_rl"], res["s_per_iter_rpa"], res["rpa_over_rl"], res["eval_val_unseen_s_rl"],
               res["eval_val_unseen_s_rpa"]))
-    print("| phase | s/iteration | %s | GFLOP | float32 floor (s) |\n|---|%s" % (
-        " | ".join(BENCH_PARTS), "---:|" * (len(BENCH_PARTS) + 3)))
+    print("| phase | s/iteration | %s | GFLOP | float32 floor (s) | iteration / floor |\n|---|%s" % (
+        " | ".join(BENCH_PARTS), "---:|" * (len(BENCH_PARTS) + 4)))
     for phase in (p for p in ("xe", "xe_plain", "rl", "rl_plain", "rpa", "rpa_plain") if "gflop_" + p in res):
-        print("| %s | %.3f | %s | %.2f | %.3f |" % (phase, res["s_per_iter_" + phase], " | ".join(
+        print("| %s | %.3f | %s | %.2f | %.3f | %.2fx |" % (phase, res["s_per_iter_" + phase], " | ".join(
             "%.3f" % res["%s_%s" % (phase, k)] for k in BENCH_PARTS), res["gflop_" + phase],
-            res["floor_s_" + phase]))
+            res["floor_s_" + phase], res["over_floor_" + phase]))
     print("float32 floor: the iteration's matmul work at this machine's best float32 matmul rate, %.0f GFLOP/s; "
           "rpa / rl in GFLOP = %.2fx" % (res["matmul_gflop_per_s"], res["rpa_over_rl_gflop"]))
     if args.plain:

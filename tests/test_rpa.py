@@ -208,6 +208,7 @@ def test_bench_gives_each_phase_its_float32_floor():
     for phase in ("xe", "rl", "rpa"):
         assert res["floor_s_" + phase] == pytest.approx(res["gflop_" + phase] / res["matmul_gflop_per_s"])
         assert 0 < res["floor_s_" + phase] < res["s_per_iter_" + phase]  # a floor, not an estimate
+        assert res["over_floor_" + phase] == pytest.approx(res["s_per_iter_" + phase] / res["floor_s_" + phase])
     assert res["gflop_rpa"] > 5 * res["gflop_rl"]  # the imagination: J rollouts of depth M through the env model
     assert res["rpa_over_rl_gflop"] == pytest.approx(res["gflop_rpa"] / res["gflop_rl"])
     for phase in ("xe", "rl", "rpa"):
