@@ -146,7 +146,7 @@ run_phase() {
 # evaluate NAME...: greedy val_seen / val_unseen metrics of each run's best and last checkpoints, in one
 # process; then the last checkpoints again with the instructions shuffled across episodes. rpa.py eval writes
 # each metrics file through a temporary file itself; its logs are appended to, a later invocation's (an ablation
-# on a finished seed) after the first's.
+# on a finished seed) after the first's. With LANES=2 the shuffled evaluation runs beside the other.
 evaluate() {
   local todo=() shuf=() name which
   for name in "$@"; do
@@ -157,8 +157,9 @@ evaluate() {
   done
   mkdir -p "$RUN/eval"
   local ev=("$PY" rpa.py eval --split val_seen,val_unseen --limit "$EVAL_LIMIT" --device "$DEVICE" --out-dir "$RUN/eval")
-  if [ ${#todo[@]} -gt 0 ]; then "${ev[@]}" "${todo[@]}" >> "$RUN/eval/log.txt"; fi
-  if [ ${#shuf[@]} -gt 0 ]; then "${ev[@]}" --shuffle-instructions "${shuf[@]}" >> "$RUN/eval/log_shuffled.txt"; fi
+  as_given() { [ ${#todo[@]} = 0 ] || "${ev[@]}" "${todo[@]}" >> "$RUN/eval/log.txt"; }
+  shuffled() { [ ${#shuf[@]} = 0 ] || "${ev[@]}" --shuffle-instructions "${shuf[@]}" >> "$RUN/eval/log_shuffled.txt"; }
+  together as_given shuffled
 }
 
 # together F G: the stages of F beside those of G when LANES=2, else F's then G's. A failing stage stops its
@@ -171,6 +172,12 @@ together() {
   wait "$a" || rc=$?
   wait "$b" || rc=$?
   [ $rc = 0 ] || exit $rc
+}
+
+# alone CMD...: CMD with both lanes' threads when LANES=2, for a stage that nothing can train beside.
+alone() {
+  if [ "$LANES" = 1 ]; then "$@"; return; fi
+  ( export OMP_NUM_THREADS=$(( 2 * OMP_NUM_THREADS )); "$@" )
 }
 
 # machine: one line for $RUN/machines.txt, where each invocation appends it: a seed reproduces, bit for bit, only
@@ -204,13 +211,13 @@ pipeline() {
   # iterations with the same reward: RPA with its imagined trajectories tau' replaced by zeros (the same agent,
   # predictor and training, only the model-based input removed), RPA with an untrained environment model, and
   # "model-free RL, continued" (more training of RPA's start).
-  # With LANES=2 the stages run in two lanes, side by side, in three steps: the chain to model-free RL beside the
-  # environment model and teacher forcing; then RPA and tau' = 0 beside the untrained environment model and RL
-  # continued; then the ablations. Each stage's result does not depend on the order.
+  # With LANES=2 the stages run in two lanes, side by side, in four steps: XE beside the environment model and
+  # teacher forcing; then model-free RL alone, at both lanes' threads (no stage can train beside it: all the
+  # rest start from it); then RPA and tau' = 0 beside the untrained environment model and RL continued; then the
+  # ablations. Each stage's result does not depend on the order (rl's depends on its threads, to float rounding).
   local rpa=(--phase rpa --reward discounted_success --init "$RUN/rl/last.pt")
-  chain() { train xe_sample --phase xe --feedback sample
-            train rl --phase rl --reward discounted_success --init "$RUN/xe_sample/last.pt"; }
-  beside_chain() { train envmodel --phase envmodel; train xe_teacher --phase xe --feedback teacher; }
+  xe() { train xe_sample --phase xe --feedback sample; }
+  beside_xe() { train envmodel --phase envmodel; train xe_teacher --phase xe --feedback teacher; }
   lookahead() { train rpa "${rpa[@]}" --envmodel "$RUN/envmodel/last.pt" "${CONT[@]}"
                 train rpa_zeros "${rpa[@]}" --imagination zeros --envmodel "$RUN/envmodel/last.pt" "${CONT[@]}"; }
   beside_lookahead() { train rpa_untrained "${rpa[@]}" --imagination untrained "${CONT[@]}"
@@ -227,7 +234,8 @@ pipeline() {
     *) train "$name" --phase rl --reward "${name#rl_}" --init "$RUN/xe_sample/last.pt";; esac; done; }
   two_rewards() { ablate "${rewards[@]:0:2}"; }
   third_and_predictor() { ablate "${rewards[@]:2}" "${predictor[@]}"; }
-  together chain beside_chain
+  together xe beside_xe
+  alone train rl --phase rl --reward discounted_success --init "$RUN/xe_sample/last.pt"
   together lookahead beside_lookahead
   together two_rewards third_and_predictor
   names+=("${rewards[@]}" "${predictor[@]}")
