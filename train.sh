@@ -174,12 +174,6 @@ together() {
   [ $rc = 0 ] || exit $rc
 }
 
-# alone CMD...: CMD with both lanes' threads when LANES=2, for a stage that nothing can train beside.
-alone() {
-  if [ "$LANES" = 1 ]; then "$@"; return; fi
-  ( export OMP_NUM_THREADS=$(( 2 * OMP_NUM_THREADS )); "$@" )
-}
-
 # machine: one line for $RUN/machines.txt, where each invocation appends it: a seed reproduces, bit for bit, only
 # on the same kind of CPU with the same threads (docs/reliability.md).
 machine() {
@@ -211,13 +205,13 @@ pipeline() {
   # iterations with the same reward: RPA with its imagined trajectories tau' replaced by zeros (the same agent,
   # predictor and training, only the model-based input removed), RPA with an untrained environment model, and
   # "model-free RL, continued" (more training of RPA's start).
-  # With LANES=2 the stages run in two lanes, side by side, in four steps: XE beside the environment model and
-  # teacher forcing; then model-free RL alone, at both lanes' threads (no stage can train beside it: all the
-  # rest start from it); then RPA and tau' = 0 beside the untrained environment model and RL continued; then the
-  # ablations. Each stage's result does not depend on the order (rl's depends on its threads, to float rounding).
+  # With LANES=2 the stages run in two lanes, side by side, in three steps: the chain to model-free RL beside the
+  # environment model and teacher forcing; then RPA and tau' = 0 beside the untrained environment model and RL
+  # continued; then the ablations. Each stage's result does not depend on the order.
   local rpa=(--phase rpa --reward discounted_success --init "$RUN/rl/last.pt")
-  xe() { train xe_sample --phase xe --feedback sample; }
-  beside_xe() { train envmodel --phase envmodel; train xe_teacher --phase xe --feedback teacher; }
+  chain() { train xe_sample --phase xe --feedback sample
+            train rl --phase rl --reward discounted_success --init "$RUN/xe_sample/last.pt"; }
+  beside_chain() { train envmodel --phase envmodel; train xe_teacher --phase xe --feedback teacher; }
   lookahead() { train rpa "${rpa[@]}" --envmodel "$RUN/envmodel/last.pt" "${CONT[@]}"
                 train rpa_zeros "${rpa[@]}" --imagination zeros --envmodel "$RUN/envmodel/last.pt" "${CONT[@]}"; }
   beside_lookahead() { train rpa_untrained "${rpa[@]}" --imagination untrained "${CONT[@]}"
@@ -234,8 +228,7 @@ pipeline() {
     *) train "$name" --phase rl --reward "${name#rl_}" --init "$RUN/xe_sample/last.pt";; esac; done; }
   two_rewards() { ablate "${rewards[@]:0:2}"; }
   third_and_predictor() { ablate "${rewards[@]:2}" "${predictor[@]}"; }
-  together xe beside_xe
-  alone train rl --phase rl --reward discounted_success --init "$RUN/xe_sample/last.pt"
+  together chain beside_chain
   together lookahead beside_lookahead
   together two_rewards third_and_predictor
   names+=("${rewards[@]}" "${predictor[@]}")

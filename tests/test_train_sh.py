@@ -18,7 +18,7 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SETTINGS = ("PRESET", "FEATURES", "SEED", "SEEDS", "DEVICE", "ABLATION", "CONT_ITERS", "EVAL_LIMIT", "RUNS",
             "R2R_DATA", "PYTHON", "FAKE_LOG", "FAKE_FAIL", "JOBS", "OMP_NUM_THREADS", "FAKE_OMP_LOG", "FAKE_WAIT")
-TRAINED = ["xe_sample", "envmodel", "xe_teacher", "rl", "rpa", "rpa_zeros", "rpa_untrained", "rl_cont"]  # JOBS=1
+TRAINED = ["xe_sample", "rl", "envmodel", "xe_teacher", "rpa", "rpa_zeros", "rpa_untrained", "rl_cont"]  # JOBS=1
 EVALUATED = {"xe_teacher", "xe_sample", "rl", "rl_cont", "rpa", "rpa_zeros", "rpa_untrained"}
 
 FAKE = '''#!{python}
@@ -37,7 +37,7 @@ with open(os.environ["FAKE_LOG"], "a") as f:
     f.write(json.dumps(args) + "\\n")
 if os.environ.get("FAKE_OMP_LOG"):
     with open(os.environ["FAKE_OMP_LOG"], "a") as f:
-        f.write(json.dumps([os.environ.get("OMP_NUM_THREADS", "unset")] + args) + "\\n")
+        f.write(os.environ.get("OMP_NUM_THREADS", "unset") + "\\n")
 opt = lambda name: args[args.index(name) + 1]
 touch = lambda path: open(path, "w").close()
 me = (os.path.basename(opt("--out")) if args[:2] == ["rpa.py", "train"] else
@@ -315,7 +315,7 @@ def test_several_seeds_train_side_by_side_at_one_thread_each(jobs, omp, fake, sy
     assert c[-1][0] == "report.py" and "--out" in c[-1]
     for seed in ("0", "1"):
         assert ["rpa.py", "train"] in [x[:2] for x in c if "--seed" in x and x[x.index("--seed") + 1] == seed]
-    assert {t for t, *_ in calls(tmp_path / "omp.txt")} == {omp}
+    assert set((tmp_path / "omp.txt").read_text().split()) == {omp}
     again = {**env, "RUNS": str(tmp_path / "runs2"), "FAKE_LOG": str(tmp_path / "calls2.jsonl")}
     p = train_sh(again, FAKE_FAIL=r"^rpa.py train .*--seed 1 .*/rl( |$)")
     assert p.returncode == 7, (p.returncode, p.stderr[-3000:])
@@ -325,43 +325,34 @@ def test_several_seeds_train_side_by_side_at_one_thread_each(jobs, omp, fake, sy
 
 @pytest.mark.parametrize("jobs", ["2", "1"])
 def test_one_seed_trains_in_two_lanes_at_one_thread_each(jobs, fake, synth_dir, tmp_path):
-    """One seed with JOBS=2 (the default): XE trains beside the environment model and teacher forcing; then
-    model-free RL alone at two threads; then RPA and tau' = 0 beside the other two controls; then two of Table
-    2's rewards beside the third and the stand-alone predictor; every other call with OMP_NUM_THREADS=1, every
-    stage once, each lane in its order; the shuffled evaluation beside the other. JOBS=1: one stage at a time in
-    TRAINED's order, the user's threads.
+    """One seed with JOBS=2 (the default): the chain to model-free RL trains beside the environment model and
+    teacher forcing, two of Table 2's rewards beside the third and the stand-alone predictor, each call with
+    OMP_NUM_THREADS=1, and every stage once, each lane in its order; JOBS=1 one stage at a time in TRAINED's
+    order, the user's threads.
     A stage failing in one lane stops train.sh with its status after the other lane's stages end: nothing of the
-    next step starts, no report, no .tmp. Planted bugs caught: LANES never 2 (xe_sample waited in vain for
-    xe_teacher); the three rewards in one lane (rl_success waited in vain for rl_discounted); the lanes' statuses
-    not collected (RPA trained after the failure); rl at one thread; a stage beside rl at two; the evaluations one
-    after the other (the shuffled one waited in vain)."""
+    next step starts, no report, no .tmp. Planted bugs caught: LANES never 2 (rl waited in vain for xe_teacher); the
+    three rewards in one lane (rl_success waited in vain for rl_discounted); the lanes' statuses not collected
+    (RPA trained after the failure); the two evaluations one after the other (eval waited in vain for shuffled)."""
     env = {"RUNS": str(tmp_path / "runs"), "R2R_DATA": synth_dir, "PYTHON": fake[0], "FAKE_LOG": str(fake[1]),
            "PRESET": "smoke", "SEED": "5", "JOBS": jobs, "FAKE_OMP_LOG": str(tmp_path / "omp.txt"), "ABLATION": "1"}
-    waits = "xe_sample:xe_teacher,rl_success:rl_discounted,eval:shuffled" if jobs == "2" else ""
-    p = train_sh(env, FAKE_WAIT=waits)
+    p = train_sh(env, FAKE_WAIT="rl:xe_teacher,rl_success:rl_discounted,eval:shuffled" if jobs == "2" else "")
     assert p.returncode == 0, p.stderr[-3000:]
     order, everything = list(trainings(fake[1])), TRAINED + ["rl_global", "rl_success", "rl_discounted", "rpa_plain"]
     assert sorted(order) == sorted(everything) and calls(fake[1])[-1][0] == "report.py"
-    threads = {}  # OMP_NUM_THREADS -> the calls' names (a training run's folder, else the program)
-    for t, *c in calls(tmp_path / "omp.txt"):
-        threads.setdefault(t, set()).add(os.path.basename(c[c.index("--out") + 1]) if c[:2] == ["rpa.py", "train"]
-                                         else c[0])
     if jobs == "1":
-        assert order == everything and set(threads) == {"unset"}
+        assert order == everything and set((tmp_path / "omp.txt").read_text().split()) == {"unset"}
         return
-    assert set(threads) == {"1", "2"} and threads["2"] == {"rl"} and "rl" not in threads["1"], threads
-    for lane in (["xe_sample"], ["envmodel", "xe_teacher"], ["rpa", "rpa_zeros"], ["rpa_untrained", "rl_cont"],
+    assert set((tmp_path / "omp.txt").read_text().split()) == {"1"}
+    for lane in (["xe_sample", "rl"], ["envmodel", "xe_teacher"], ["rpa", "rpa_zeros"], ["rpa_untrained", "rl_cont"],
                  everything[8:10], everything[10:]):
         assert [n for n in order if n in lane] == lane
-    for step, after in ((everything[:3], everything[3:]), (everything[:4], everything[4:]),
-                        (everything[:8], everything[8:])):  # four steps
+    for step, after in ((everything[:4], everything[4:]), (everything[:8], everything[8:])):  # three steps
         assert max(map(order.index, step)) < min(map(order.index, after)), order
     again = {**env, "RUNS": str(tmp_path / "runs2"), "FAKE_LOG": str(tmp_path / "calls2.jsonl")}
-    p = train_sh(again, FAKE_FAIL=r"^rpa.py train .*/xe_sample( |$)")
+    p = train_sh(again, FAKE_FAIL=r"^rpa.py train .*/rl( |$)")
     run = tmp_path / "runs2" / "smoke-geometry-s5"
     assert p.returncode == 7, (p.returncode, p.stderr[-3000:])
-    assert (run / "xe_teacher" / "done.json").exists() and not (run / "xe_sample" / "done.json").exists()
-    assert "rl" not in trainings(tmp_path / "calls2.jsonl")
+    assert (run / "xe_teacher" / "done.json").exists() and not (run / "rl" / "done.json").exists()
     assert [c for c in calls(tmp_path / "calls2.jsonl") if "rpa" in c or c[0] == "report.py"] == []
     assert not (run / "rpa").exists() and leftovers(tmp_path) == [], leftovers(tmp_path)
 
