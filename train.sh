@@ -249,7 +249,7 @@ pipeline() {
 LANES=1
 if [ ${#seeds[@]} -eq 1 ] && [ "$JOBS" -ge 2 ]; then
   # One seed, JOBS >= 2: its stages in two lanes (together), one torch thread each unless OMP_NUM_THREADS says
-  # otherwise, as the seeds of a study run: 91 min on the 2-core machine (docs/speed.md), against 156 min of
+  # otherwise, as the seeds of a study run: 91-112 min on the 2-core machine (docs/speed.md), against 156 min of
   # stage times one after the other.
   LANES=2; export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
   pipeline "${seeds[0]}"
