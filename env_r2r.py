@@ -7,20 +7,14 @@ navigable location 1 (the adjacent viewpoint nearest the centre of the view).
 The simulator comes first: the graph and the World that holds every loaded scan, the state (a viewpoint and
 one of its views), navigable locations, actions, the teacher, episodes, the batched environment R2RBatch
 and the metrics. Everything that does not change is tabulated once per World, so that a step of the whole
-batch is a few gathers. The tooling follows: files, the feature cache, the ResNet TSV reader, baseline
-agents and teacher statistics, download, bench and the command line.
+batch is a few gathers. Then what it needs to load its files (the data folder, the feature cache, the ResNet
+TSV), and the edges every command shares (checked reads, atomic writes, one-line errors). Its command line
+(baselines, scoring, download) is support/r2r_tools.py.
 
 Legend for shape comments (shared with rpa.py and infer_numpy.py):
   B batch, L instruction tokens, F state features, A = 6 actions, G viewpoints of all loaded scans, N
   viewpoints of one scan, V = 36 discrete views of a viewpoint, K directed edges of all loaded scans,
   E episodes, T steps.
-
-    python env_r2r.py eval --agent shortest --split val_unseen
-    python env_r2r.py score results.json --split val_unseen
-    python env_r2r.py teacher --split train
-    python env_r2r.py bench [--against TREE]
-    python env_r2r.py features
-    python env_r2r.py download --dest data/r2r
 """
 import argparse
 import base64
@@ -34,12 +28,12 @@ import re
 import stat
 import string
 import sys
+import tempfile
 import time
+import zipfile
 
 import numpy as np
 
-from util import (DataError, ArgParser, atomic_save, bench_against, bounded, check_output, cli_exit, is_list_of,
-                  is_number, progress, read_json, write_json)
 
 ACTIONS = ("left", "right", "up", "down", "forward", "stop")  # the paper's six actions, in its order
 LEFT, RIGHT, UP, DOWN, FORWARD, STOP = range(6)
@@ -57,15 +51,7 @@ VIEW_DIMS = np.r_[24:32, 80:83, 84:108]
 GEOMETRY_VERSION = 1  # bump when the geometric features change, so stale caches are not read
 METRIC_KEYS = ("TL", "NE", "SR", "OSR", "SPL", "nDTW", "SDTW", "CLS")
 
-R2R_BASE = "https://storage.googleapis.com/bringmeaspoon/R2Rdata"
-CONNECTIVITY_BASE = "https://raw.githubusercontent.com/peteanderson80/Matterport3DSimulator/master/connectivity"
-SHA256 = {
-    "R2R_train.json": "e7333a78386e12a72219a5b55a1d8dfb87e45b63408c060b2d44c66a5e12c523",
-    "R2R_val_seen.json": "b9fa5a68e28e289de5e078a770660aa166d88c73fca9e0ee4a19f5168aac1343",
-    "R2R_val_unseen.json": "e12fb134dd14a4617d27cdaab560d9029b4bee5b3c740645de49dfb9e2ff585a",
-    "R2R_test.json": "f7e28b527ab7fd209010439b327269c18d315888c68ecc81486ef20d58046f10",
-    "connectivity/scans.txt": "a09a1f19b6facc68dfb240110b4ff2183bd2b5a5af61badbdcd234319ccd3c39",
-}
+
 
 
 # ==========================================================================================================
@@ -682,7 +668,7 @@ def load(data_dir=None, splits="val_unseen", features="geometry", vocab=None, lo
 
 
 # ==========================================================================================================
-# Tooling: files, feature cache, ResNet features, baselines and teacher statistics, download, bench, CLI
+# Loading: files, feature cache, ResNet features
 # ==========================================================================================================
 
 
@@ -698,7 +684,7 @@ def resolve_data_dir(data_dir=None):
             return d
         if d == data_dir:
             break  # an explicit --data-dir that is wrong is an error, not a hint to look elsewhere
-    raise DataError("no R2R data in %s; fetch it with: python env_r2r.py download --dest data/r2r"
+    raise DataError("no R2R data in %s; fetch it with: python -m support.r2r_tools download --dest data/r2r"
                     % " or ".join(tried))
 
 
@@ -712,7 +698,7 @@ def load_tasks(data_dir, splits):
             raise DataError("unknown split %r; choose from %s" % (split, ", ".join(SPLITS)))
         path = os.path.join(data_dir, "R2R_%s.json" % split)
         if not os.path.isfile(path):
-            raise DataError("missing %s; fetch it with: python env_r2r.py download" % path)
+            raise DataError("missing %s; fetch it with: python -m support.r2r_tools download" % path)
         split_items = read_task_file(path)
         if not split_items:
             raise DataError("%s holds no tasks: the split %s is empty" % (path, split))
@@ -774,7 +760,7 @@ def _cache_dir(data_dir):
 
 
 def inputs_of(data_dir, features=(), cache_dir=None):
-    """What a command reads beside its checkpoints, for util.check_output: the data folder (task files, graphs,
+    """What a command reads beside its checkpoints, for check_output: the data folder (task files, graphs,
     scans.txt), the feature cache (cache_dir, else its default) and the file of each `resnet:PATH` in features."""
     resnet = [f[len("resnet:"):] for f in features if f and f.startswith("resnet:")]
     return [data_dir, cache_dir or _cache_dir(data_dir)] + resnet
@@ -867,170 +853,6 @@ def read_resnet_tsv(path, world):
     return feats
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Baseline agents (the original R2R code's), which double as sanity checks; teacher statistics
-
-
-def run_agent(env, agent, idx, seed=0):
-    """Roll out a baseline over episodes idx in batches; returns the results list."""
-    rng = np.random.default_rng(seed)
-    results = []
-    for s in range(0, len(idx), env.batch_size):
-        obs = env.reset(idx[s: s + env.batch_size])
-        if agent == "shortest":
-            results += shortest_trajectories(env)
-            continue
-        turns = rng.integers(-11, 1, size=len(env.idx))  # random: turn right 0..11 times, then forward x5
-        while not obs["ended"].all():
-            if agent == "stop":
-                a = np.full(len(env.idx), STOP)
-            elif agent == "teacher":
-                a = obs["teacher"]
-            else:
-                a = np.where(turns >= 5, STOP, np.where((turns < 0) | ~obs["can_forward"], RIGHT, FORWARD))
-                turns = turns + ((turns < 0) | obs["can_forward"])
-            obs = env.step(a)
-        results += env.trajectories()
-    return results
-
-
-def shortest_trajectories(env):
-    """The original ShortestAgent: it moves to any navigable location, so it follows the shortest path."""
-    out = []
-    w = env.world
-    for b, e in enumerate(env.idx):
-        vp, goal = env.episodes.start[e], env.episodes.goal[e]
-        heading = float((env.view[b] % 12) * HEADING_STEP)
-        traj = [[w.vp_ids[vp], heading, 0.0]]
-        while vp != goal:
-            vp = int(w.next_hop(np.array([vp]), np.array([goal]))[0])
-            traj.append([w.vp_ids[vp], heading, 0.0])
-        out.append({"instr_id": env.episodes.instr_ids[e], "trajectory": traj})
-    return out
-
-
-def teacher_stats(world, episodes, max_steps=20, cap=300):
-    """How the shortest-path teacher fares under the simulator's forward semantics, over every episode.
-
-    Forward goes to navigable location 1, not always the teacher's next hop, so the teacher can take
-    detours and, rarely, loop; the rollout is cut at `cap` actions and an episode not at its goal by then
-    counts as not reaching it. Returns fractions of episodes: reach_20 (at the goal after at most max_steps
-    actions), reach_any (within cap), SR_20 (NE < 3 m after max_steps actions, what a max_steps episode
-    scores), mean_actions (actions up to and including the stop, over the episodes that reach the goal),
-    and forward_off_path (fraction of the teacher's forward steps that land off its next hop).
-    """
-    if any(len(p) < 2 for p in episodes.paths):
-        raise DataError("the teacher needs goals, which this split does not have")
-    env = R2RBatch(world, episodes, len(episodes), max_steps=cap)
-    obs = env.reset(np.arange(len(episodes)))
-    arrive = np.where(env.vp == env.goal, 0, -1)  # (E,) actions taken when first at the goal
-    forward = off_path = 0
-    while not obs["ended"].all():
-        a, vp = obs["teacher"], env.vp
-        go = (a == FORWARD) & ~obs["ended"]
-        hop = world.next_hop(vp, env.goal)
-        obs = env.step(a)
-        forward += int(go.sum())
-        off_path += int((go & (env.vp != hop)).sum())
-        arrive = np.where((arrive < 0) & (env.vp == env.goal), env.t, arrive)
-    vp_20 = env.history[min(max_steps, len(env.history) - 1)][0]
-    reached = arrive >= 0
-    return {
-        "episodes": len(episodes),
-        "reach_20": float(np.mean(reached & (arrive <= max_steps))),
-        "reach_any": float(np.mean(reached)),
-        "mean_actions": float(np.mean(arrive[reached] + 1)) if reached.any() else float("nan"),
-        "SR_20": float(np.mean(world.distance(vp_20, env.goal) < SUCCESS_M)),
-        "forward_off_path": off_path / max(forward, 1),
-    }
-
-
-# ----------------------------------------------------------------------------------------------------------
-# Download
-
-
-def download(dest, r2r_base=R2R_BASE, connectivity_base=CONNECTIVITY_BASE, log=None):
-    """Fetch the four R2R task files and the connectivity graphs into dest, checked, each written atomically.
-
-    Every file is checked before it is written (sha256 where known, else its JSON structure), so a
-    damaged download leaves no file behind; scans.txt, which resolve_data_dir takes as the mark of a
-    complete data directory, is written last.
-    """
-    import http.client
-    import urllib.request
-
-    log = log or progress
-    root = os.path.abspath(dest)
-
-    def fetch(url, rel, check):
-        out = os.path.abspath(os.path.join(root, rel))
-        if os.path.commonpath([out, root]) != root:
-            raise DataError("refusing to write %s outside %s" % (rel, dest))
-        try:
-            with urllib.request.urlopen(url, timeout=60) as r:
-                data = r.read()
-        except (OSError, ValueError, http.client.HTTPException) as e:
-            raise DataError("download of %s failed: %s" % (url, e)) from None
-        want = SHA256.get(rel)
-        if want and hashlib.sha256(data).hexdigest() != want:
-            raise DataError("%s: sha256 mismatch, the download is damaged; %s not written" % (url, rel))
-        try:
-            check(data)
-        except (ValueError, DataError) as e:
-            raise DataError("%s: %s; %s not written" % (url, e, rel)) from None
-        return out, data
-
-    def save(out, data):
-        atomic_save(out, lambda f: f.write(data))
-
-    for split in SPLITS:
-        name = "R2R_%s.json" % split
-        log(name + "\n")
-        save(*fetch("%s/%s" % (r2r_base, name), name, lambda b: check_tasks(json.loads(b), name)))
-
-    def check_scans(b):
-        ids = b.decode().split()
-        odd = [x for x in ids if not re.fullmatch(r"[A-Za-z0-9]+", x)]
-        if not ids or odd:
-            raise DataError("scans.txt names an odd scan id %r" % (odd or [""])[0])
-
-    scans_txt = fetch(connectivity_base + "/scans.txt", "connectivity/scans.txt", check_scans)
-    scans = scans_txt[1].decode().split()
-    for k, scan in enumerate(scans):
-        log("\rconnectivity %d/%d" % (k + 1, len(scans)))
-        rel = "connectivity/%s_connectivity.json" % scan
-        save(*fetch("%s/%s_connectivity.json" % (connectivity_base, scan), rel,
-                    lambda b: check_connectivity(json.loads(b), rel)))
-    log("\n")
-    save(*scans_txt)
-
-
-# ----------------------------------------------------------------------------------------------------------
-# Bench
-
-
-def teacher_steps(env, seconds):
-    """Whole batches under teacher actions for about `seconds`: (agent steps, seconds taken)."""
-    steps, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        obs = env.reset()
-        while not obs["ended"].all():
-            steps += int((~obs["ended"]).sum())  # one agent step per episode still running
-            obs = env.step(obs["teacher"])
-    return steps, time.perf_counter() - t0
-
-
-def bench(data_dir, batch=100, seconds=3.0, cache_dir=None, log=None):
-    """Agent steps per second of R2RBatch on the train episodes (teacher actions, geometry features)."""
-    world, ep, _ = load(data_dir, "train", cache_dir=cache_dir, log=log)
-    steps, secs = teacher_steps(R2RBatch(world, ep, batch, seed=0), seconds)
-    return steps / secs
-
-
-# ----------------------------------------------------------------------------------------------------------
-# CLI
-
-
 def metrics_table(rows):
     """A small human-readable table of {name: metrics}."""
     lines = ["%-22s" % "" + "".join("%8s" % k for k in METRIC_KEYS)]
@@ -1040,102 +862,198 @@ def metrics_table(rows):
     return "\n".join(lines)
 
 
-def main(argv=None):
-    p = ArgParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--data-dir", help="R2R data (default: $R2R_DATA, else ./data/r2r)")
-    p.add_argument("--cache-dir", help="feature cache (default: $R2R_CACHE, else <data-dir>/features)")
-    sub = p.add_subparsers(dest="cmd", required=True, parser_class=ArgParser)
-    e = sub.add_parser("eval", help="run a baseline agent and score it")
-    e.add_argument("--agent", choices=["shortest", "random", "stop", "teacher"], default="shortest")
-    e.add_argument("--split", default="val_unseen")
-    e.add_argument("--out", help="write the results JSON here")
-    e.add_argument("--seed", type=bounded(int, 0, 2 ** 32 - 1), default=0)  # what NumPy's seeding takes
-    e.add_argument("--max-steps", type=bounded(int, 1), default=None,
-                   help="default 20 (random agent: 30, as the original)")
-    s = sub.add_parser("score", help="score a results JSON with the official metrics")
-    s.add_argument("results")
-    s.add_argument("--split", default="val_unseen")
-    t = sub.add_parser("teacher", help="how often the shortest-path teacher reaches the goal")
-    t.add_argument("--split", default="train")
-    t.add_argument("--cap", type=bounded(int, 1), default=300,
-                   help="actions after which an episode counts as not reaching")
-    sub.add_parser("features", help="load all scans of connectivity/scans.txt, computing missing features")
-    b = sub.add_parser("bench", help="batched simulator steps per second (batch 100, teacher actions)")
-    b.add_argument("--seconds", type=bounded(float, 0.1), default=3.0)
-    b.add_argument("--against", metavar="TREE", help="also time TREE/env_r2r.py (another checkout, e.g. a git "
-                   "worktree of an older commit), alternating runs, and print the ratio")
-    b.add_argument("--rounds", type=bounded(int, 1), default=3, help="--against: runs of each checkout (medians)")
-    d = sub.add_parser("download", help="fetch the R2R task files and connectivity graphs")
-    d.add_argument("--dest", default=os.path.join("data", "r2r"))
-    d.add_argument("--r2r-base", default=R2R_BASE)
-    d.add_argument("--connectivity-base", default=CONNECTIVITY_BASE)
-    args = p.parse_args(argv)
-    kw = {"cache_dir": args.cache_dir, "log": progress}
+# ==========================================================================================================
+# The commands' edges: files read with checks and written atomically, one-line errors, progress lines (shared
+# by every command of the project, NumPy only, so that env_r2r.py and infer_numpy.py run on their own)
+# ==========================================================================================================
+
+
+MAX_JSON_BYTES = 256 << 20  # refused unread: the largest real file (R2R_train.json, results of train) is under 30 MB
+MAX_MODEL_BYTES = 4 << 30  # checkpoints and exports: a resumable paper-preset last.pt is about 0.2 GB
+
+
+class DataError(Exception):
+    """A user's mistake (missing data, bad file, bad argument): the CLIs print it on one line, exit 2."""
+
+
+def check_size(path, limit):
+    """Refuse a file far larger than any real one before reading it whole."""
+    size = os.path.getsize(path)
+    if size > limit:
+        raise DataError("%s is %.1f GB, far larger than any file of this kind (at most %.2f GB); refused unread"
+                        % (path, size / 1e9, limit / 1e9))
+
+
+def read_json(path):
+    """A JSON file's content; a file that is too large, unreadable or not JSON is a DataError naming it."""
     try:
-        if args.cmd == "download":
-            check_output(os.path.join(args.dest, "connectivity", "scans.txt"))
-            download(args.dest, args.r2r_base, args.connectivity_base, log=progress)
-            print(json.dumps({"dest": args.dest}))
-        elif args.cmd == "bench" and args.against:
-            flags = ["--data-dir", args.data_dir] * bool(args.data_dir) + ["--cache-dir", args.cache_dir] * bool(
-                args.cache_dir) + ["bench", "--seconds", str(args.seconds)]
-            print(json.dumps(bench_against("env_r2r.py", flags, args.against, args.rounds)))
-        elif args.cmd == "bench":
-            sps = bench(args.data_dir, seconds=args.seconds, **kw)
-            print("%.0f agent steps per second (batch 100, teacher actions, geometry features)" % sps)
-            print(json.dumps({"steps_per_s": round(sps)}))
-        elif args.cmd == "features":
-            t0 = time.perf_counter()
-            data_dir = resolve_data_dir(args.data_dir)
-            world = World(data_dir, all_scans(data_dir), **kw)
-            dt = time.perf_counter() - t0
-            progress("%d scans, %d viewpoints, features (G, V, F) = %s in %.1f s\n"
-                     % (len(world.scans), len(world.vp_ids), world.feats.shape, dt))
-            print(json.dumps({"scans": len(world.scans), "viewpoints": len(world.vp_ids), "seconds": round(dt, 2)}))
-        elif args.cmd == "teacher":
-            world, ep, _ = load(args.data_dir, args.split, features="none")
-            st = teacher_stats(world, ep, cap=args.cap)
-            print("teacher on %s (%d episodes): reaches the goal within 20 actions %.1f %%, within %d %.1f %%, "
-                  "mean %.1f actions; SR after 20 actions %.1f %%; %.1f %% of forward steps leave its path"
-                  % (args.split, st["episodes"], 100 * st["reach_20"], args.cap, 100 * st["reach_any"],
-                     st["mean_actions"], 100 * st["SR_20"], 100 * st["forward_off_path"]))
-            print(json.dumps(st))
-        elif args.cmd == "eval":
-            data_dir = resolve_data_dir(args.data_dir)  # its task files, graphs, scans.txt and feature cache
-            check_output(args.out, inputs_of(data_dir, cache_dir=args.cache_dir))
-            world, ep, _ = load(args.data_dir, args.split, **kw)
-            max_steps = args.max_steps or (30 if args.agent == "random" else 20)
-            env = R2RBatch(world, ep, 100, seed=args.seed, max_steps=max_steps)
-            goals = all(len(x) > 1 for x in ep.paths)
-            if not goals and args.agent in ("shortest", "teacher"):
-                raise DataError("the %s agent needs goals, which split %s does not have" % (args.agent, args.split))
-            results = run_agent(env, args.agent, np.arange(len(ep)), seed=args.seed)
-            m = score(world, ep, results)[0] if goals else None  # test: results for the server, no score
-            if args.out:
-                write_json(args.out, results)
-            if m is None:
-                print(json.dumps({"instructions": len(ep), "out": args.out}))
-            else:
-                print(metrics_table({"%s %s" % (args.agent, args.split): m}))
-                print(json.dumps(m))
-        elif args.cmd == "score":
-            world, ep, _ = load(args.data_dir, args.split, features="none")
-            if not os.path.isfile(args.results):
-                raise DataError("cannot read results %s: no such file" % args.results)
-            try:
-                results = read_json(args.results)
-            except DataError as err:
-                raise DataError("cannot read results (%s)" % err) from None
-            if not isinstance(results, list):
-                raise DataError("results %s: expected a JSON list" % args.results)
-            m, _ = score(world, ep, results)
-            print(metrics_table({os.path.basename(args.results): m}))
-            print(json.dumps(m))
-        sys.stdout.flush()  # here, not at exit: a reader that has gone (| head) is answered by cli_exit
-    except (DataError, KeyboardInterrupt, BrokenPipeError) as err:
-        return cli_exit(err)
-    return 0
+        check_size(path, MAX_JSON_BYTES)
+        with open(path) as f:
+            return json.load(f)
+    except OSError as e:
+        raise DataError("cannot read %s: %s" % (path, e.strerror or e)) from None
+    except ValueError as e:
+        raise DataError("%s is not valid JSON: %s" % (path, e)) from None
+    except RecursionError:
+        raise DataError("%s is nested too deeply to be a file of this project; refused" % path) from None
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+NPY_HEADERS = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
+
+
+def read_npz(path, what):
+    """The arrays of an .npz file, read without pickles and only once every .npy header claims no more than the
+    zip holds (no array is allocated that the file does not hold); anything else is `path: not <what> (why)`."""
+    if not os.path.isfile(path):
+        raise DataError("%s: no such file" % path)
+    check_size(path, MAX_MODEL_BYTES)
+    try:
+        with zipfile.ZipFile(path) as z:
+            claimed = sum(i.file_size for i in z.infolist())
+            if claimed > MAX_MODEL_BYTES:
+                raise DataError("%s claims %.1f GB of arrays, more than any file of this kind" % (path, claimed / 1e9))
+            for info in z.infolist():
+                with z.open(info) as fh:
+                    shape, _, dtype = NPY_HEADERS[np.lib.format.read_magic(fh)](fh)
+                if math.prod(shape) * dtype.itemsize > info.file_size:
+                    raise DataError("%s: %s claims shape %s, more than the file holds; refused"
+                                    % (path, info.filename, shape))
+        with np.load(path, allow_pickle=False) as f:
+            return {k: f[k] for k in f.files}
+    except (KeyError, ValueError, OSError, EOFError, zipfile.BadZipFile) as err:
+        raise DataError("%s: not %s (%s)" % (path, what, str(err).splitlines()[0][:150])) from None
+
+
+def is_number(x):
+    """A finite JSON number (not a boolean)."""
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def is_list_of(x, kind):
+    return isinstance(x, list) and all(isinstance(v, kind) for v in x)
+
+
+TMP_PREFIX = ".tmp-"  # atomic_save's temp files: one left by a killed write is never a file of the user's
+
+
+def atomic_save(path, write):
+    """Write a file through a temp file in the same folder, fsync and rename: never a half file. The file gets
+    the permissions of any new file (0666 less the umask; a temp file alone would be 0600); a write that
+    fails is a DataError naming the file."""
+    folder = os.path.dirname(os.path.abspath(path))
+    tmp = None
+    try:
+        os.makedirs(folder, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=TMP_PREFIX)
+        umask = os.umask(0)  # read the umask: setting it is the only way
+        os.umask(umask)
+        os.fchmod(fd, 0o666 & ~umask)
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException as err:
+        if tmp and os.path.exists(tmp):
+            os.unlink(tmp)
+        if isinstance(err, OSError):
+            raise DataError("cannot write %s: %s" % (path, err.strerror or err)) from None
+        raise
+
+
+def check_output(path, inputs=()):
+    """Refuse, before any work, an output path that cannot be written (a directory, under a file, a read-only
+    place) or that is, or lies inside, anything the command reads: each of `inputs` is a file or a folder (its
+    checkpoints or export, the data folder, the feature cache, a ResNet file; see env_r2r.inputs_of). Both sides are
+    compared as resolved real paths, so that neither a symlink nor `..` gets around the rule, and an existing
+    output that is the same file as an input (a hard link) counts too. No path (None, ""): nothing to check."""
+    if not path:
+        return
+    real = os.path.realpath(path)
+    for inp in (i for i in inputs if i):
+        where = os.path.realpath(inp)
+        if real == where or (os.path.exists(path) and os.path.exists(inp) and os.path.samefile(path, inp)):
+            raise DataError("%s is an input of this command; refusing to overwrite it (choose another output)" % path)
+        if real.startswith(where.rstrip(os.sep) + os.sep):
+            raise DataError("%s lies in %s, which this command reads; refusing to write there (choose an output "
+                            "outside it)" % (path, inp))
+    if os.path.isdir(path):
+        raise DataError("cannot write %s: it is a directory" % path)
+    folder = os.path.dirname(os.path.abspath(path))
+    while not os.path.exists(folder):  # the nearest folder that exists: the rest will be created in it
+        folder = os.path.dirname(folder)
+    if not os.path.isdir(folder):
+        raise DataError("cannot write %s: %s is a file" % (path, folder))
+    try:  # a nameless file, gone when closed: the only test of writing that holds for root too
+        tempfile.TemporaryFile(dir=folder).close()
+    except OSError as err:
+        raise DataError("cannot write %s: %s" % (path, err.strerror or err)) from None
+
+
+def write_json(path, obj):
+    atomic_save(path, lambda f: f.write(json.dumps(obj).encode()))
+
+
+class ArgParser(argparse.ArgumentParser):
+    """argparse, but a usage mistake is one line and exit 2, as every other mistake (rpa.py and infer_numpy.py too)."""
+
+    def error(self, message):
+        print("error: %s (see --help)" % message, file=sys.stderr)
+        sys.exit(2)
+
+
+def bounded(kind, lo, hi=None):
+    """An argparse type: a finite int or float from lo to hi (inclusive); else a usage error (one line, exit 2)."""
+    def parse(s):
+        try:
+            x = kind(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError("%r is not a%s number" % (s, "n integer" if kind is int else "")) from None
+        if not (math.isfinite(x) and x >= lo and (hi is None or x <= hi)):
+            raise argparse.ArgumentTypeError("%s is out of range (%s)" % (
+                s, "%s to %s" % (lo, hi) if hi is not None else "at least %s" % lo))
+        return x
+    return parse
+
+
+PLAIN_EVERY_S = 30.0  # off a terminal, one plain progress line at most this often (as tqdm's mininterval)
+_progress = {"open": False, "last": -PLAIN_EVERY_S}  # a line on a terminal waits for its newline; last plain line
+
+
+def progress(msg):
+    """A progress message on stderr. On a terminal it is written as it is: a progress line starts with \\r and
+    rewrites itself, and the last message ends with a newline. Off a terminal (a file, a pipe, nohup) each
+    \\r line becomes a plain line, at most one per PLAIN_EVERY_S seconds, so that a log stays readable.
+    Remembers whether a terminal line is left open, so that an error starts on a line of its own."""
+    if not msg:
+        return
+    if not sys.stderr.isatty():
+        now = time.monotonic()
+        line = msg.strip("\r\n").rstrip()
+        rewrites = msg.startswith("\r") and not msg.endswith("\n")
+        if not line or (rewrites and now - _progress["last"] < PLAIN_EVERY_S):
+            return
+        if rewrites:
+            _progress["last"] = now
+        print(line, file=sys.stderr, flush=True)
+        return
+    print(msg, end="", file=sys.stderr, flush=True)
+    _progress["open"] = not msg.endswith("\n")
+
+
+def cli_exit(err):
+    """How every CLI stops on err: one line on stderr and an exit code. A user's mistake (DataError) exits 2,
+    Ctrl-C 130; output piped into a reader that has gone (| head) ends quietly with 141, as on SIGPIPE."""
+    if isinstance(err, BrokenPipeError):
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        for fd in (1, 2):  # Python flushes both at exit: a closed pipe must not raise again there
+            os.dup2(devnull, fd)
+        return 141
+    if _progress["open"]:
+        progress("\n")
+    if isinstance(err, KeyboardInterrupt):
+        print("error: interrupted; every file written so far is complete (a training continues with --resume)",
+              file=sys.stderr)
+        return 130
+    print("error: %s" % err, file=sys.stderr)
+    return 2

@@ -1,11 +1,12 @@
 """Greedy RPA inference in pure NumPy (no torch in the import chain) from `python rpa.py export CKPT OUT.npz`:
 rpa.py's agent (Wang et al., ECCV 2018) as pure functions, one per module, over the exported arrays nested by
 state_dict key (`p["policy"]["head"]["fc1"]["weight"]` is policy.head.fc1.weight), in torch's layout (`x @ W.T + b`,
-LSTM gates i, f, g, o); export_format.py checks them. Shape legend (as rpa.py): B batch, L words, H hidden, F state
+LSTM gates i, f, g, o); load_export checks them. Shape legend (as rpa.py): B batch, L words, H hidden, F state
 features, J look-ahead rollouts, M depth, A actions (6), T steps, K rows per episode (1 model-free, J imagined).
 
     python infer_numpy.py MODEL.npz --split val_unseen [--out results.json] [--batch 100] [--limit N] [--data-dir D]
 """
+import functools
 import json
 import os
 import sys
@@ -14,11 +15,13 @@ import time
 import numpy as np
 
 import env_r2r as E
-import export_format
-import util as U
 
 A = E.N_ACTIONS
 START = A  # the <start> token of the previous-action embedding
+EXPORT_FORMAT = 3  # 3: the layers named in the keys (policy.head.fc1), as the plain modules of rpa.py
+
+SIZES = ("word_emb", "enc_hidden", "hidden", "action_emb", "env_action_emb", "env_proj", "traj_hidden", "J", "depth",
+         "max_steps")  # the config's positive integers that infer_numpy.py reads
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -164,33 +167,97 @@ def evaluate(params, cfg, world, episodes, batch_size, limit=0):
     return E.score(world, episodes, results)[0], results
 
 
+# ----------------------------------------------------------------------------------------------------------
+# The export: every weight under its state_dict key, plus __meta__ (a JSON string: format, phase, config, vocab,
+# feature_dim, iteration), checked whole before any array is used
+
+
+def shapes(phase, c, V, F):
+    """{state_dict key: shape} of the agent that rpa.py builds for this phase, config c, V words and F features."""
+    def linear(k, n_in, n_out):
+        return {k + ".weight": (n_out, n_in), k + ".bias": (n_out,)}
+
+    def lstm(k, n_in, n, sfx=""):
+        return {k + ".weight_ih" + sfx: (4 * n, n_in), k + ".weight_hh" + sfx: (4 * n, n),
+                k + ".bias_ih" + sfx: (4 * n,), k + ".bias_hh" + sfx: (4 * n,)}
+    H, T, P, e = c["hidden"], c["traj_hidden"], c["env_proj"], "lookahead.env_model."
+    want = {"encoder.embedding.weight": (V, c["word_emb"]),
+            **lstm("encoder.lstm", c["word_emb"], c["enc_hidden"], "_l0"),
+            **linear("encoder.proj", c["enc_hidden"], H), "policy.action_embedding.weight": (A + 1, c["action_emb"]),
+            **lstm("policy.lstm", H + F + c["action_emb"], H), **linear("policy.head.fc1", 2 * H, H),
+            **linear("policy.head.fc2", H, A)}
+    if phase == "rpa":  # Appendix B's sizes, as rpa.py
+        want.update({e + "action_embedding.weight": (A, c["env_action_emb"]),
+                     **linear(e + "proj", F + c["env_action_emb"], P), **linear(e + "transition.fc1", P, 256),
+                     **linear(e + "transition.fc2", 256, 512), **linear(e + "transition.fc3", 512, F),
+                     **linear(e + "reward.fc1", P, 256), **linear(e + "reward.fc2", 256, 1),
+                     **lstm("lookahead.traj_encoder", F + 1, T), **linear("predictor.fc1", c["J"] * T + 2 * H, 512),
+                     **linear("predictor.fc2", 512, 256), **linear("predictor.fc3", 256, A)})
+    return want
+
+
+def load_export(path):
+    """(params, meta) of an export: its float32 arrays nested by state_dict key, each checked against the shape rpa.py
+    gives it and for finite values. A bad file is one line naming it, and the array at fault."""
+    def need(ok, why):
+        if not ok:
+            raise E.DataError("%s: %s" % (path, why))
+    flat = E.read_npz(path, "an export of rpa.py")
+    try:
+        meta = json.loads(str(flat.pop("__meta__")[()]))
+    except (KeyError, ValueError) as err:
+        raise E.DataError("%s: no __meta__ JSON, not an export of rpa.py (%s)" % (path, err)) from None
+    fmt = meta.get("format") if isinstance(meta, dict) else None
+    need(fmt == EXPORT_FORMAT, "export format %r; this infer_numpy.py reads format %d (re-export it with the "
+         "matching rpa.py)" % (fmt, EXPORT_FORMAT))
+    c = meta["config"] if isinstance(meta.get("config"), dict) else {}
+    config_ok = (bool(c) and all(type(c.get(k)) is int and c[k] > 0 for k in SIZES) and c["J"] < A
+                 and all(type(c.get(k)) is bool for k in ("env_residual", "predictor_residual"))
+                 and c.get("imagination") in ("learned", "untrained", "zeros") and isinstance(c.get("features"), str))
+    bad = [k for k, ok in {"phase": meta.get("phase") in ("xe", "rl", "rpa"), "vocab": E.is_list_of(meta.get("vocab"), str),
+                           "feature_dim": type(meta.get("feature_dim")) is int, "config": config_ok}.items() if not ok]
+    need(not bad, "__meta__ lacks or has a bad %s" % ", ".join(bad))
+    want = shapes(meta["phase"], c, len(meta["vocab"]), meta["feature_dim"])
+    missing, unexpected = sorted(set(want) - set(flat)), sorted(set(flat) - set(want))
+    need(not missing + unexpected, "%d missing and %d unexpected key(s) for a %s model, e.g. %s"
+         % (len(missing), len(unexpected), meta["phase"], (missing + unexpected + [""])[0]))
+    params = {}
+    for key, v in flat.items():  # "policy.lstm.weight_ih" -> params["policy"]["lstm"]["weight_ih"]
+        need(v.shape == want[key] and v.dtype.kind == "f", "%s is %s %s; its config, vocabulary and feature_dim "
+             "need float %s" % (key, v.dtype, v.shape, want[key]))
+        need(np.isfinite(v).all(), "%s holds NaN or infinite values" % key)
+        *parents, leaf = key.split(".")
+        functools.reduce(lambda node, k: node.setdefault(k, {}), parents, params)[leaf] = v.astype(np.float32)
+    return params, meta
+
+
 def main(argv=None):
-    p = U.ArgParser(description=__doc__.split("\n\n")[0])
+    p = E.ArgParser(description=__doc__.split("\n\n")[0])
     p.add_argument("model", help="an .npz written by `python rpa.py export CKPT OUT.npz`")
     p.add_argument("--split", default="val_unseen", help="val_seen, val_unseen or train (scored splits)")
     p.add_argument("--out", help="write the results JSON (official format) here")
-    p.add_argument("--batch", type=U.bounded(int, 1), default=100)
-    p.add_argument("--limit", type=U.bounded(int, 0), default=0, help="only the first N instructions (0: all)")
+    p.add_argument("--batch", type=E.bounded(int, 1), default=100)
+    p.add_argument("--limit", type=E.bounded(int, 0), default=0, help="only the first N instructions (0: all)")
     p.add_argument("--data-dir", default="", help="R2R data (default: $R2R_DATA, else ./data/r2r)")
     args = p.parse_args(argv)
     try:
-        params, meta = export_format.load(args.model)
+        params, meta = load_export(args.model)
         cfg, data_dir = meta["config"], E.resolve_data_dir(args.data_dir or None)
-        U.check_output(args.out, [args.model, *E.inputs_of(data_dir, [cfg["features"]])])
-        world, episodes, _ = E.load(data_dir, args.split, cfg["features"], meta["vocab"], U.progress)
+        E.check_output(args.out, [args.model, *E.inputs_of(data_dir, [cfg["features"]])])
+        world, episodes, _ = E.load(data_dir, args.split, cfg["features"], meta["vocab"], E.progress)
         if world.feature_dim != meta["feature_dim"]:
-            raise U.DataError("%s: feature dimension %d; the data gives %d" % (args.model, meta["feature_dim"],
+            raise E.DataError("%s: feature dimension %d; the data gives %d" % (args.model, meta["feature_dim"],
                                                                               world.feature_dim))
         t0 = time.time()
         metrics, results = evaluate(params, cfg, world, episodes, args.batch, args.limit)
         dt, name = time.time() - t0, "%s %s" % (os.path.basename(args.model), args.split)
         print("%s: %d episodes in %.1f s (%.0f episodes/s)" % (name, len(results), dt, len(results) / dt))
-        U.write_json(args.out, results) if args.out else None
+        E.write_json(args.out, results) if args.out else None
         print(E.metrics_table({name: metrics}))
         print(json.dumps(metrics))
         sys.stdout.flush()  # here, not at exit: a reader that has gone (| head) is answered by cli_exit
-    except (U.DataError, KeyboardInterrupt, BrokenPipeError) as err:
-        return U.cli_exit(err)
+    except (E.DataError, KeyboardInterrupt, BrokenPipeError) as err:
+        return E.cli_exit(err)
     return 0
 
 

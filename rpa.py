@@ -3,8 +3,8 @@
 One file, in the paper's order: Config and presets; the modules of Figure 2 (language encoder, recurrent
 policy, environment model, look-ahead module with its trajectory encoder, the agent with its action
 predictor); returns and the mixed loss; rollouts; the two training phases of Algorithm 1 (environment model
-learning, policy learning); a thin command line. Run folders, checkpoints and their checks live in runs.py,
-the benchmark in bench.py.
+learning, policy learning); a thin command line. Run folders, checkpoints and their checks live in support/runs.py,
+the benchmarks in support/bench.py.
 
     python rpa.py train --phase xe --feedback sample --preset cpu --out runs/cpu/xe_sample
     python rpa.py train --phase rl --preset cpu --init runs/cpu/xe_sample/last.pt --out runs/cpu/rl
@@ -31,8 +31,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 import env_r2r as E
-import runs as R
-import util as U
+from support import runs as R
 
 A = E.N_ACTIONS
 START = A  # the <start> token of the previous-action embedding
@@ -306,7 +305,7 @@ class LookAhead(nn.Module):
     @torch.no_grad()
     def imagine(self, policy, words, mask, s, h, cell, g=None, step=None):
         """Algorithm 1 line 12: the J rollouts of depth M from s_t. step(s, a) -> (s', r') is one imagined step:
-        the frozen environment model unless given (imagine.py passes the simulator's, an analysis).
+        the frozen environment model unless given (support/imagine.py passes the simulator's, an analysis).
         -> states s' (B, J, M, F), rewards r' (B, J, M), actions a' (B, J, M)."""
         B, J = s.shape[0], self.J
         g = None if g is None else g[:, None]  # (B, 1, H)
@@ -686,7 +685,7 @@ def train_policy(cfg, phase, world, train_ep, val_sets, vocab, out, init=None, e
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Command line: every Config field is a flag of `train`; the checks of what a user gives are in runs.py
+# Command line: every Config field is a flag of `train`; the checks of what a user gives are in support/runs.py
 
 
 def make_config(preset="paper", **overrides):
@@ -695,8 +694,8 @@ def make_config(preset="paper", **overrides):
 
 
 def main(argv=None):
-    p = U.ArgParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = p.add_subparsers(dest="cmd", required=True, parser_class=U.ArgParser)
+    p = E.ArgParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="cmd", required=True, parser_class=E.ArgParser)
     t = sub.add_parser("train", help="train one phase", formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     t.add_argument("--phase", required=True, choices=R.PHASES)
     t.add_argument("--preset", default="cpu", help="paper | cpu | smoke: sizes and budget (flags override); "
@@ -709,8 +708,6 @@ def main(argv=None):
     R.add_config_flags(t, Config)
     e = sub.add_parser("eval", help="greedy evaluation of checkpoints; last line: the metrics JSON")
     R.add_eval_flags(e)
-    b = sub.add_parser("bench", help="seconds per xe / rl / rpa iteration side by side, and val_unseen eval time")
-    R.add_bench_flags(b)
     x = sub.add_parser("export", help="write a checkpoint's weights as .npz for infer_numpy.py")
     x.add_argument("ckpt")
     x.add_argument("out")
@@ -719,7 +716,7 @@ def main(argv=None):
         if args.cmd == "train":
             cfg = make_config(args.preset, **R.config_overrides(args, Config))
             R.check_train_args(args, cfg)
-            world, eps, vocab = R.load_splits(cfg, ["train", "val_seen", "val_unseen"], log=U.progress)
+            world, eps, vocab = R.load_splits(cfg, ["train", "val_seen", "val_unseen"], log=E.progress)
             val = {k: eps[k] for k in ("val_seen", "val_unseen")}
             if args.phase == "envmodel":
                 res = train_envmodel(cfg, world, eps["train"], val, vocab, args.out, args.resume, args.quiet)
@@ -738,24 +735,21 @@ def main(argv=None):
                 table["%s %s" % (path, split)] = last.setdefault(path, {})[split] = m
             print(E.metrics_table(table))
             print(json.dumps(next(iter(table.values())) if len(table) == 1 else last))
-        elif args.cmd == "bench":
-            import bench
-            bench.main(args)
         elif args.cmd == "export":
-            U.check_output(args.out, [args.ckpt])
+            E.check_output(args.out, [args.ckpt])
             ckpt = R.load_checkpoint(args.ckpt, Config, ("xe", "rl", "rpa"))
             agent_from_checkpoint(ckpt, args.ckpt)  # its weights fit today's model: keys and shapes
             if ckpt["phase"] == "rpa" and ckpt["config"].get("env_language"):
-                raise U.DataError("%s: its environment model reads the instruction (env_language), which "
+                raise E.DataError("%s: its environment model reads the instruction (env_language), which "
                                   "infer_numpy.py does not implement; evaluate it with rpa.py eval" % args.ckpt)
             print(json.dumps({"out": args.out, "arrays": R.export(ckpt, args.out), "phase": ckpt["phase"]}))
         sys.stdout.flush()  # here, not at exit: a reader that has gone (| head) is answered by cli_exit
-    except (U.DataError, KeyboardInterrupt, BrokenPipeError) as err:
-        return U.cli_exit(err)
+    except (E.DataError, KeyboardInterrupt, BrokenPipeError) as err:
+        return E.cli_exit(err)
     return 0
 
 
 if __name__ == "__main__":
-    import rpa  # this file, imported as the module that runs.py and bench.py see (one Config class)
+    import rpa  # this file, imported as the module that support/ sees (one Config class)
 
     sys.exit(rpa.main())

@@ -86,7 +86,7 @@ fi
 
 # --- data ------------------------------------------------------------------------------------------------
 if [ -z "${R2R_DATA:-}" ]; then  # (a failed download stops train.sh: not `download && export`, which set -e ignores)
-  [ -f data/r2r/connectivity/scans.txt ] || "$PY" env_r2r.py download --dest data/r2r
+  [ -f data/r2r/connectivity/scans.txt ] || "$PY" -m support.r2r_tools download --dest data/r2r
   export R2R_DATA=data/r2r
 fi
 
@@ -195,7 +195,7 @@ pipeline() {
   local split agent
   for split in val_seen val_unseen; do
     for agent in shortest random stop; do
-      stage "$RUN/baseline_${agent}_$split.json" last_line "$PY" env_r2r.py eval --agent "$agent" --split "$split" --seed "$1"
+      stage "$RUN/baseline_${agent}_$split.json" last_line "$PY" -m support.r2r_tools eval --agent "$agent" --split "$split" --seed "$1"
     done
   done
 
@@ -242,7 +242,7 @@ pipeline() {
       --split "$split" --limit "$EVAL_LIMIT" --out "$RUN/eval/numpy_rpa_best_$split.results.json"
   done
   say "report of seed $1"
-  "$PY" report.py "$RUN" --wall "$(( $(date +%s) - t_seed ))"
+  "$PY" -m support.report "$RUN" --wall "$(( $(date +%s) - t_seed ))"
   say "done: $RUN/results.md"
 }
 
@@ -271,6 +271,6 @@ else
 fi
 if [ ${#seeds[@]} -gt 1 ]; then
   dirs=(); for seed in "${seeds[@]}"; do dirs+=("$RUNS/$PRESET-$FTAG-s$seed"); done
-  "$PY" report.py "${dirs[@]}" --out "$RUNS/$PRESET-$FTAG"
+  "$PY" -m support.report "${dirs[@]}" --out "$RUNS/$PRESET-$FTAG"
   say "done: $RUNS/$PRESET-$FTAG/results.md (mean and standard deviation over seeds ${seeds[*]})"
 fi

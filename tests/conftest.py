@@ -26,6 +26,14 @@ if ROOT not in sys.path:
     sys.path.insert(0, ROOT)  # env_r2r.py and rpa.py, however pytest is started
 
 SCAN_A, SCAN_B = "synthA", "synthB"
+
+
+def command(script, *args):
+    """The argv of one of the project's commands, run with cwd=ROOT: a file at the top (rpa.py) or a support module
+    (support.report)."""
+    head = [sys.executable, os.path.join(ROOT, script)] if script.endswith(".py") else [sys.executable, "-m", script]
+    return head + [str(a) for a in args]
+
 Z = 1.5
 
 
@@ -183,7 +191,7 @@ def one_torch_thread():
 def synth(tmp_path_factory):
     """The synthetic data, loaded as rpa.py loads it: (data_dir, world, episodes, vocab)."""
     import rpa
-    import runs
+    from support import runs
     d = write_synthetic(tmp_path_factory.mktemp("r2r"))
     world, eps, vocab = runs.load_splits(rpa.make_config("smoke", data_dir=d), ["train", "val_seen", "val_unseen"])
     return d, world, eps, vocab

@@ -22,6 +22,7 @@ import pytest
 
 import conftest
 import env_r2r as E
+from support import r2r_tools
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SIMULATOR_DOC = os.path.join(ROOT, "docs", "simulator.md")  # its tables are checked against the code
@@ -320,19 +321,19 @@ def test_teacher_forward_can_land_off_its_path(synth_dir):
     # a1 -> a4 is 41 degrees off heading 0: turn right once, forward, stop
     assert actions == [E.FORWARD, E.RIGHT, E.FORWARD, E.STOP]
     assert [p[0] for p in env.trajectories()[0]["trajectory"]] == ["a0", "a1", "a1", "a4", "a4"]
-    st = E.teacher_stats(w, ep)
+    st = r2r_tools.teacher_stats(w, ep)
     assert st == {"episodes": 1, "reach_20": 1.0, "reach_any": 1.0, "mean_actions": 4.0, "SR_20": 1.0,
                   "forward_off_path": 0.5}
-    st = E.teacher_stats(w, ep, max_steps=2, cap=2)  # cut before it arrives: counts as not reaching
+    st = r2r_tools.teacher_stats(w, ep, max_steps=2, cap=2)  # cut before it arrives: counts as not reaching
     assert st["reach_20"] == st["reach_any"] == 0.0 and math.isnan(st["mean_actions"]) and st["SR_20"] == 1.0
 
 
 def test_teacher_rollouts_reach_every_synthetic_goal(synth_dir):
     w, ep, _ = synth_world(synth_dir)
     env = E.R2RBatch(w, ep, batch_size=4)
-    m, per = E.score(w, ep, E.run_agent(env, "teacher", np.arange(len(ep))))
+    m, per = E.score(w, ep, r2r_tools.run_agent(env, "teacher", np.arange(len(ep))))
     assert m["SR"] == 1.0 and m["NE"] == 0.0 and m["SPL"] == pytest.approx(1.0)
-    st = E.teacher_stats(w, ep)
+    st = r2r_tools.teacher_stats(w, ep)
     assert st["reach_20"] == st["reach_any"] == st["SR_20"] == 1.0 and st["forward_off_path"] == 0.0
 
 
@@ -490,7 +491,7 @@ def test_success_is_strict():
 def test_score_rejects_bad_results(synth_dir):
     w, ep, _ = synth_world(synth_dir)
     env = E.R2RBatch(w, ep, batch_size=4)
-    res = E.run_agent(env, "stop", np.arange(len(ep)))
+    res = r2r_tools.run_agent(env, "stop", np.arange(len(ep)))
     m, per = E.score(w, ep, res)
     assert len(per) == len(ep) and m["TL"] == 0 and m["SR"] == 0
 
@@ -520,7 +521,7 @@ def test_score_rejects_bad_results(synth_dir):
     jump[0] = {"instr_id": "11_0"}
     bad(jump, "not a list")
     tw, tep, _ = synth_world(synth_dir, "test")
-    tres = E.run_agent(E.R2RBatch(tw, tep), "random", np.arange(len(tep)))
+    tres = r2r_tools.run_agent(E.R2RBatch(tw, tep), "random", np.arange(len(tep)))
     with pytest.raises(E.DataError, match="no goals"):
         E.score(tw, tep, tres)
 
@@ -581,7 +582,7 @@ def real_episodes(real_world, real_vocab):
 @functools.lru_cache(maxsize=None)
 def _run(world, episodes, agent):
     env = E.R2RBatch(world, episodes, 100, seed=0, max_steps=30 if agent == "random" else 20)
-    return E.run_agent(env, agent, np.arange(len(episodes)), seed=0)
+    return r2r_tools.run_agent(env, agent, np.arange(len(episodes)), seed=0)
 
 
 class OfficialEvaluator:
@@ -873,7 +874,7 @@ def test_teacher_statistics_match_the_simulator_doc(real_world, real_episodes):
     rows = doc_table("teacher on")
     assert set(rows) == {"train", "val_seen", "val_unseen"}
     for split, cells in rows.items():
-        st = E.teacher_stats(real_world, real_episodes(split))
+        st = r2r_tools.teacher_stats(real_world, real_episodes(split))
         got = [st["episodes"], round(100 * st["reach_20"], 1), round(100 * st["reach_any"], 1),
                round(st["mean_actions"], 1), round(100 * st["SR_20"], 1), round(100 * st["forward_off_path"], 1)]
         want = [int(cells[1].replace(",", ""))] + [pct(c) for c in cells[2:7]]
@@ -917,9 +918,9 @@ def serve():
 
 
 def _download(url, dest):
-    return subprocess.run([sys.executable, os.path.join(ROOT, "env_r2r.py"), "download", "--dest", str(dest),
-                           "--r2r-base", url, "--connectivity-base", url + "/connectivity"],
-                          capture_output=True, text=True, timeout=120)
+    return subprocess.run(conftest.command("support.r2r_tools", "download", "--dest", dest, "--r2r-base", url,
+                                           "--connectivity-base", url + "/connectivity"),
+                          capture_output=True, text=True, timeout=120, cwd=ROOT)
 
 
 def _files(root):
@@ -944,7 +945,7 @@ def test_download_from_a_local_server(real_dir, serve, tmp_path):
     assert _files(sandbox / "dest") == sorted(want)
     for rel in want:
         assert _sha(sandbox / "dest" / rel) == _sha(os.path.join(real_dir, rel)), rel
-    for rel, sha in E.SHA256.items():
+    for rel, sha in r2r_tools.SHA256.items():
         assert _sha(sandbox / "dest" / rel) == sha
     assert E.resolve_data_dir(str(sandbox / "dest")) == str(sandbox / "dest")
 
@@ -990,14 +991,14 @@ def test_download_refuses_damaged_files(real_dir, serve, tmp_path):
 def test_download_never_writes_outside_dest(real_dir, serve, tmp_path, monkeypatch):
     mirror = _mirror(real_dir, tmp_path / "mirror")
     (mirror / "connectivity" / "scans.txt").write_text("17DRP5sb8fy\n../../escaped\n")
-    monkeypatch.setitem(E.SHA256, "connectivity/scans.txt", None)  # a mirror with another scans.txt
+    monkeypatch.setitem(r2r_tools.SHA256, "connectivity/scans.txt", None)  # a mirror with another scans.txt
     url = serve(mirror)
     sandbox = tmp_path / "sandbox"
     with pytest.raises(E.DataError, match="odd scan id '../../escaped'"):
-        E.download(str(sandbox / "dest"), url, url + "/connectivity", log=lambda *a, **k: None)
+        r2r_tools.download(str(sandbox / "dest"), url, url + "/connectivity", log=lambda *a, **k: None)
     assert _files(sandbox) == ["dest/" + "R2R_%s.json" % s for s in sorted(E.SPLITS)]
     with pytest.raises(E.DataError, match="download of .* failed"):
-        E.download(str(sandbox / "dest"), "notaurl", url, log=lambda *a, **k: None)
+        r2r_tools.download(str(sandbox / "dest"), "notaurl", url, log=lambda *a, **k: None)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -1005,8 +1006,8 @@ def test_download_never_writes_outside_dest(real_dir, serve, tmp_path, monkeypat
 
 
 def cli(*args, cwd=ROOT):
-    return subprocess.run([sys.executable, os.path.join(ROOT, "env_r2r.py")] + [str(a) for a in args],
-                          capture_output=True, text=True, timeout=120, cwd=cwd)
+    return subprocess.run(conftest.command("support.r2r_tools", *args), capture_output=True, text=True, timeout=120,
+                          cwd=cwd)
 
 
 def assert_user_error(r, match):
@@ -1068,26 +1069,32 @@ def test_cli_teacher_and_features(synth_dir, tmp_path):
     assert [n.split("-")[0] for n in names] == ["synthA", "synthB"] and all(n.endswith(".npy") for n in names)
 
 
+def bench_cli(*args, cwd=ROOT):
+    return subprocess.run(conftest.command("support.bench", *args), capture_output=True, text=True, timeout=120, cwd=cwd)
+
+
 def test_cli_bench_against_another_checkout(synth_dir, tmp_path):
-    # this checkout against itself, alternating runs: both medians and their ratio (rpa.py bench --against
-    # runs the same E.bench_against)
-    r = cli("--data-dir", synth_dir, "bench", "--seconds", "0.2", "--against", ROOT, "--rounds", "2")
+    # this checkout against itself, alternating runs: both medians and their ratio (bench train --against runs the
+    # same bench_against)
+    r = bench_cli("--data-dir", synth_dir, "sim", "--seconds", "0.2", "--against", ROOT, "--rounds", "2")
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout.splitlines()[-1])["steps_per_s"]
     assert out["this"] > 1000 and out["against"] > 1000
     assert out["ratio"] == pytest.approx(out["this"] / out["against"])
     assert "| steps_per_s | %.3f | %.3f | %.2fx |" % (out["against"], out["this"], out["ratio"]) in r.stdout
-    r = cli("--data-dir", synth_dir, "bench", "--seconds", "0.2")
+    r = bench_cli("--data-dir", synth_dir, "sim", "--seconds", "0.2")
     assert r.returncode == 0 and list(json.loads(r.stdout.splitlines()[-1])) == ["steps_per_s"]
-    assert_user_error(cli("--data-dir", synth_dir, "bench", "--against", tmp_path), "no env_r2r.py there")
+    assert_user_error(bench_cli("--data-dir", synth_dir, "sim", "--against", tmp_path), "not a checkout of this project")
+    (tmp_path / "support").mkdir()
     for text, why in (("raise RuntimeError('broken checkout')", "RuntimeError: broken checkout"),
                       ("x = 1", "no figures printed"),  # a checkout that fails or prints nothing: its last word
                       ("import json, sys; print(json.dumps({'steps_per_s': 5})); sys.exit('boom')", "boom")):
-        (tmp_path / "env_r2r.py").write_text(text + "\n")
-        r = cli("--data-dir", synth_dir, "bench", "--seconds", "0.2", "--against", tmp_path)
+        (tmp_path / "support" / "bench.py").write_text(text + "\n")
+        r = bench_cli("--data-dir", synth_dir, "sim", "--seconds", "0.2", "--against", tmp_path)
         last = r.stderr.strip().splitlines()[-1]  # after the progress line of the round that failed
         assert r.returncode == 2 and "Traceback" not in r.stderr and r.stdout == "", r.stderr
-        assert re.fullmatch(r"error: --against: .*env_r2r.py --data-dir .* bench --seconds 0.2 failed: " + why, last)
+        assert re.fullmatch(r"error: --against: -m support.bench --data-dir .* sim --seconds 0.2 in .* failed: " + why,
+                            last)
 
 
 def test_the_view_feature_holds_nothing_from_outside_the_frustum(synth_dir):

@@ -12,9 +12,9 @@ import pytest
 import torch
 
 import env_r2r as E
-import imagine
+from support import imagine
 import rpa
-import runs as R
+from support import runs as R
 
 CPU = torch.device("cpu")
 pytestmark = pytest.mark.usefixtures("one_torch_thread")

@@ -20,14 +20,12 @@ import numpy as np
 import pytest
 import torch
 
-import bench_infer
+from support import bench as bench_infer
 import conftest
 import env_r2r as E
-import export_format as X
 import infer_numpy as N
 import rpa
-import runs
-import util as U
+from support import runs
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESIDUAL = dict(env_residual=True, predictor_residual=True)  # the cpu preset's deviations
@@ -124,7 +122,7 @@ def test_no_torch_in_the_import_chain():
 
 
 def test_the_export_format_is_one_number():
-    assert runs.EXPORT_FORMAT is X.EXPORT_FORMAT == 3
+    assert runs.EXPORT_FORMAT is N.EXPORT_FORMAT == 3
 
 
 @pytest.mark.parametrize("variant", VARIANTS)
@@ -132,7 +130,7 @@ def test_the_layout_is_the_state_dict(variant, synth, tmp_path):
     """The shapes the loader asks of an export are exactly those of the torch model's state_dict."""
     _, world, _, vocab = synth
     model, params, meta = make(variant, vocab, world.feature_dim, tmp_path / "m.npz")
-    assert X.shapes(meta["phase"], meta["config"], len(vocab), world.feature_dim) == \
+    assert N.shapes(meta["phase"], meta["config"], len(vocab), world.feature_dim) == \
         {k: tuple(v.shape) for k, v in model.state_dict().items()}
 
 
@@ -230,7 +228,8 @@ def test_cli_limit_equals_rpa_eval_limit(synth, tmp_path):
 
 
 def test_bench_infer_help():
-    out = subprocess.run([sys.executable, os.path.join(ROOT, "bench_infer.py"), "--help"], capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "-m", "support.bench", "infer", "--help"], capture_output=True, text=True,
+                         cwd=ROOT)
     assert out.returncode == 0 and "--parity" in out.stdout and "--ckpt" in out.stdout
 
 
@@ -350,19 +349,19 @@ def refusals(good, tmp_path):
 
 
 def test_refusals_in_process(good_export, tmp_path):
-    X.load(str(good_export))  # the unedited export loads
+    N.load_export(str(good_export))  # the unedited export loads
     for case, path, msg in refusals(good_export, tmp_path):
-        with pytest.raises(U.DataError) as err:
-            X.load(str(path))
+        with pytest.raises(E.DataError) as err:
+            N.load_export(str(path))
         assert msg in str(err.value), case
 
 
 def test_a_zip_bomb_is_refused_unread(tmp_path, monkeypatch):
     """An .npz whose zip directory claims more than any export (compressed zeros): refused before np.load."""
     np.savez_compressed(tmp_path / "bomb.npz", x=np.zeros(10 ** 6, np.float32))
-    monkeypatch.setattr(U, "MAX_MODEL_BYTES", 10 ** 5)  # the real limit, 4 GB, scaled down: the file is 1 kB
-    with pytest.raises(U.DataError, match="claims 0.0 GB of arrays, more than any file of this kind"):
-        X.load(str(tmp_path / "bomb.npz"))
+    monkeypatch.setattr(E, "MAX_MODEL_BYTES", 10 ** 5)  # the real limit, 4 GB, scaled down: the file is 1 kB
+    with pytest.raises(E.DataError, match="claims 0.0 GB of arrays, more than any file of this kind"):
+        N.load_export(str(tmp_path / "bomb.npz"))
 
 
 def test_refusals_from_the_cli(good_export, synth, tmp_path):

@@ -20,10 +20,10 @@ import torch
 
 import conftest
 import env_r2r as E
-import export_format as X
+from support import r2r_tools
 import infer_numpy as N
 import rpa
-import runs as R
+from support import runs as R
 
 ROOT = conftest.ROOT
 CPU = torch.device("cpu")
@@ -218,7 +218,7 @@ def test_forward_is_never_taken_where_it_is_not_available_in_numpy(synth, tmp_pa
         ckpt = dict(phase=kind, model=model.state_dict(), config=dataclasses.asdict(cfg), vocab=vocab,
                     feature_dim=E.GEOMETRY_DIM, iteration=0)
         R.export(ckpt, str(tmp_path / (kind + ".npz")))
-        params, meta = X.load(str(tmp_path / (kind + ".npz")))
+        params, meta = N.load_export(str(tmp_path / (kind + ".npz")))
         env = E.R2RBatch(world, eps["val_seen"], 9, max_steps=cfg.max_steps)
         obs, seen = recorded(env, np.arange(len(eps["val_seen"])))
         logits, actions = N.rollout(params, meta["config"], env, obs)
@@ -832,7 +832,7 @@ def test_score_and_path_metrics_by_hand(synth):
     m = E.path_metrics([0, 1, 2], [0, 1], line)  # TL 1 m, shortest 0.5 m, success
     assert m["SR"] == 1.0 and m["SPL"] == pytest.approx(0.5) and m["CLS"] == pytest.approx(0.5 * 1.0)
     env = E.R2RBatch(world, eps["train"], len(eps["train"]))
-    results = E.run_agent(env, "stop", np.arange(len(eps["train"])))
+    results = r2r_tools.run_agent(env, "stop", np.arange(len(eps["train"])))
     assert min(len(p) for p in eps["train"].paths) == 2  # train holds a path of two viewpoints
     means, per = E.score(world, eps["train"], results)
     assert [x["instr_id"] for x in per] == [r["instr_id"] for r in results]
@@ -957,7 +957,8 @@ if args[:2] == ["rpa.py", "train"]:
         open({mark!r}, "w").close()
         sys.path.insert(0, os.getcwd())
         sys.argv = args
-        import rpa, runs
+        import rpa
+        from support import runs
         save = runs.save_checkpoint
         def save_then_die(path, **ckpt):
             save(path, **ckpt)

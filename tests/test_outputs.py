@@ -22,8 +22,7 @@ SMOKE = ["--preset", "smoke", "--batch-size", "4", "--iters", "4", "--ckpt-every
 
 
 def cli(script, *args):
-    return subprocess.run([sys.executable, os.path.join(ROOT, script), *map(str, args)], capture_output=True,
-                          text=True, cwd=ROOT, timeout=300)
+    return subprocess.run(conftest.command(script, *args), capture_output=True, text=True, cwd=ROOT, timeout=300)
 
 
 def refused(p, says):
@@ -85,7 +84,7 @@ DATA_CASES = {  # name: (script, args given the data folder D, the checkpoint C 
         "infer_numpy.py", lambda D, C, M: [M, "--data-dir", D, "--split", "val_unseen", "--out",
                                            os.path.join(D, "connectivity", "synthA_connectivity.json")]),
     "env_r2r eval --agent stop --out D/connectivity/scans.txt": (
-        "env_r2r.py", lambda D, C, M: ["--data-dir", D, "eval", "--agent", "stop", "--out",
+        "support.r2r_tools", lambda D, C, M: ["--data-dir", D, "eval", "--agent", "stop", "--out",
                                        os.path.join(D, "connectivity", "scans.txt")]),
     "rpa eval --out-dir D/connectivity (new files inside the data folder)": (
         "rpa.py", lambda D, C, M: ["eval", C, "--data-dir", D, "--out-dir", os.path.join(D, "connectivity")]),
@@ -114,7 +113,7 @@ def test_an_output_in_the_feature_cache_is_refused(made, tmp_path):
     D, cached = made["data"], made["cached"]
     for script, args in (("rpa.py", ["eval", made["ckpt"], "--data-dir", D, "--out", cached]),
                          ("infer_numpy.py", [made["npz"], "--data-dir", D, "--out", cached]),
-                         ("env_r2r.py", ["--data-dir", D, "--cache-dir", made["cache"], "eval", "--agent", "stop",
+                         ("support.r2r_tools", ["--data-dir", D, "--cache-dir", made["cache"], "eval", "--agent", "stop",
                                          "--out", cached]),
                          ("rpa.py", ["train", "--phase", "xe", "--data-dir", D, *SMOKE, "--out",
                                      os.path.join(made["cache"], "run")])):
@@ -146,11 +145,11 @@ def test_a_symlink_or_dotdot_into_the_data_folder_is_refused(made, tmp_path):
     for script, args in (
             ("rpa.py", ["eval", made["ckpt"], "--data-dir", D, "--split", "val_seen", "--out",
                         os.path.join(link, "R2R_val_seen.json")]),
-            ("env_r2r.py", ["--data-dir", D, "eval", "--agent", "stop", "--split", "val_seen", "--out",
+            ("support.r2r_tools", ["--data-dir", D, "eval", "--agent", "stop", "--split", "val_seen", "--out",
                             tmp_path / "results.json"]),
             ("infer_numpy.py", [made["npz"], "--data-dir", link, "--out",
                                 os.path.join(D, "connectivity", "synthB_connectivity.json")]),
-            ("env_r2r.py", ["--data-dir", D, "eval", "--agent", "stop", "--out",
+            ("support.r2r_tools", ["--data-dir", D, "eval", "--agent", "stop", "--out",
                             os.path.join(str(tmp_path / "a"), "..", "data_link", "connectivity", "scans.txt")])):
         p = cli(script, *args)
         assert_refused_untouched(p, "this command", D, str(tmp_path), before=before)

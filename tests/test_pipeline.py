@@ -17,7 +17,7 @@ import pytest
 import torch
 
 import conftest
-import report
+from support import report
 import rpa
 
 ROOT = conftest.ROOT
@@ -308,9 +308,9 @@ def test_a_record_reports_as_its_run_and_is_refused_where_it_would_overwrite(tmp
 
 
 def test_help():
-    out = subprocess.run([sys.executable, os.path.join(ROOT, "report.py"), "--help"], capture_output=True, text=True)
+    out = subprocess.run(conftest.command("support.report", "--help"), capture_output=True, text=True, cwd=ROOT)
     assert out.returncode == 0 and "--strict" in out.stdout and "results.md" in out.stdout
-    out = subprocess.run([sys.executable, os.path.join(ROOT, "report.py"), "--wall", "x"], capture_output=True, text=True)
+    out = subprocess.run(conftest.command("support.report", "--wall", "x"), capture_output=True, text=True, cwd=ROOT)
     assert out.returncode == 2 and out.stderr.startswith("error:")
 
 
@@ -345,7 +345,7 @@ def test_train_sh_report_has_every_cell_measured(pipeline):
     assert len(list(our_cells(res))) == (3 + 7 * 2) * 2  # 3 baselines, 7 runs x best/last
     assert set(res["wall"]["stages"]) == set(STAGES) and all(st["done"] for st in res["wall"]["stages"].values())
     assert res["wall"]["train_sh_seconds"] > 0
-    out = subprocess.run([sys.executable, os.path.join(ROOT, "report.py"), run, "--strict"], cwd=ROOT,
+    out = subprocess.run(conftest.command("support.report", run, "--strict"), cwd=ROOT,
                          capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
 

@@ -25,16 +25,15 @@ from hypothesis import strategies as st
 import conftest
 import env_r2r as E
 import infer_numpy as N
+from support import bench, r2r_tools
 import rpa
-import runs as R
-import util as U
+from support import runs as R
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def cli(*args, check=None, script="rpa.py", **kw):
-    p = subprocess.run([sys.executable, os.path.join(ROOT, script), *map(str, args)], capture_output=True, text=True,
-                       cwd=ROOT, **kw)
+    p = subprocess.run(conftest.command(script, *args), capture_output=True, text=True, cwd=ROOT, **kw)
     if check is not None:
         assert p.returncode == check, p.stderr[-2000:]
     return p
@@ -172,7 +171,7 @@ def test_a_failed_write_keeps_the_previous_checkpoint(tmp_path):
         raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        U.atomic_save(path, boom)
+        E.atomic_save(path, boom)
     assert torch.equal(torch.load(path, weights_only=True)["model"]["w"], torch.ones(2))
     assert os.listdir(tmp_path) == ["last.pt"]  # no temp file left behind
 
@@ -241,8 +240,8 @@ def test_bad_config_values_get_one_line_and_exit_2(flags, says, synth_dir, tmp_p
 def test_an_empty_split_is_refused(synth_dir, tmp_path):
     with open(os.path.join(synth_dir, "R2R_val_unseen.json"), "w") as f:
         json.dump([], f)
-    p = subprocess.run([sys.executable, os.path.join(ROOT, "env_r2r.py"), "--data-dir", synth_dir, "eval", "--agent",
-                        "stop", "--split", "val_unseen"], capture_output=True, text=True)
+    p = subprocess.run(conftest.command("support.r2r_tools", "--data-dir", synth_dir, "eval", "--agent", "stop",
+                                        "--split", "val_unseen"), capture_output=True, text=True, cwd=ROOT)
     assert_one_line_error(p)
     out = tmp_path / "run"
     assert_one_line_error(cli("train", "--phase", "xe", "--preset", "smoke", "--data-dir", synth_dir, "--out", str(out)))
@@ -351,7 +350,7 @@ def test_an_output_that_is_one_of_the_inputs_is_refused(runs, tmp_path, capsys):
     data = files_of(runs["data"])
     task = os.path.join(runs["data"], "R2R_val_seen.json")
     assert_one_line_error(cli("--data-dir", runs["data"], "eval", "--split", "val_seen", "--out", task,
-                              script="env_r2r.py"))
+                              script="support.r2r_tools"))
     assert files_of(runs["data"]) == data
 
 
@@ -546,7 +545,7 @@ def test_an_empty_or_huge_checkpoint_is_refused(runs, tmp_path, capsys):
     assert "it is empty, truncated" in main_error(rpa.main, ["eval", empty, "--data-dir", runs["data"]], capsys)
     huge = tmp_path / "huge.pt"
     with open(huge, "wb") as f:
-        f.truncate(U.MAX_MODEL_BYTES + 1)  # sparse: no disk used, nothing read
+        f.truncate(E.MAX_MODEL_BYTES + 1)  # sparse: no disk used, nothing read
     assert "far larger" in main_error(rpa.main, ["export", huge, tmp_path / "x.npz"], capsys)
     assert not (tmp_path / "x.npz").exists()
 
@@ -564,7 +563,6 @@ def test_a_pickled_checkpoint_gets_one_clean_line_and_no_blank_line(tmp_path, mo
 @pytest.mark.parametrize("cmd, says", [
     (["eval", "CKPT", "--batch", "0"], "--batch: 0 is out of range"),
     (["eval", "CKPT", "--limit", "-1"], "--limit: -1 is out of range"),
-    (["bench", "--iters", "0"], "--iters: 0 is out of range"),
     (["train", "--phase", "xe", "--out", "OUT", "--seed", "-1"], "--seed -1 is out of range"),
     (["train", "--phase", "xe", "--out", "OUT", "--seed", str(2 ** 40)], "--seed %d is out of range" % 2 ** 40),
     (["train", "--phase", "xe", "--out", "OUT", "--env-dropout", "1"], "--env-dropout 1.0 is out of range"),
@@ -581,11 +579,18 @@ def test_numeric_options_out_of_range_rpa(cmd, says, runs, tmp_path, capsys):
     (["eval", "--seed", str(2 ** 40)], "is out of range"),
     (["eval", "--max-steps", "0"], "--max-steps: 0 is out of range"),
     (["teacher", "--cap", "-5"], "--cap: -5 is out of range"),
-    (["bench", "--seconds", "-1"], "--seconds: -1 is out of range"),
-    (["bench", "--seconds", "nan"], "--seconds: nan is out of range"),
 ])
 def test_numeric_options_out_of_range_env_r2r(cmd, says, runs, capsys):
-    assert says in main_error(E.main, ["--data-dir", runs["data"], *cmd], capsys)
+    assert says in main_error(r2r_tools.main, ["--data-dir", runs["data"], *cmd], capsys)
+
+
+@pytest.mark.parametrize("cmd, says", [
+    (["train", "--iters", "0"], "--iters: 0 is out of range"),
+    (["sim", "--seconds", "-1"], "--seconds: -1 is out of range"),
+    (["sim", "--seconds", "nan"], "--seconds: nan is out of range"),
+])
+def test_numeric_options_out_of_range_bench(cmd, says, runs, capsys):
+    assert says in main_error(bench.main, ["--data-dir", runs["data"], *cmd], capsys)
 
 
 def test_numeric_options_out_of_range_infer_numpy(runs, capsys):
@@ -607,8 +612,8 @@ def test_an_output_that_cannot_be_written_is_refused_before_any_work(where, runs
     for main, argv in ((rpa.main, ["export", ckpt, bad]), (rpa.main, ["eval", ckpt, "--out", bad, *data]),
                        (rpa.main, ["eval", ckpt, "--out-dir", folder, *data]),
                        (rpa.main, ["train", "--phase", "xe", "--out", folder, *runs["flags"]]),
-                       (N.main, [runs["npz"], "--out", bad, *data]), (E.main, [*data, "eval", "--out", bad]),
-                       (E.main, ["download", "--dest", folder, "--r2r-base", "http://127.0.0.1:9"])):
+                       (N.main, [runs["npz"], "--out", bad, *data]), (r2r_tools.main, [*data, "eval", "--out", bad]),
+                       (r2r_tools.main, ["download", "--dest", folder, "--r2r-base", "http://127.0.0.1:9"])):
         assert "cannot write" in main_error(main, argv, capsys), argv
     assert (tmp_path / "file.txt").read_text() == "a file"
 
@@ -616,13 +621,13 @@ def test_an_output_that_cannot_be_written_is_refused_before_any_work(where, runs
 def test_writes_that_fail_are_one_line_too(tmp_path, capsys):
     """The writers' own answer, for what the check before the work cannot foresee (such as a full disk)."""
     with pytest.raises(E.DataError, match="cannot write /proc/rpa-test/x.json"):
-        U.write_json("/proc/rpa-test/x.json", [])
+        E.write_json("/proc/rpa-test/x.json", [])
 
     def full(f):
         raise OSError(28, "No space left on device")
 
     with pytest.raises(E.DataError, match="No space left on device"):
-        U.atomic_save(str(tmp_path / "x.json"), full)
+        E.atomic_save(str(tmp_path / "x.json"), full)
     assert os.listdir(tmp_path) == []
 
 
@@ -639,7 +644,7 @@ def test_task_files_with_fields_of_the_wrong_type_are_refused(edit, says, synth_
     edit(tasks)
     with open(path, "w") as f:
         json.dump(tasks, f)
-    assert says in main_error(E.main, ["--data-dir", synth_dir, "eval", "--split", "val_seen"], capsys)
+    assert says in main_error(r2r_tools.main, ["--data-dir", synth_dir, "eval", "--split", "val_seen"], capsys)
 
 
 @pytest.mark.parametrize("edit", [
@@ -662,12 +667,12 @@ def test_graph_files_with_fields_of_the_wrong_type_are_refused(edit, synth_dir):
 def test_absurd_files_are_refused_unread(runs, tmp_path, capsys):
     deep = tmp_path / "deep.json"
     deep.write_text("[" * 100000 + "]" * 100000)
-    assert "nested too deeply" in main_error(E.main, ["--data-dir", runs["data"], "score", deep, "--split", "val_seen"],
+    assert "nested too deeply" in main_error(r2r_tools.main, ["--data-dir", runs["data"], "score", deep, "--split", "val_seen"],
                                              capsys)
     big = tmp_path / "big.json"
     with open(big, "wb") as f:
-        f.truncate(U.MAX_JSON_BYTES + 1)
-    assert "far larger" in main_error(E.main, ["--data-dir", runs["data"], "score", big, "--split", "val_seen"], capsys)
+        f.truncate(E.MAX_JSON_BYTES + 1)
+    assert "far larger" in main_error(r2r_tools.main, ["--data-dir", runs["data"], "score", big, "--split", "val_seen"], capsys)
     # An .npz whose array header claims terabytes that the file does not hold: refused before NumPy allocates it.
     header = io.BytesIO()
     np.lib.format.write_array_header_1_0(header, {"descr": "<f4", "fortran_order": False, "shape": (10 ** 12,)})
@@ -694,8 +699,8 @@ def test_resnet_features_that_are_not_finite_are_refused(synth_dir, tmp_path):
 
 def test_output_piped_into_a_reader_that_has_gone_ends_quietly(runs):
     for script, args in (("rpa.py", ["eval", os.path.join(runs["xe"], "last.pt"), "--data-dir", runs["data"]]),
-                         ("env_r2r.py", ["--data-dir", runs["data"], "eval", "--split", "val_seen"])):
-        p = subprocess.Popen([sys.executable, os.path.join(ROOT, script), *args], cwd=ROOT, stdout=subprocess.PIPE,
+                         ("support.r2r_tools", ["--data-dir", runs["data"], "eval", "--split", "val_seen"])):
+        p = subprocess.Popen(conftest.command(script, *args), cwd=ROOT, stdout=subprocess.PIPE,
                              stderr=subprocess.PIPE, text=True)
         p.stdout.close()  # as `| head -0` does
         err = p.stderr.read()
@@ -724,7 +729,7 @@ def test_an_edited_graph_never_reuses_stale_features(synth_dir, tmp_path):
 def test_written_files_follow_the_umask(runs, tmp_path):
     old = os.umask(0o027)
     try:
-        U.write_json(str(tmp_path / "r.json"), [])
+        E.write_json(str(tmp_path / "r.json"), [])
         R.save_checkpoint(str(tmp_path / "c.pt"), phase="xe", model={})
         assert rpa.main(["export", os.path.join(runs["xe"], "last.pt"), str(tmp_path / "m.npz")]) == 0
     finally:
@@ -747,10 +752,10 @@ def test_a_feature_cache_of_nan_is_recomputed_not_trusted(synth_dir, tmp_path):
 
 
 @pytest.mark.parametrize("args, script, says", [
-    (["score", "R.json", "--split", "val_unseen,val_unseen"], "env_r2r.py", "split val_unseen is named twice"),
-    (["--batch", "0"], "bench_infer.py", "--batch: 0 is out of range (1 to 10000)"),
-    (["--batch", "nan"], "bench_infer.py", "--batch: 'nan' is not an integer"),
-    (["--seed", "-1"], "bench_infer.py", "--seed: -1 is out of range"),
+    (["score", "R.json", "--split", "val_unseen,val_unseen"], "support.r2r_tools", "split val_unseen is named twice"),
+    (["infer", "--batch", "0"], "support.bench", "--batch: 0 is out of range (1 to 10000)"),
+    (["infer", "--batch", "nan"], "support.bench", "--batch: 'nan' is not an integer"),
+    (["infer", "--seed", "-1"], "support.bench", "--seed: -1 is out of range"),
     (["train", "--phase", "xe", "--out", "OUT", "--features", "resnet:BINARY"], "rpa.py",
      "BINARY:1: expected 6 tab-separated fields"),
 ])
@@ -762,8 +767,8 @@ def test_more_bad_input_gets_one_line_and_exit_2(args, script, says, synth_dir, 
     (tmp_path / "R.json").write_text("[]")
     args = [str(tmp_path / a) if a in ("OUT", "R.json") else a.replace("BINARY", str(tmp_path / "BINARY"))
             for a in args]
-    data = ["--data-dir", synth_dir] if script != "bench_infer.py" else []
-    p = cli(*(data + args if script == "env_r2r.py" else args + data), script=script)
+    data = ["--data-dir", synth_dir] if script != "support.bench" else []
+    p = cli(*(data + args if script == "support.r2r_tools" else args + data), script=script)
     assert_one_line_error(p)
     assert says.replace("BINARY", str(tmp_path / "BINARY")) in p.stderr, p.stderr
     assert not (tmp_path / "OUT").exists()

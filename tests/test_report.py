@@ -11,9 +11,9 @@ import sys
 
 import pytest
 
+import conftest
 import env_r2r as E
-import report
-import run_files
+from support import report
 
 T = math.radians(30)  # one turn or one camera step
 
@@ -89,18 +89,18 @@ def column(name, split="val_unseen"):
 
 
 def test_derive_actions_by_hand():
-    assert run_files.derive_actions(LRFS) == ["left", "right", "forward", "stop"]
-    assert run_files.derive_actions(STOP) == ["stop"]
+    assert report.derive_actions(LRFS) == ["left", "right", "forward", "stop"]
+    assert report.derive_actions(STOP) == ["stop"]
     # right from 330 degrees wraps to 0; up, then up again at the top (no change: not the last pose, so no-op)
     poses = [["v0", 11 * T, 0.0], ["v0", 0.0, 0.0], ["v0", 0.0, T], ["v0", 0.0, T], ["v0", 0.0, 0.0], ["v0", 0.0, 0.0]]
-    assert run_files.derive_actions(poses) == ["right", "up", "no-op", "down", "stop"]
-    assert run_files.derive_actions([["v0", 0.0, 0.0]]) == []
+    assert report.derive_actions(poses) == ["right", "up", "no-op", "down", "stop"]
+    assert report.derive_actions([["v0", 0.0, 0.0]]) == []
     with pytest.raises(E.DataError, match="not one action"):
-        run_files.derive_actions([["v0", 0.0, 0.0], ["v0", 2 * T, 0.0]])
+        report.derive_actions([["v0", 0.0, 0.0], ["v0", 2 * T, 0.0]])
 
 
 def test_action_stats_by_hand():
-    st = run_files.action_stats([run_files.derive_actions(LRFS), run_files.derive_actions(STOP)])
+    st = report.action_stats([report.derive_actions(LRFS), report.derive_actions(STOP)])
     v = st["values"]
     assert (st["episodes"], st["actions"], st["turns"]) == (2, 5, 2)
     assert v["share_left"] == v["share_right"] == v["share_forward"] == pytest.approx(0.2)
@@ -109,8 +109,8 @@ def test_action_stats_by_hand():
     assert v["stop_within_2"] == 0.5
     assert (v["length_mean"], v["length_median"]) == (2.5, 2.5)
     assert st["length_histogram"] == {"1": 1, "4": 1}
-    assert run_files.action_stats([["right", "left", "right", "left", "stop"]])["values"]["turn_undo_share"] == 0.75
-    assert run_files.action_stats([["right", "left", "left", "right", "stop"]])["values"]["turn_undo_share"] == 0.5
+    assert report.action_stats([["right", "left", "right", "left", "stop"]])["values"]["turn_undo_share"] == 0.75
+    assert report.action_stats([["right", "left", "left", "right", "stop"]])["values"]["turn_undo_share"] == 0.5
 
 
 def test_the_star_of_val_sr_is_the_iteration_best_pt_holds(tmp_path):
@@ -339,7 +339,7 @@ def hashes(root):
 
 
 def cli(*args):
-    p = subprocess.run([sys.executable, os.path.join(ROOT, "report.py"), *map(str, args)], capture_output=True,
+    p = subprocess.run(conftest.command("support.report", *args), capture_output=True,
                        text=True, cwd=ROOT)
     return p.returncode, p.stdout, p.stderr
 

@@ -8,9 +8,9 @@ import pytest
 import torch
 
 import env_r2r as E
-import bench
+from support import bench
 import rpa
-import runs as R
+from support import runs as R
 
 DATA = os.environ.get("R2R_DATA", "")
 needs_data = pytest.mark.skipif(not os.path.isfile(os.path.join(DATA, "connectivity", "scans.txt")),

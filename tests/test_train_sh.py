@@ -29,6 +29,8 @@ a killed one does). With $FAKE_WAIT=A:B,C:D..., call A waits (up to a minute) un
 with exit status 9 if it never does: a training run is named by its folder, `rpa.py eval` eval or shuffled."""
 import json, os, re, sys
 args = sys.argv[1:]
+if args[0] == "-m":  # python -m support.report ...: logged as support.report ...
+    args = args[1:]
 if args[0] == "-c" and args[1].startswith("import numpy"):
     sys.exit(0)
 if args[0] == "-c":
@@ -76,7 +78,7 @@ elif args[:2] == ["rpa.py", "eval"]:
             touch(os.path.join(opt("--out-dir"), "%s_%s_%s%s.metrics.json" % (name, which, split, shuffled)))
 elif args[:2] == ["rpa.py", "export"]:
     touch(args[3])
-elif args[0] == "report.py":
+elif args[0] == "support.report":
     out = opt("--out") if "--out" in args else args[1]
     os.makedirs(out, exist_ok=True)
     touch(os.path.join(out, "results.md"))
@@ -267,7 +269,7 @@ def test_the_stages_their_arguments_and_a_rerun_that_skips_them(fake, synth_dir,
     again = train_sh(env)
     assert again.returncode == 0, again.stderr[-3000:]
     later = [c[:2] for c in calls(fake[1])[n:]]
-    assert later == [["rpa.py", "export"], ["report.py", run.as_posix()]], later  # nothing else runs again
+    assert later == [["rpa.py", "export"], ["support.report", run.as_posix()]], later  # nothing else runs again
     assert all("%s: done, skipped" % name in again.stderr for name in TRAINED)
     machines = (run / "machines.txt").read_text().splitlines()  # one line per invocation: its time and CPU
     assert len(machines) == 2 and all(re.match(r"^\d{4}-\d\d-\d\dT\S+Z .+, %d cores, OMP_NUM_THREADS=1$" % (
@@ -291,7 +293,7 @@ def test_settings_at_their_limits_are_accepted(fake, synth_dir, tmp_path):
     runs = ["smoke-resnet-my_feat-s7", "smoke-resnet-my_feat-s999999999"]
     assert sorted(os.listdir(tmp_path / "runs")) == sorted(runs + ["smoke-resnet-my_feat"])
     c = calls(fake[1])
-    assert c[-1] == (["report.py"] + [str(tmp_path / "runs" / r) for r in runs]
+    assert c[-1] == (["support.report"] + [str(tmp_path / "runs" / r) for r in runs]
                      + ["--out", str(tmp_path / "runs" / "smoke-resnet-my_feat")])
     t = trainings(fake[1])
     assert {"rl_global", "rl_success", "rl_discounted", "rpa_plain"} <= set(t)
@@ -312,14 +314,14 @@ def test_several_seeds_train_side_by_side_at_one_thread_each(jobs, omp, fake, sy
     p = train_sh(env)
     assert p.returncode == 0, p.stderr[-3000:]
     c = calls(fake[1])
-    assert c[-1][0] == "report.py" and "--out" in c[-1]
+    assert c[-1][0] == "support.report" and "--out" in c[-1]
     for seed in ("0", "1"):
         assert ["rpa.py", "train"] in [x[:2] for x in c if "--seed" in x and x[x.index("--seed") + 1] == seed]
     assert set((tmp_path / "omp.txt").read_text().split()) == {omp}
     again = {**env, "RUNS": str(tmp_path / "runs2"), "FAKE_LOG": str(tmp_path / "calls2.jsonl")}
     p = train_sh(again, FAKE_FAIL=r"^rpa.py train .*--seed 1 .*/rl( |$)")
     assert p.returncode == 7, (p.returncode, p.stderr[-3000:])
-    assert not any(x[0] == "report.py" and "--out" in x for x in calls(tmp_path / "calls2.jsonl"))
+    assert not any(x[0] == "support.report" and "--out" in x for x in calls(tmp_path / "calls2.jsonl"))
     assert leftovers(tmp_path) == [], leftovers(tmp_path)
 
 
@@ -338,7 +340,7 @@ def test_one_seed_trains_in_two_lanes_at_one_thread_each(jobs, fake, synth_dir, 
     p = train_sh(env, FAKE_WAIT="rl:xe_teacher,rl_success:rl_discounted,eval:shuffled" if jobs == "2" else "")
     assert p.returncode == 0, p.stderr[-3000:]
     order, everything = list(trainings(fake[1])), TRAINED + ["rl_global", "rl_success", "rl_discounted", "rpa_plain"]
-    assert sorted(order) == sorted(everything) and calls(fake[1])[-1][0] == "report.py"
+    assert sorted(order) == sorted(everything) and calls(fake[1])[-1][0] == "support.report"
     if jobs == "1":
         assert order == everything and set((tmp_path / "omp.txt").read_text().split()) == {"unset"}
         return
@@ -353,18 +355,18 @@ def test_one_seed_trains_in_two_lanes_at_one_thread_each(jobs, fake, synth_dir, 
     run = tmp_path / "runs2" / "smoke-geometry-s5"
     assert p.returncode == 7, (p.returncode, p.stderr[-3000:])
     assert (run / "xe_teacher" / "done.json").exists() and not (run / "rl" / "done.json").exists()
-    assert [c for c in calls(tmp_path / "calls2.jsonl") if "rpa" in c or c[0] == "report.py"] == []
+    assert [c for c in calls(tmp_path / "calls2.jsonl") if "rpa" in c or c[0] == "support.report"] == []
     assert not (run / "rpa").exists() and leftovers(tmp_path) == [], leftovers(tmp_path)
 
 
 FAILS = [  # (the call that fails, the file its stage would have written, the call made again by the rerun)
-    (r"^env_r2r.py eval --agent random --split val_seen", "baseline_random_val_seen.json",
-     "env_r2r.py eval --agent random --split val_seen"),
+    (r"^support.r2r_tools eval --agent random --split val_seen", "baseline_random_val_seen.json",
+     "support.r2r_tools eval --agent random --split val_seen"),
     (r"^rpa.py train .*/rl( |$)", "rl/done.json", "rpa.py train rl --resume"),
     (r"^rpa.py train .*--imagination zeros", "rpa_zeros/done.json", "rpa.py train rpa_zeros --resume"),
     (r"^rpa.py eval .*--shuffle-instructions", "eval/rpa_last_val_unseen.shuffled.metrics.json", "rpa.py eval"),
     (r"^infer_numpy.py .*val_unseen", "eval/numpy_rpa_best_val_unseen.metrics.json", "infer_numpy.py"),
-    (r"^report.py", "results.md", "report.py"),
+    (r"^support.report", "results.md", "support.report"),
 ]
 
 
@@ -445,9 +447,9 @@ def test_a_failed_download_stops_train_sh(fake, tmp_path):
     """R2R_DATA unset and no data/r2r: a failing download stops train.sh before any stage. Planted bug caught:
     the old `download && export R2R_DATA=...` (set -e ignores a failure left of &&): the stages ran."""
     env = {"RUNS": str(tmp_path / "runs"), "PYTHON": fake[0], "FAKE_LOG": str(fake[1]), "PRESET": "smoke",
-           "FAKE_FAIL": "^env_r2r.py download"}
+           "FAKE_FAIL": "^support.r2r_tools download"}
     p = train_sh(env)
-    assert p.returncode == 7 and [c[:2] for c in calls(fake[1])] == [["env_r2r.py", "download"]], p.stderr[-3000:]
+    assert p.returncode == 7 and [c[:2] for c in calls(fake[1])] == [["support.r2r_tools", "download"]], p.stderr[-3000:]
     assert not (tmp_path / "runs").exists()
 
 

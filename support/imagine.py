@@ -16,7 +16,7 @@ Two analyses of an RPA checkpoint, over the greedy decisions of a split (val_uns
 The picture shows one decision: imagined against true rewards and the next-state errors per rollout and depth,
 the action probabilities with the agent's tau' and with tau' = 0, and the per-depth reward correlation.
 
-    python imagine.py runs/cpu/rpa/best.pt --out-dir runs/cpu/imagine      # imagination.png, imagination.json
+    python -m support.imagine runs/cpu/rpa/best.pt --out-dir runs/cpu/imagine      # imagination.png, imagination.json
 
 Shape legend as rpa.py: B batch, H hidden, F state features, J look-ahead rollouts, M look-ahead depth,
 A actions, N decisions. A state index z = vp * N_VIEWS + view (env_r2r.World).
@@ -35,8 +35,7 @@ import torch
 
 import env_r2r as E
 import rpa
-import runs as R
-import util as U
+from support import runs as R
 
 matplotlib.use("Agg")  # no display needed
 import matplotlib.pyplot as plt  # noqa: E402
@@ -131,8 +130,8 @@ def greedy(model, env, batch_size, device, what):
             obs = env.reset(np.arange(start, min(start + batch_size, n)))
             rpa.rollout(model, env, obs, "greedy", device)
             results += env.trajectories()
-            U.progress("\r[imagine] %s: %d/%d episodes" % (what, len(results), n))
-    U.progress("\n")
+            E.progress("\r[imagine] %s: %d/%d episodes" % (what, len(results), n))
+    E.progress("\n")
     return results
 
 
@@ -273,16 +272,16 @@ def picture(dec, depths, learned_sr, oracle_sr):
 
 
 def main(argv=None):
-    p = U.ArgParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = E.ArgParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("ckpt", help="an RPA checkpoint (rpa.py train --phase rpa), not one of --imagination zeros")
     p.add_argument("--split", default="val_unseen", choices=("train", "val_seen", "val_unseen"))
-    p.add_argument("--limit", type=U.bounded(int, 0), default=0, help="only the first N instructions (0: all)")
+    p.add_argument("--limit", type=E.bounded(int, 0), default=0, help="only the first N instructions (0: all)")
     p.add_argument("--out-dir", required=True, help="write imagination.png and imagination.json here")
-    p.add_argument("--decision", type=U.bounded(int, 0), help="the decision to picture, numbered in the order "
+    p.add_argument("--decision", type=E.bounded(int, 0), help="the decision to picture, numbered in the order "
                    "(episode, step) from 0 (default: the first where forward is available)")
     p.add_argument("--envmodel", help="analyse this environment model checkpoint (rpa.py train --phase envmodel) "
                    "in the agent's look-ahead instead of its own; the learned row's SR is then not a result")
-    p.add_argument("--batch", type=U.bounded(int, 1), default=100)
+    p.add_argument("--batch", type=E.bounded(int, 1), default=100)
     p.add_argument("--data-dir", default="")
     p.add_argument("--device", default="auto")
     args = p.parse_args(argv)
@@ -293,17 +292,17 @@ def main(argv=None):
             ckpt = with_envmodel(ckpt, em)
         cfg = R.config_from(ckpt, rpa.Config, args.ckpt)
         if cfg.imagination == "zeros":
-            raise U.DataError("%s was trained with --imagination zeros: its look-ahead never runs, so nothing "
+            raise E.DataError("%s was trained with --imagination zeros: its look-ahead never runs, so nothing "
                               "imagined can be compared" % args.ckpt)
         cfg.data_dir, cfg.device = args.data_dir, args.device
         R.validate(cfg)
         outs = [os.path.join(args.out_dir, "imagination." + ext) for ext in ("png", "json")]
         data_dir = E.resolve_data_dir(args.data_dir or None)
         for out in outs:
-            U.check_output(out, [p for p in (args.ckpt, args.envmodel) if p] + E.inputs_of(data_dir, [cfg.features]))
-        world, eps, _ = R.load_splits(cfg, [args.split], ckpt["vocab"], log=U.progress)
+            E.check_output(out, [p for p in (args.ckpt, args.envmodel) if p] + E.inputs_of(data_dir, [cfg.features]))
+        world, eps, _ = R.load_splits(cfg, [args.split], ckpt["vocab"], log=E.progress)
         if world.feature_dim != ckpt["feature_dim"]:
-            raise U.DataError("%s has feature dimension %d; %s gives %d"
+            raise E.DataError("%s has feature dimension %d; %s gives %d"
                               % (args.ckpt, ckpt["feature_dim"], cfg.features, world.feature_dim))
         device = R.pick_device(cfg)
         agent = rpa.agent_from_checkpoint(ckpt, args.ckpt).to(device).eval()
@@ -315,7 +314,7 @@ def main(argv=None):
         oracle_results = greedy(oracle, env, args.batch, device, "oracle dynamics")
         k = int(np.argmax(rec["can_forward"])) if args.decision is None else args.decision
         if k >= len(rec["step"]):
-            raise U.DataError("--decision %d: there are %d decisions (0 to %d)" % (k, len(rec["step"]),
+            raise E.DataError("--decision %d: there are %d decisions (0 to %d)" % (k, len(rec["step"]),
                                                                                 len(rec["step"]) - 1))
         depths, learned_m = per_depth(rec), E.score(world, episodes, results)[0]
         oracle_m = E.score(world, episodes, oracle_results)[0]
@@ -324,8 +323,8 @@ def main(argv=None):
                "forward_first_step": forward_first_step(rec), "learned": learned_m,
                "oracle_dynamics": dict(oracle_m, label=ORACLE_LABEL), "decision": one_decision(rec, k, episodes)}
         png = picture(res["decision"], depths, learned_m["SR"], oracle_m["SR"])
-        U.atomic_save(outs[0], lambda f: f.write(png))
-        U.write_json(outs[1], res)
+        E.atomic_save(outs[0], lambda f: f.write(png))
+        E.write_json(outs[1], res)
         print("| depth | Pearson r(r', r) | reward MSE | state error | copy-s_t error |\n|---:|---:|---:|---:|---:|")
         for row in depths:
             r = "n/a" if row["reward_pearson"] is None else "%.3f" % row["reward_pearson"]
@@ -337,8 +336,8 @@ def main(argv=None):
             print("| %s | %.3f | %.3f | %.2f |" % (name, m["SR"], m["SPL"], m["NE"]))
         print("\nwrote %s and %s" % tuple(outs))
         sys.stdout.flush()  # here, not at exit: a reader that has gone (| head) is answered by cli_exit
-    except (U.DataError, KeyboardInterrupt, BrokenPipeError) as err:
-        return U.cli_exit(err)
+    except (E.DataError, KeyboardInterrupt, BrokenPipeError) as err:
+        return E.cli_exit(err)
     return 0
 
 

@@ -2,7 +2,7 @@
 lock, log, progress line and random states, the data a run loads, evaluation jobs and the export.
 
 Every check of what a user gives (flags, checkpoints, folders) is here, at the edge, so that rpa.py holds the
-method alone. A user's mistake is a util.DataError: one line and exit 2 from every command.
+method alone. A user's mistake is an env_r2r.DataError: one line and exit 2 from every command.
 """
 import argparse
 import ast
@@ -22,8 +22,7 @@ import numpy as np
 import torch
 
 import env_r2r as E
-import util as U
-from export_format import EXPORT_FORMAT
+from infer_numpy import EXPORT_FORMAT
 
 PHASES = ("xe", "rl", "envmodel", "rpa")
 POLICY_PHASES = ("xe", "rl", "rpa")
@@ -54,23 +53,23 @@ def validate(cfg):
     """A config value out of range is a user's mistake: one line, before anything is written."""
     for k, allowed in CHOICES.items():
         if getattr(cfg, k) not in allowed:
-            raise U.DataError("--%s %s: choose from %s" % (k.replace("_", "-"), getattr(cfg, k), ", ".join(allowed)))
+            raise E.DataError("--%s %s: choose from %s" % (k.replace("_", "-"), getattr(cfg, k), ", ".join(allowed)))
     for name, (lo, hi) in BOUNDS.items():
         x = getattr(cfg, name)
         if not math.isfinite(x):
-            raise U.DataError("--%s %s: not a finite number" % (name.replace("_", "-"), x))
+            raise E.DataError("--%s %s: not a finite number" % (name.replace("_", "-"), x))
         if not lo <= x <= hi:
-            raise U.DataError("--%s %s is out of range (%s to %s)" % (name.replace("_", "-"), x, lo, hi))
+            raise E.DataError("--%s %s is out of range (%s to %s)" % (name.replace("_", "-"), x, lo, hi))
     return cfg
 
 
 def checked_config(config_cls, presets, preset, overrides):
     """The preset's Config with the overrides, validated."""
     if preset not in presets:
-        raise U.DataError("unknown preset %r; choose from %s" % (preset, ", ".join(presets)))
+        raise E.DataError("unknown preset %r; choose from %s" % (preset, ", ".join(presets)))
     bad = set(overrides) - set(field_types(config_cls))
     if bad:
-        raise U.DataError("unknown config field %s" % ", ".join(sorted(bad)))
+        raise E.DataError("unknown config field %s" % ", ".join(sorted(bad)))
     return validate(config_cls(**{**presets[preset], **overrides}))
 
 
@@ -80,15 +79,15 @@ def config_from(ckpt, config_cls, path="checkpoint"):
     for k, v in ckpt["config"].items():
         kind = types.get(k)
         if kind is None:
-            raise U.DataError("%s: its config has an unknown field %r" % (path, k))
+            raise E.DataError("%s: its config has an unknown field %r" % (path, k))
         ok = isinstance(v, (int, float)) if kind is float else isinstance(v, kind)
         if not ok or (kind is not bool and isinstance(v, bool)):
-            raise U.DataError("%s: its config field %s is %r, not a%s %s" % (
+            raise E.DataError("%s: its config field %s is %r, not a%s %s" % (
                 path, k, v, "n" if kind is int else "", kind.__name__))
     try:
         return validate(config_cls(**ckpt["config"]))
-    except U.DataError as err:
-        raise U.DataError("%s: its config is invalid: %s" % (path, err)) from None
+    except E.DataError as err:
+        raise E.DataError("%s: its config is invalid: %s" % (path, err)) from None
 
 
 def field_docs(config_cls):
@@ -123,28 +122,28 @@ TRAIN_SH_FILES = ("done.json", "done.json.tmp", "wall_s", "started")  # what tra
 
 def check_train_args(args, cfg):
     """What `rpa.py train` is given, beside its config: the checkpoints a phase needs; outputs that are none of
-    its inputs nor inside them (util.check_output); and an --out that is new, empty or a run folder: a folder
+    its inputs nor inside them (env_r2r.check_output); and an --out that is new, empty or a run folder: a folder
     holding anything but the files of a run (RUN_FILES, .lock, temp files) and train.sh's is refused."""
     if args.phase == "rpa" and cfg.imagination == "learned" and not args.envmodel:
-        raise U.DataError("--phase rpa needs --envmodel CKPT (a trained environment model), or --imagination "
+        raise E.DataError("--phase rpa needs --envmodel CKPT (a trained environment model), or --imagination "
                           "untrained / zeros for the controls")
     if args.envmodel and (args.phase != "rpa" or cfg.imagination == "untrained"):
-        raise U.DataError("--envmodel is for --phase rpa with --imagination learned or zeros")
+        raise E.DataError("--envmodel is for --phase rpa with --imagination learned or zeros")
     if args.init and args.phase not in ("rl", "rpa"):
-        raise U.DataError("--init is for --phase rl or rpa")
+        raise E.DataError("--init is for --phase rl or rpa")
     data_dir = E.resolve_data_dir(cfg.data_dir or None)
     reads = [args.init, args.envmodel, *E.inputs_of(data_dir, [cfg.features])]
     for name in (".lock", *RUN_FILES):
-        U.check_output(os.path.join(args.out, name), reads)
+        E.check_output(os.path.join(args.out, name), reads)
     try:
         names = os.listdir(args.out) if os.path.isdir(args.out) else ()
     except OSError as err:
-        raise U.DataError("cannot read the run directory %s: %s" % (args.out, err.strerror or err)) from None
+        raise E.DataError("cannot read the run directory %s: %s" % (args.out, err.strerror or err)) from None
     foreign = sorted(n for n in names if n not in (".lock", *RUN_FILES, *TRAIN_SH_FILES)
-                     and not n.startswith(U.TMP_PREFIX))
+                     and not n.startswith(E.TMP_PREFIX))
     if foreign:
         shown = ", ".join(foreign[:3]) + (" and %d more" % (len(foreign) - 3) if len(foreign) > 3 else "")
-        raise U.DataError("--out %s holds %s, which no run of rpa.py writes: not a run folder; choose a new or "
+        raise E.DataError("--out %s holds %s, which no run of rpa.py writes: not a run folder; choose a new or "
                           "empty --out" % (args.out, shown))
 
 
@@ -155,7 +154,7 @@ def check_train_args(args, cfg):
 def save_checkpoint(path, **ckpt):
     buf = io.BytesIO()
     torch.save(ckpt, buf)
-    U.atomic_save(path, lambda f: f.write(buf.getvalue()))
+    E.atomic_save(path, lambda f: f.write(buf.getvalue()))
 
 
 def load_checkpoint(path, config_cls, phases=None, vocab=None, feature_dim=None):
@@ -163,25 +162,25 @@ def load_checkpoint(path, config_cls, phases=None, vocab=None, feature_dim=None)
     whole before use: phase, config, vocabulary, feature dimension and finite float weights, and where given
     that it was trained with this vocab and feature_dim. Anything else is a DataError naming the file."""
     if not os.path.isfile(path):
-        raise U.DataError("no checkpoint at %s" % path)
-    U.check_size(path, U.MAX_MODEL_BYTES)
+        raise E.DataError("no checkpoint at %s" % path)
+    E.check_size(path, E.MAX_MODEL_BYTES)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # a warning of torch's would come before our one line
             ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError:
-        raise U.DataError("checkpoint %s cannot be loaded safely: it is damaged or holds pickled Python objects "
+        raise E.DataError("checkpoint %s cannot be loaded safely: it is damaged or holds pickled Python objects "
                           "(refused, none of it run)" % path) from None
     except Exception:  # empty, truncated or not a torch file: whatever torch raises, the file is bad
-        raise U.DataError("checkpoint %s cannot be loaded: it is empty, truncated or not a torch file" % path) from None
+        raise E.DataError("checkpoint %s cannot be loaded: it is empty, truncated or not a torch file" % path) from None
     problem = checkpoint_problem(ckpt)
     if problem:
-        raise U.DataError("%s is not a checkpoint of rpa.py: %s" % (path, problem))
+        raise E.DataError("%s is not a checkpoint of rpa.py: %s" % (path, problem))
     if phases and ckpt["phase"] not in phases:
-        raise U.DataError("%s is a %s checkpoint; expected %s" % (path, ckpt["phase"], " or ".join(phases)))
+        raise E.DataError("%s is a %s checkpoint; expected %s" % (path, ckpt["phase"], " or ".join(phases)))
     config_from(ckpt, config_cls, path)
     if vocab is not None and (ckpt["vocab"] != vocab or ckpt["feature_dim"] != feature_dim):
-        raise U.DataError("%s was trained with another vocabulary or feature dimension (%d, here %d)"
+        raise E.DataError("%s was trained with another vocabulary or feature dimension (%d, here %d)"
                           % (path, ckpt["feature_dim"], feature_dim))
     return ckpt
 
@@ -194,7 +193,7 @@ def checkpoint_problem(ckpt):
     if not (isinstance(model, dict) and all(isinstance(v, torch.Tensor) and v.is_floating_point() for v in model.values())):
         return "its model is not a dict of float tensors"
     for key, ok in (("config", isinstance(ckpt.get("config"), dict)),
-                    ("vocab", U.is_list_of(ckpt.get("vocab"), str) and len(ckpt["vocab"]) > 0),
+                    ("vocab", E.is_list_of(ckpt.get("vocab"), str) and len(ckpt["vocab"]) > 0),
                     ("feature_dim", isinstance(ckpt.get("feature_dim"), int) and ckpt["feature_dim"] >= 1),
                     ("iteration", isinstance(ckpt.get("iteration"), int) and ckpt["iteration"] >= 0)):
         if not ok:
@@ -212,7 +211,7 @@ def load_weights(module, weights, path, strict=True):
     except RuntimeError as err:
         lines = str(err).strip().splitlines()  # "Error(s) in loading state_dict for Agent:", then one line each
         detail = textwrap.shorten(lines[1] if len(lines) > 1 else lines[0], 200, placeholder=" ...")
-        raise U.DataError("%s does not fit this config: %s" % (path, detail)) from None
+        raise E.DataError("%s does not fit this config: %s" % (path, detail)) from None
 
 
 def load_into(module, path, config_cls, phases, vocab, feature_dim, strict=True):
@@ -227,7 +226,7 @@ def export(ckpt, path):
             "feature_dim": ckpt["feature_dim"], "iteration": ckpt["iteration"]}
     arrays = {k: v.detach().cpu().numpy() for k, v in ckpt["model"].items()}
     arrays["__meta__"] = np.array(json.dumps(meta))
-    U.atomic_save(path, lambda f: np.savez(f, **arrays))
+    E.atomic_save(path, lambda f: np.savez(f, **arrays))
     return len(arrays) - 1
 
 
@@ -245,17 +244,17 @@ class Run:
         self.vocab, self.feature_dim, self.total, self.quiet = vocab, feature_dim, total, quiet
         last = os.path.join(out, "last.pt")
         if resume and not os.path.isfile(last):
-            raise U.DataError("--resume: there is no %s to continue; start without --resume" % last)
+            raise E.DataError("--resume: there is no %s to continue; start without --resume" % last)
         self.lock = lock_run_dir(out)
         try:
             if not resume and os.path.exists(last):
-                raise U.DataError("%s exists; pass --resume to continue it, or choose a new --out" % last)
+                raise E.DataError("%s exists; pass --resume to continue it, or choose a new --out" % last)
             if not resume:
                 self.check_restart()
             self.start, self.notes = self.resume(last) if resume else (0, {})
             self.log_path = os.path.join(out, "log.jsonl")
-            rows = U.read_log(self.log_path, self.start) if self.start else []
-            U.atomic_save(self.log_path, lambda f: f.write("".join(json.dumps(r) + "\n" for r in rows).encode()))
+            rows = read_log(self.log_path, self.start) if self.start else []
+            E.atomic_save(self.log_path, lambda f: f.write("".join(json.dumps(r) + "\n" for r in rows).encode()))
         except BaseException:
             self.lock.close()
             raise
@@ -269,7 +268,7 @@ class Run:
         held = [n for n in ("log.jsonl", "best.pt") if os.path.isfile(os.path.join(self.out, n))
                 and (n == "best.pt" or os.path.getsize(os.path.join(self.out, n)) > 0)]
         if held:
-            raise U.DataError("%s holds %s of another run and no last.pt to resume; starting afresh would replace "
+            raise E.DataError("%s holds %s of another run and no last.pt to resume; starting afresh would replace "
                               "it: choose a new --out (or remove it yourself)" % (self.out, " and ".join(held)))
 
     def resume(self, last):
@@ -277,10 +276,10 @@ class Run:
         (start iteration, notes)."""
         ckpt = load_checkpoint(last, type(self.cfg))
         if ckpt["phase"] != self.phase:
-            raise U.DataError("%s is of a --phase %s run; resume it with --phase %s, or choose a new --out"
+            raise E.DataError("%s is of a --phase %s run; resume it with --phase %s, or choose a new --out"
                               % (last, ckpt["phase"], ckpt["phase"]))
         if ckpt["config"] != dataclasses.asdict(self.cfg):
-            raise U.DataError("%s was written with another config; resume with the same flags or a new --out" % last)
+            raise E.DataError("%s was written with another config; resume with the same flags or a new --out" % last)
         load_weights(self.model, ckpt["model"], last)
         try:
             self.opt.load_state_dict(ckpt["optimizer"])
@@ -289,7 +288,7 @@ class Run:
             self.rng.bit_generator.state = ckpt["rng"]["numpy"]
             return ckpt["iteration"], dict(ckpt["notes"])
         except (KeyError, TypeError, ValueError, RuntimeError):
-            raise U.DataError("%s holds no resumable state (optimizer, random states): not a last.pt" % last) from None
+            raise E.DataError("%s holds no resumable state (optimizer, random states): not a last.pt" % last) from None
 
     def save(self, name, it):
         """last.pt (resumable: optimizer, the random states of torch, the data order and the randomized
@@ -310,12 +309,12 @@ class Run:
             return
         rate = (it - self.start) / max(time.time() - self.t0, 1e-9)
         eta = (self.total - it) / rate if rate > 0 else 0
-        U.progress("\r[%s] %d/%d  %.2f it/s  ETA %dm%02ds  %s   "
+        E.progress("\r[%s] %d/%d  %.2f it/s  ETA %dm%02ds  %s   "
                    % (self.phase, it, self.total, rate, eta // 60, eta % 60, msg))
 
     def done(self):
         if not self.quiet:
-            U.progress("\n")
+            E.progress("\n")
         self.lock.close()  # the directory is free for the next run
 
 
@@ -326,14 +325,14 @@ def lock_run_dir(out):
         os.makedirs(out, exist_ok=True)
         lock = open(os.path.join(out, ".lock"), "a+")
     except OSError as err:
-        raise U.DataError("cannot write the run directory %s: %s" % (out, err.strerror or err)) from None
+        raise E.DataError("cannot write the run directory %s: %s" % (out, err.strerror or err)) from None
     try:
         fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
         lock.seek(0)
         owner = lock.read().strip() or "?"
         lock.close()
-        raise U.DataError("%s is in use by another run (process %s); wait for it to end, or choose a new --out"
+        raise E.DataError("%s is in use by another run (process %s); wait for it to end, or choose a new --out"
                           % (out, owner)) from None
     lock.truncate(0)
     lock.write("%d\n" % os.getpid())
@@ -345,18 +344,18 @@ def check_finite(it, terms, model):
     """After the optimizer step, before anything is saved: a non-finite loss or weight stops the run, so that no
     checkpoint ever holds one (those on disk are of earlier iterations, all finite)."""
     if not all(math.isfinite(v) for v in terms.values()):
-        raise U.DataError("iteration %d: non-finite loss (%s); stopped before saving anything of it"
+        raise E.DataError("iteration %d: non-finite loss (%s); stopped before saving anything of it"
                           % (it, ", ".join("%s=%s" % kv for kv in terms.items())))
     if not torch.stack([torch.isfinite(p).all() for p in model.parameters()]).all():
         bad = [n for n, p in model.named_parameters() if not torch.isfinite(p).all()]
-        raise U.DataError("iteration %d: the optimizer step left %d weight tensor(s) non-finite, e.g. %s (a learning "
+        raise E.DataError("iteration %d: the optimizer step left %d weight tensor(s) non-finite, e.g. %s (a learning "
                           "rate or loss weight too large?); stopped before saving anything of it"
                           % (it, len(bad), bad[0]))
 
 
 def pick_device(cfg):
     if cfg.device == "cuda" and not torch.cuda.is_available():
-        raise U.DataError("--device cuda: no CUDA device here; use --device auto or cpu")
+        raise E.DataError("--device cuda: no CUDA device here; use --device auto or cpu")
     return torch.device("cuda" if cfg.device in ("auto", "cuda") and torch.cuda.is_available() else "cpu")
 
 
@@ -370,7 +369,7 @@ def load_splits(cfg, splits, vocab=None, log=None):
 
 
 # ----------------------------------------------------------------------------------------------------------
-# rpa.py eval and bench: flags, outputs, jobs
+# rpa.py eval: flags, outputs, jobs
 
 
 def add_eval_flags(e):
@@ -379,8 +378,8 @@ def add_eval_flags(e):
     where = e.add_mutually_exclusive_group()
     where.add_argument("--out", help="one checkpoint and split: write the results JSON (official format) here")
     where.add_argument("--out-dir", help="write <run>_<ckpt>_<split>.results.json and .metrics.json here")
-    e.add_argument("--batch", type=U.bounded(int, 1), default=100)
-    e.add_argument("--limit", type=U.bounded(int, 0), default=0,
+    e.add_argument("--batch", type=E.bounded(int, 1), default=100)
+    e.add_argument("--limit", type=E.bounded(int, 0), default=0,
                    help="only the first N instructions of each split (0: all)")
     e.add_argument("--shuffle-instructions", action="store_true",
                    help="permute the instructions across episodes (seed 0): SR falls to random if the agent reads them;"
@@ -388,19 +387,6 @@ def add_eval_flags(e):
     e.add_argument("--data-dir", default="")
     e.add_argument("--features", help="override the checkpoints' feature source (e.g. resnet:PATH elsewhere)")
     e.add_argument("--device", default="auto")
-
-
-def add_bench_flags(b):
-    b.add_argument("--preset", default="cpu")
-    b.add_argument("--iters", type=U.bounded(int, 1), default=5, help="timed iterations per phase (after one warm-up)")
-    b.add_argument("--traj-hidden", type=U.bounded(int, 1), help="trajectory encoder size (default: the preset's)")
-    b.add_argument("--device", default="auto")
-    b.add_argument("--data-dir", default="")
-    b.add_argument("--against", metavar="TREE", help="also time TREE's rpa.py bench (e.g. a git worktree of an older "
-                   "commit), alternating with this one in subprocesses, and print this / TREE per figure")
-    b.add_argument("--rounds", type=U.bounded(int, 1), default=2, help="--against: runs of each tree (medians)")
-    b.add_argument("--plain", action="store_true", help="also time each phase with the plain forms of the speed-only "
-                   "forms (LanguageEncoder.fast, RecurrentPolicy.fast off), interleaved, and print fast / plain")
 
 
 def eval_outputs(args, path, split):
@@ -419,11 +405,11 @@ def eval_jobs(args, config_cls):
     inputs and outputs checked before the first: one world per feature source and vocabulary."""
     splits = args.split.split(",")
     if args.out and (len(args.ckpt) > 1 or len(splits) > 1):
-        raise U.DataError("--out takes one checkpoint and one split; use --out-dir for several")
+        raise E.DataError("--out takes one checkpoint and one split; use --out-dir for several")
     outs, seen = [o for c in args.ckpt for s in splits for o in eval_outputs(args, c, s) if o], set()
     for out in outs:
         if os.path.realpath(out) in seen:
-            raise U.DataError("two of the checkpoints would write %s (same run folder and name); evaluate them "
+            raise E.DataError("two of the checkpoints would write %s (same run folder and name); evaluate them "
                               "into separate --out-dir" % out)
         seen.add(os.path.realpath(out))
     ckpts = [load_checkpoint(c, config_cls, POLICY_PHASES) for c in args.ckpt]
@@ -434,15 +420,15 @@ def eval_jobs(args, config_cls):
     data_dir = E.resolve_data_dir(args.data_dir or None)  # what every job reads: checked against every output
     reads = [*args.ckpt, *E.inputs_of(data_dir, [cfg.features for cfg in cfgs])]
     for out in outs:
-        U.check_output(out, reads)
+        E.check_output(out, reads)
     worlds = {}
     for path, ckpt, cfg in zip(args.ckpt, ckpts, cfgs):
         key = (cfg.features, tuple(ckpt["vocab"]))
         if key not in worlds:
-            worlds[key] = load_splits(cfg, splits, ckpt["vocab"], log=U.progress)
+            worlds[key] = load_splits(cfg, splits, ckpt["vocab"], log=E.progress)
         world, eps, _ = worlds[key]
         if world.feature_dim != ckpt["feature_dim"]:
-            raise U.DataError("%s has feature dimension %d; %s gives %d"
+            raise E.DataError("%s has feature dimension %d; %s gives %d"
                               % (path, ckpt["feature_dim"], cfg.features, world.feature_dim))
         for split in splits:
             ep = eps[split].shuffled() if args.shuffle_instructions else eps[split]
@@ -452,4 +438,28 @@ def eval_jobs(args, config_cls):
 def write_eval(outputs, results, metrics):
     for path, obj in zip(outputs, (results, metrics)):
         if path:
-            U.write_json(path, obj)
+            E.write_json(path, obj)
+
+
+def read_log(path, upto=None):
+    """The rows of a run's log.jsonl, each a dict with an integer "iteration" ([] when there is no file), those
+    past iteration `upto` left out when it is given. A torn last line (a run killed while writing it, so past
+    its last checkpoint) is dropped; any other line that is not a row is a E.DataError naming it."""
+    if not os.path.isfile(path):
+        return []
+    E.check_size(path, E.MAX_JSON_BYTES)
+    with open(path, errors="replace") as f:
+        lines = [x for x in f.read().splitlines() if x.strip()]
+    rows = []
+    for k, line in enumerate(lines):
+        try:
+            row = json.loads(line)
+        except (ValueError, RecursionError):
+            row = None
+        if not (isinstance(row, dict) and isinstance(row.get("iteration"), int)):
+            if k == len(lines) - 1:
+                break
+            raise E.DataError("%s, line %d, is not a row of the log; repair or remove it" % (path, k + 1))
+        if upto is None or row["iteration"] <= upto:
+            rows.append(row)
+    return rows
