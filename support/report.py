@@ -1,5 +1,7 @@
-"""The results of train.sh beside the paper's (Wang et al., ECCV 2018): results.md, results.json (each cell of ours
-with its source file), envmodel_loss.png (Figure 3), val_sr.png and episode.png (Figure 5).
+"""The report of train.sh's runs beside the paper (Wang et al., ECCV 2018): results.md, results.json and plots.
+
+results.json holds each cell of ours with its source file; the plots are envmodel_loss.png (Figure 3), val_sr.png,
+episode.png (Figure 5) and, over several seeds, study.png (every model's val_unseen SR, one dot per seed).
 
     python -m support.report runs/cpu-geometry-s0 [--wall 3600] [--strict]        # one run: writes into its directory
     python -m support.report runs/cpu-geometry-s0 runs/cpu-geometry-s1 [--out runs/cpu-geometry]   # seeds: mean ± sd
@@ -63,7 +65,9 @@ OPTIONAL_RUNS = ("rpa_zeros", "rpa_untrained", "rpa_plain")  # rows shown only w
 CONTROLS = ("rl_cont", "rpa_zeros", "rpa_untrained")  # "Is it the look-ahead?": RPA minus each
 PLOTS = {"envmodel_loss.png": "Environment model losses (the paper's Figure 3)",
          "val_sr.png": "Validation SR over iterations",
-         "episode.png": "One val_unseen episode of the RPA model (the paper's Figure 5)"}
+         "episode.png": "One val_unseen episode of the RPA model (the paper's Figure 5)",
+         "study.png": "The study: each model's val_unseen SR, one dot per seed, beside the paper"}
+STUDY = "study.png"  # drawn over several seeds only: one seed has no interval
 ENVMODEL_TARGET = 0.5  # the environment model's next-state MSE over the better trivial predictor's
 # (row, name): a baseline agent, a training run evaluated at its last and best checkpoints, or None: a row only the
 # paper has (its Teacher- and Student-forcing rows are Anderson et al.'s models, CVPR 2018). A row the paper has
@@ -507,6 +511,57 @@ def plot_val_sr(runs, val_max):
     return fig
 
 
+def plot_study(res):
+    """study.png, from the cells of results.json: for each model row (Table 1's policies, then Table 2's other
+    rewards) each seed's val_unseen SR of its last checkpoint as a dot, the mean with its 95 % interval (Student's
+    t over the seeds, as paired_t computes it for differences), the paper's value as a diamond where it has one,
+    and our random agent's mean SR as a dashed line. Each artist's gid names what it is ("seeds rpa", "mean rpa",
+    "interval rpa", "paper rpa", "random"), so that a test reads back what was drawn."""
+    rows = []  # (name, label, SR of each seed, paired_t of them, the paper's SR or None)
+    for table, rewards in (("table1", False), ("table2", True)):
+        for row in res[table] or []:
+            if row["name"] not in POLICY_RUNS or rewards and row["name"] == "rl":  # Table 2's rl is Table 1's row
+                continue
+            per_seed = [p for p in get(row, "ours", "last", "val_unseen", "per_seed") or []]
+            measured = [p for p in per_seed if number(p["metrics"], "SR") is not None]
+            if not measured:
+                continue
+            label = "Model-free RL, %s reward" % row["row"] if rewards else row["row"]
+            if len(measured) < len(per_seed):
+                label += " (seeds %s)" % ", ".join(str(p["seed"]) for p in measured)
+            sr = [100 * p["metrics"]["SR"] for p in measured]
+            rows.append((row["name"], label, sr, paired_t(sr), get(row, "paper", "val_unseen", "SR")))
+    if not rows:
+        return "no last checkpoint has a val_unseen SR"
+    random = get(next((r for r in res["table1"] if r["name"] == "random"), None), "ours", "measured", "val_unseen",
+                 "metrics", "SR")
+    fig, ax = plt.subplots(figsize=(10, 1.6 + 0.42 * len(rows)))
+    for y, (name, label, sr, st, paper) in enumerate(rows):
+        offsets = np.linspace(-0.12, 0.12, len(sr)) if len(sr) > 1 else [0.0]  # the seeds side by side
+        ax.plot(sr, y + np.asarray(offsets), "o", ms=5, color="C0", alpha=0.7, gid="seeds " + name, label="one seed")
+        ax.plot([st["mean"]], [y], "|", ms=16, mew=2.5, color="k", gid="mean " + name, label="mean, 95 % interval (t)")
+        if st["ci"]:
+            ax.plot(st["ci"], [y, y], "-", lw=1.5, color="k", gid="interval " + name)
+        if paper is not None:
+            ax.plot([100 * paper], [y], "D", ms=6, color="C3", gid="paper " + name,
+                    label="the paper (its Table 1 or 2)")
+        ax.text(1.01, y, "%.1f" % st["mean"] + (" [%.1f, %.1f]" % tuple(st["ci"]) if st["ci"] else ""),
+                transform=ax.get_yaxis_transform(), va="center", fontsize=8)
+    if random is not None:
+        ax.axvline(100 * random, ls="--", color="0.5", gid="random", label="random agent (ours, mean)")
+    ax.set_yticks(range(len(rows)), [r[1] for r in rows], fontsize=8)
+    ax.set_ylim(len(rows) - 0.5, -0.5)  # the first row on top
+    ax.set_xlim(0, 5 * math.ceil(max(max(r[2]) for r in rows) / 5) + 1)  # from 0: the legend fits on the left
+    ax.grid(axis="x", color="0.9")
+    ax.set_xlabel("val_unseen SR (%), greedy decoding on every instruction, last checkpoints")
+    handles = dict(zip(*ax.get_legend_handles_labels()[::-1]))  # one legend entry a label (its artists look alike)
+    ax.legend(handles.values(), handles.keys(), fontsize=7, loc="center left")
+    state = res["feature_note"].split(";")[0].replace(", NOT ", ",\nNOT ")  # geometry: ..., NOT the paper's ResNet
+    ax.set_title("%s preset, seeds %s: mean [95 %% interval] on the right\nstate: %s" % (
+        res["preset"], ", ".join(map(str, res["seeds"])), state), fontsize=8)
+    return fig
+
+
 def plot_episode(run, data_dir):
     """The paper's Figure 5: the RPA best checkpoint's first val_unseen success (NE < 3 m), else its first episode,
     on its scan's graph from above, the annotated path against the agent's; and that episode."""
@@ -546,11 +601,15 @@ def plot_episode(run, data_dir):
                  else "the first val_unseen episode (the RPA best checkpoint succeeds on none)"}
 
 
-def figures(runs, val_max, data_dir):
+def figures(runs, res, data_dir):
     """{png name: (status, PNG bytes)} and the episode; a plot without data is a placeholder that says why."""
     episode_fig, episode = plot_episode(runs[0]["run_dir"], data_dir)
+    figs = {"envmodel_loss.png": plot_envmodel(runs), "val_sr.png": plot_val_sr(runs, res["val_max"]),
+            "episode.png": episode_fig}
+    if len(runs) > 1:
+        figs[STUDY] = plot_study(res)
     out = {}
-    for name, fig in zip(PLOTS, (plot_envmodel(runs), plot_val_sr(runs, val_max), episode_fig)):
+    for name, fig in figs.items():
         status = "not run: " + fig if isinstance(fig, str) else "ok"
         if isinstance(fig, str):
             fig = plt.figure(figsize=(6, 2.5))
@@ -676,8 +735,9 @@ def render(res):
             "not run": "not run (no eval/numpy_rpa_best_*.metrics.json)."}.get(nc["status"], nc["status"]),
         "", "## Wall time", "", "train.sh: %s." % ("not measured" if wall is None else "%d s" % wall), "",
         *md_table(["stage", "iterations", "wall"], "lrr", stages), "", "## Plots", ""]
-    for name, what in PLOTS.items():
-        lines += ["- %s, `%s`: %s" % (what, name, res["plots"][name])]
+    for name, status in res["plots"].items():
+        what = PLOTS[name]
+        lines += ["- %s, `%s`: %s" % (what, name, status)]
         if name == "episode.png" and ep:
             lines += ["  %s%s: %s (scan %s), NE %.2f m, %s." % (ep["why"], " (seed %s)" % res["seeds_of_runs"][0] * (
                 n > 1), ep["instr_id"], ep["scan"], ep["NE"], "success" if ep["SR"] else "failure")]
@@ -707,9 +767,10 @@ def main(argv=None):
             write_record(args.runs[0], args.record)
             print(json.dumps({"record": args.record}))
             return 0
-        runs, out = read_runs(args.runs, args.out, ("results.md", "results.json", *PLOTS))
+        runs, out = read_runs(args.runs, args.out, ("results.md", "results.json", *(
+            n for n in PLOTS if n != STUDY or len(args.runs) > 1)))
         res = collect(runs, args.wall, args.commit, "python -m support.report " + shlex.join(argv))
-        pngs, episode = figures(runs, res["val_max"], args.data_dir)
+        pngs, episode = figures(runs, res, args.data_dir)
         res.update(out_dir=os.path.abspath(out), plots={k: status for k, (status, _) in pngs.items()}, episode=episode)
         md = render(res).encode()
         for name, (_, data) in pngs.items():

@@ -7,7 +7,6 @@ import math
 import os
 import re
 import subprocess
-import sys
 
 import pytest
 
@@ -319,6 +318,56 @@ def test_lookahead_without_controls_is_not_run(tmp_path):
     md = open(os.path.join(run, "results.md")).read()
     assert md_row(md, "Model-free RL, continued", "val_seen")[-1] == "not run"
     assert "RPA, imagination removed" not in md.split("## Is it the look-ahead?")[0]  # no row without its folder
+
+
+def test_the_study_plot_draws_each_seeds_cell(tmp_path):
+    """study.png, over several seeds: each model row's dots are its seeds' val_unseen SR of the last checkpoints
+    (the cells of results.json), its mean and t interval, the paper's value, the random agent's mean; a row with
+    fewer seeds says which; one run gets no study plot. Planted bugs caught: the best checkpoints' SR plotted
+    instead of the last (only RPA's row, at 50 %); the random line drawn from val_seen (19 instead of 17)."""
+    runs = lookahead_seeds(tmp_path)
+    for k, run in enumerate(runs):
+        write(os.path.join(run, "eval", "rpa_best_val_unseen.metrics.json"), dict(TL=9.0, NE=5.0, SR=0.5))
+        write(os.path.join(run, "eval", "rpa_last_val_seen.metrics.json"), dict(TL=9.0, NE=5.0, SR=0.9))
+        for split, sr in (("val_unseen", 0.16 + 0.01 * k), ("val_seen", 0.19)):
+            write(os.path.join(run, "baseline_random_%s.json" % split), dict(TL=9.0, NE=9.0, SR=sr))
+        if k < 2:  # Table 2's Global Distance reward on seeds 0 and 1
+            os.makedirs(os.path.join(run, "rl_global"), exist_ok=True)
+            write(os.path.join(run, "eval", "rl_global_last_val_unseen.metrics.json"), dict(SR=0.33 + 0.02 * k))
+    assert report.main(runs + ["--commit", "abc1234"]) == 0
+    out = os.path.join(str(tmp_path), "cpu-geometry")
+    res, md = read(os.path.join(out, "results.json")), open(os.path.join(out, "results.md")).read()
+    assert res["plots"]["study.png"] == "ok" and "![The study: " in md and "](study.png)" in md
+    with open(os.path.join(out, "study.png"), "rb") as f:
+        assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+    import matplotlib.image
+    assert matplotlib.image.imread(os.path.join(out, "study.png")).shape[:2] >= (150, 600)
+
+    fig = report.plot_study(res)  # from results.json, as main drew it
+    drawn = {line.get_gid(): list(line.get_xdata()) for line in fig.axes[0].get_lines() if line.get_gid()}
+    ticks = [t.get_text() for t in fig.axes[0].get_yticklabels()]
+    assert ticks == ["Model-free RL, continued", "RPA", "RPA, imagination removed (tau' = 0)",
+                     "RPA, untrained environment model (seeds 0, 1)",
+                     "Model-free RL, Global Distance reward (seeds 0, 1)"]
+    assert drawn["seeds rpa"] == pytest.approx([30.0, 32.0, 34.0]) and drawn["mean rpa"] == pytest.approx([32.0])
+    assert drawn["interval rpa"] == pytest.approx([32 - 4.302653 * 2 / math.sqrt(3), 32 + 4.302653 * 2 / math.sqrt(3)])
+    assert drawn["paper rpa"] == pytest.approx([24.6]) and "paper rl_cont" not in drawn
+    assert drawn["seeds rpa_untrained"] == pytest.approx([30.0, 30.0])
+    assert drawn["seeds rl_global"] == pytest.approx([33.0, 35.0]) and drawn["paper rl_global"] == pytest.approx([19.0])
+    assert drawn["random"] == pytest.approx([17.0, 17.0])  # the mean of 16, 17, 18: a vertical line
+    for row in res["table1"] + res["table2"]:  # every dot is a seed's cell, and every cell with an SR is a dot
+        cells = [100 * p["metrics"]["SR"] for p in row["ours"].get("last", {}).get("val_unseen", {}).get(
+            "per_seed", []) if p["metrics"] and "SR" in p["metrics"]]
+        if row["name"] in report.POLICY_RUNS and row["row"] != "Discounted & Success":
+            assert drawn.get("seeds " + row["name"], []) == pytest.approx(cells), row["row"]
+    title = fig.axes[0].get_title()
+    assert title.startswith("cpu preset, seeds 0, 1, 2") and "geometric features" in title and \
+        "NOT the paper's ResNet-152" in title
+
+    one = runs[0]
+    assert report.main([one]) == 0
+    assert "study.png" not in read(os.path.join(one, "results.json"))["plots"]
+    assert not os.path.exists(os.path.join(one, "study.png"))
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -1,0 +1,204 @@
+"""README.md as a reader uses it: every command it shows runs as written, every link leads to a file and heading
+that exist, its results table is the report's over the records, and it stays short (issue 37, item 6).
+
+The commands are the lines of its ```sh blocks and its inline code that starts with `python ` or ends in
+`bash train.sh [test]`. A `python X.py ...` or `python -m support.x ...` must name a file or module that exists
+and whose argument parser accepts the arguments as written (parsed by its own main(), stopped right after the
+parse: nothing runs). A `bash train.sh` line runs for real, as written, with PYTHON=<the fake python of
+test_train_sh.py> on the synthetic data, so train.sh's checks of its settings and its stages all run in moments.
+
+Planted bugs caught: a misspelt flag in README (`--splt val_unseen`: "unrecognized arguments"); a setting
+train.sh refuses (`SEED=2 ABLATION=all bash train.sh`: exit 2); a link to a heading that is not there
+(`#deviation-16`); a cell of the results table changed (RPA's 37.5 -> 37.6)."""
+import argparse
+import glob
+import importlib
+import importlib.util
+import json
+import os
+import re
+import shlex
+import subprocess
+import sys
+
+
+import conftest
+import test_train_sh
+from support import report
+
+ROOT = conftest.ROOT
+README = os.path.join(ROOT, "README.md")
+MAX_BYTES = 9000  # the issue's limit
+FIRST_SCREEN = 60  # lines: what it is, the files, set-up and the three uses come before the results
+INLINE = re.compile(r"`([^`\n]+)`")
+TRAIN_SH = re.compile(r"^(\w+=\S+ )*bash train\.sh( test)?$")  # settings as shell words, then the script
+
+
+def text():
+    with open(README, encoding="utf-8") as f:
+        return f.read()
+
+
+def commands(md):
+    """Every command README shows, as written: the lines of its sh blocks, then its inline ones, each once."""
+    found = []
+    for block in re.findall(r"^```sh\n(.*?)^```", md, flags=re.S | re.M):
+        found += [line for line in block.splitlines() if line.strip()]
+    found += [c for c in INLINE.findall(md) if c.startswith("python ") or TRAIN_SH.match(c)]
+    return list(dict.fromkeys(found))
+
+
+def bare(line):
+    """The line without its comment and extra spaces."""
+    return " ".join(shlex.split(line, comments=True))
+
+
+def shell_words(line):
+    """The words bash makes of the line in ROOT: split, and each glob expanded when it matches (else kept)."""
+    words = []
+    for w in shlex.split(line, comments=True):
+        matches = sorted(glob.glob(w, root_dir=ROOT)) if any(c in w for c in "*?[") else []
+        words += matches or [w]
+    return words
+
+
+class Parsed(Exception):
+    """Raised by the patched parse_args once the parser has accepted the arguments."""
+
+
+def parse_only(module, argv, monkeypatch):
+    """Run module.main(argv) up to its parse_args and stop there: the Namespace, or the usage error's exit status."""
+    parse = argparse.ArgumentParser.parse_args
+
+    def parse_then_stop(self, args=None, namespace=None):
+        raise Parsed(parse(self, args, namespace))
+
+    with monkeypatch.context() as m:
+        m.setattr(argparse.ArgumentParser, "parse_args", parse_then_stop)
+        try:
+            importlib.import_module(module).main(argv)
+        except Parsed as done:
+            return done.args[0]
+        except SystemExit as exit:  # --help exits 0 once printed; a usage error exits 2 with one line
+            return exit.code
+    raise AssertionError("%s.main(%s) never parsed its arguments" % (module, argv))
+
+
+def slug(heading):
+    """GitHub's anchor of a markdown heading: lower case, punctuation dropped, spaces to hyphens."""
+    return re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+
+
+def anchors(path):
+    with open(path, encoding="utf-8") as f:
+        return {slug(h) for h in re.findall(r"^#+ (.+)$", f.read(), flags=re.M)}
+
+
+# ----------------------------------------------------------------------------------------------------------
+
+
+def test_readme_is_short_and_shows_before_it_tells():
+    md = text()
+    assert len(md.encode()) <= MAX_BYTES, len(md.encode())
+    lines = md.splitlines()
+    first = next(k for k, line in enumerate(lines, 1) if line.startswith("## "))
+    assert first <= FIRST_SCREEN, first  # the first section heading (the results) comes after the first screen
+    screen = "\n".join(lines[:first])
+    for shown in ("| `rpa.py` |", "| `env_r2r.py` |", "| `infer_numpy.py` |", "| `train.sh` |", "bash train.sh test",
+                  "PRESET=smoke bash train.sh", "| the paper | code |", "python infer_numpy.py rpa.npz"):
+        assert shown in screen, shown
+    for f in sorted(glob.glob(os.path.join(ROOT, "support", "*.py"))):  # each support file has its line
+        if not f.endswith("__init__.py"):
+            assert "| `support/%s` |" % os.path.basename(f) in md, f
+    assert "ResNet-152" in md.split("## Results", 1)[1].split("\n## ", 1)[0]  # where results are shown
+
+
+def test_python_commands_name_a_file_or_module_whose_parser_accepts_them(monkeypatch, capsys):
+    checked = []
+    for line in commands(text()):
+        words = shell_words(line)
+        if words[0] != "python":
+            continue
+        if words[1] == "-m":
+            module, argv = words[2], words[3:]
+            assert importlib.util.find_spec(module), "%s: no module %s" % (line, module)
+        else:
+            assert os.path.isfile(os.path.join(ROOT, words[1])), "%s: no file %s" % (line, words[1])
+            module, argv = words[1][:-len(".py")], words[2:]
+        capsys.readouterr()
+        got = parse_only(module, argv, monkeypatch)
+        err = capsys.readouterr().err
+        assert isinstance(got, argparse.Namespace) or got == 0 and "--help" in argv, "%s: %s" % (line, err)
+        checked.append(line)
+    assert {"python -m support.report results/cpu-geometry-s[0-4]", "python infer_numpy.py rpa.npz --split val_unseen",
+            "python rpa.py export runs/cpu-geometry-s0/rpa/last.pt rpa.npz"} <= set(map(bare, checked)), checked
+
+
+def test_train_sh_commands_run_as_written_on_the_fake_python(synth_dir, tmp_path):
+    fake = tmp_path / "fake_python"
+    fake.write_text(test_train_sh.FAKE.format(python=sys.executable))
+    fake.chmod(0o755)
+    base = {k: v for k, v in os.environ.items() if k not in test_train_sh.SETTINGS}
+    lines = [c for c in commands(text()) if "bash train.sh" in c]
+    assert {"bash train.sh test", "PRESET=smoke bash train.sh"} <= set(map(bare, lines)), lines
+    for k, line in enumerate(lines):
+        settings = dict(w.split("=", 1) for w in shlex.split(line, comments=True) if re.match(r"^\w+=", w))
+        assert not {"RUNS", "R2R_DATA", "PYTHON"} & set(settings), line  # it must write under tmp_path only
+        log = tmp_path / ("calls%d.jsonl" % k)
+        env = dict(base, RUNS=str(tmp_path / ("runs%d" % k)), R2R_DATA=synth_dir, PYTHON=str(fake), FAKE_LOG=str(log))
+        p = subprocess.run(["bash", "-c", line], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+        assert p.returncode == 0, "%s: %s" % (line, p.stderr[-2000:])
+        calls = [json.loads(c) for c in open(log)]
+        if bare(line).endswith(" test"):
+            assert calls == [["pytest", "-q", "tests"]], calls
+            continue
+        trains = [c for c in calls if c[:2] == ["rpa.py", "train"]]
+        option = lambda c, name: c[c.index(name) + 1]  # noqa: E731
+        assert {option(c, "--preset") for c in trains} == {settings.get("PRESET", "cpu")}, line
+        seeds = settings.get("SEEDS", settings.get("SEED", "0")).split()
+        assert {option(c, "--seed") for c in trains} == set(seeds), line
+        outs = {os.path.basename(option(c, "--out")) for c in trains}
+        assert {"xe_sample", "rl", "envmodel", "rpa", "rpa_zeros", "rpa_untrained", "rl_cont"} <= outs, line
+        assert ("rl_global" in outs) == (settings.get("ABLATION") in ("1", "rewards")), line
+        assert any(c[0] == "support.report" for c in calls), line
+
+
+def test_every_link_leads_to_a_file_and_heading():
+    md = text()
+    links = re.findall(r"\]\(([^)\s]+)\)", md)
+    assert len(links) >= 20, links
+    for link in links:
+        if link.startswith(("http://", "https://")):
+            continue
+        path, _, anchor = link.partition("#")
+        target = os.path.normpath(os.path.join(ROOT, path)) if path else README
+        assert os.path.exists(target), link
+        if anchor:
+            assert target.endswith(".md") and anchor in anchors(target), link
+    for image in re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md):
+        with open(os.path.join(ROOT, image), "rb") as f:
+            assert f.read(8) == b"\x89PNG\r\n\x1a\n", image
+
+
+def test_the_results_table_is_the_reports_over_the_records():
+    """Each row of README's table: the mean ± sd of the last checkpoints' SR in results/cpu-geometry/results.json
+    (`python -m support.report results/cpu-geometry-s[0-4]`), and the paper's cells, as the report formats them."""
+    md = text()
+    assert "python -m support.report results/cpu-geometry-s[0-4]" in md
+    with open(os.path.join(ROOT, "results", "cpu-geometry", "results.json")) as f:
+        res = json.load(f)
+    assert res["seeds"] == [0, 1, 2, 3, 4] and res["preset"] == "cpu" and res["features"] == "geometry"
+    rows = {r["row"]: r for r in res["table1"]}
+    table = md.split("| model | val_unseen SR | val_seen SR |", 1)[1].split("\n\n", 1)[0].splitlines()[2:]
+    assert len(table) >= 8, table
+    for line in table:
+        label, *cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        row = rows[label]
+        ours = row["ours"].get("last") or row["ours"]["measured"]
+        want = [report.stat_md({k: cell[k]["SR"] if k != "mean" else cell["metrics"]["SR"]
+                                for k in ("mean", "std", "n")}, lambda v: report.fmt(v, "SR"), len(cell["per_seed"]))
+                for cell in (ours["val_unseen"], ours["val_seen"])]
+        paper = row["paper"]
+        want.append("%s (%s)" % tuple(report.fmt(paper[s]["SR"], "SR") for s in ("val_unseen", "val_seen"))
+                    if paper else "–")
+        assert cells == want, label
