@@ -9,7 +9,11 @@
 #                         CONT_ITERS=N: iterations of RPA, its two controls and "RL, continued" (0: the preset's; cpu: 1000)
 #                         JOBS=N: with several seeds, how many train side by side, one torch thread each (default 2);
 #                                 with one seed and JOBS >= 2, its stages run in two lanes, one thread each
-# Every setting is checked before any work: a mistake is one line "error: ..." on stderr and exit 2.
+# Every setting is checked before any work: a mistake (a bad value, one set but empty, SEED and SEEDS that differ,
+# an argument other than `test`) is one line "error: ..." on stderr and exit 2.
+# RUNS belongs to one invocation at a time (a lock on $RUNS/.train.sh.lock, held until its last stage ends): a second
+# one on the same RUNS is refused before it writes anything. Ctrl-C ends every stage, leaves no .tmp of train.sh's
+# and says one line; the next invocation resumes there.
 # Per seed: the baselines; XE; model-free RL from it; the environment model; RPA from model-free RL; two controls
 # of RPA from the same start for as many iterations (rpa_zeros: the imagined trajectories tau' replaced by zeros;
 # rpa_untrained: the environment model at its initial weights); "model-free RL, continued" from the same start;
@@ -24,9 +28,21 @@ cd "$(dirname "$0")"
 # --- settings, checked before any work --------------------------------------------------------------------
 die() { echo "error: $*" >&2; exit 2; }
 integer() { [[ "$1" =~ ^[0-9]{1,10}$ ]] && (( 10#$1 <= $2 )); }  # integer VALUE MAX: a decimal from 0 to MAX
+[ $# = 0 ] || [ "$1" = test ] ||
+  die "$1: train.sh takes no argument but test; settings are environment variables (PRESET=smoke bash train.sh)"
+# A setting set to nothing (or blanks) is a mistake, not a request for the default: the user meant some value.
+for name in PRESET FEATURES SEED SEEDS DEVICE ABLATION RUNS EVAL_LIMIT CONT_ITERS JOBS PYTHON R2R_DATA; do
+  if [ -n "${!name+set}" ] && [ -z "${!name//[[:space:]]/}" ]; then
+    die "$name is empty: give it a value, or unset it for its default"
+  fi
+done
+if [ -n "${SEED+set}" ] && [ -n "${SEEDS+set}" ]; then  # which one would win is a guess: refuse unless they agree
+  one=($SEED) all=($SEEDS)
+  [ "${one[*]}" = "${all[*]}" ] || die "SEED=$SEED and SEEDS=$SEEDS differ: set one of them"
+fi
 PRESET=${PRESET:-cpu}; FEATURES=${FEATURES:-geometry}; DEVICE=${DEVICE:-auto}; ABLATION=${ABLATION:-0}
-if [ -z "${SEEDS+set}" ] && [ -n "${SEED+set}" ]; then SEEDS_NAME=SEED; else SEEDS_NAME=SEEDS; fi
-SEEDS=${SEEDS-${SEED:-0}}; RUNS=${RUNS-runs}
+if [ -n "${SEEDS+set}" ]; then SEEDS_NAME=SEEDS; else SEEDS_NAME=SEED; fi
+SEEDS=${SEEDS-${SEED:-0}}; RUNS=${RUNS:-runs}
 # Evaluation on the first EVAL_LIMIT instructions of each split (0: all); the smoke preset only checks the plumbing.
 EVAL_LIMIT=${EVAL_LIMIT:-$([ "$PRESET" = smoke ] && echo 200 || echo 0)}
 # RPA, its two controls and "model-free RL, continued" train this many iterations from the model-free RL model
@@ -51,7 +67,6 @@ for s in $SEEDS; do
   [[ " ${seeds[*]} " != *" $((10#$s)) "* ]] || die "$SEEDS_NAME=$SEEDS: seed $((10#$s)) is named twice"
   seeds+=("$((10#$s))")
 done
-[ ${#seeds[@]} -gt 0 ] || die "$SEEDS_NAME is empty: name one seed or more, e.g. SEEDS=\"0 1 2\""
 integer "$EVAL_LIMIT" 10000000 || die "EVAL_LIMIT=$EVAL_LIMIT: choose an integer from 0 to 10000000 (0: every instruction)"
 integer "$CONT_ITERS" 10000000 || die "CONT_ITERS=$CONT_ITERS: choose an integer from 0 to 10000000 (0: the preset's)"
 JOBS=${JOBS:-2}
@@ -62,15 +77,19 @@ if [ -n "${R2R_DATA:-}" ]; then
   scans=$R2R_DATA/connectivity/scans.txt
   [ -f "$scans" ] && [ -r "$scans" ] || die "R2R_DATA=$R2R_DATA: not a folder holding connectivity/scans.txt (unset it to download the data)"
 fi
-[ -n "${RUNS//[[:space:]]/}" ] || die "RUNS is empty: name the folder for the runs, e.g. RUNS=runs"
+# RUNS reaches mkdir, find and the report as an argument: a leading - would be read as an option.
+case "$RUNS" in -*) die "RUNS=$RUNS starts with -, which a command would read as an option: write ./$RUNS";; esac
 runs_at=$(realpath -m -- "$RUNS"); data_at=$(realpath -m -- "${R2R_DATA:-data/r2r}")
 case "$runs_at/" in "$data_at"/*) die "RUNS=$RUNS lies in the R2R data folder $data_at: choose a folder outside it";; esac
 up=$runs_at; while [ ! -e "$up" ]; do up=$(dirname "$up"); done  # the nearest part that exists: the rest goes in it
-[ -d "$up" ] && [ -w "$up" ] && [ -x "$up" ] || die "RUNS=$RUNS: $up is not a folder this user can write"
+# Tried, not read from the permission bits: root passes -w almost everywhere, and /proc refuses even root.
+probe=$(mktemp -p "$up" .train.sh-probe.XXXXXX 2>/dev/null) && rm -f -- "$probe" ||
+  die "RUNS=$RUNS: $up is not a folder this user can write"
 CONT=(); [ "$CONT_ITERS" = 0 ] || CONT=(--iters "$CONT_ITERS")
+PY=${PYTHON:-python3}
+"$PY" -c "" > /dev/null 2>&1 || die "${PYTHON+PYTHON=}$PY: not a Python this user can run (set PYTHON to one)"
 
 # --- set-up: use the current Python when it has everything, else a .venv -----------------------------
-PY=${PYTHON:-python3}
 if ! "$PY" -c "import numpy, scipy, torch, pytest, hypothesis, matplotlib" 2>/dev/null; then
   if [ ! -x .venv/bin/python ]; then
     echo "setting up .venv (torch 2.13.0 CPU build first, then requirements.txt)" >&2
@@ -83,6 +102,10 @@ if ! "$PY" -c "import numpy, scipy, torch, pytest, hypothesis, matplotlib" 2>/de
     "$PY" -m pip install -q -r requirements.txt
   fi
 fi
+# DEVICE=cuda needs the torch just set up: checked here, before the data and any stage.
+if [ "$DEVICE" = cuda ] && ! "$PY" -c "import sys, torch; sys.exit(not torch.cuda.is_available())" 2>/dev/null; then
+  die "DEVICE=cuda: torch sees no CUDA device here; choose DEVICE=auto or cpu"
+fi
 
 # --- data ------------------------------------------------------------------------------------------------
 if [ -z "${R2R_DATA:-}" ]; then  # (a failed download stops train.sh: not `download && export`, which set -e ignores)
@@ -94,6 +117,35 @@ if [ "${1:-}" = "test" ]; then
   shift
   exec "$PY" -m pytest -q tests "$@"
 fi
+
+# --- RUNS is this invocation's: locked before anything in it is touched --------------------------------------
+# The lock is on fd 9, which every lane, seed and stage inherits, so it holds until the last of them ends, even
+# one left running by a kill of train.sh. The file stays: removing it would let a third invocation lock a file
+# that is no longer the one a second opens. A refused invocation only opens it (>>: no write, no new time).
+mkdir -p -- "$RUNS"
+lock=$RUNS/.train.sh.lock
+exec 9>> "$lock"
+flock -n 9 ||
+  die "RUNS=$RUNS is in use by another train.sh (process $(cat -- "$lock")): wait for it to end, or choose another RUNS"
+echo $$ > "$lock"
+
+# Ctrl-C reaches every process of train.sh (the terminal signals the whole process group): each python ends with
+# its own line and its files whole; then train.sh removes the stage outputs it had open (*.json.tmp, written only
+# by stage) and says one line. Each lane and seed runs in a subshell that exits at once on Ctrl-C (`lane`), so that
+# none goes on to its next stage or says its stage "failed".
+interrupted() {
+  trap '' INT  # a second Ctrl-C does not cut the clean-up short
+  wait  # the lanes and seeds, ending with their pythons
+  local seed
+  for seed in "${seeds[@]}"; do
+    [ ! -d "$RUNS/$PRESET-$FTAG-s$seed" ] ||
+      find "$RUNS/$PRESET-$FTAG-s$seed" -maxdepth 2 -type f -name '*.json.tmp' -delete
+  done
+  echo "error: interrupted; train.sh goes on from here when started again with the same settings" >&2
+  exit 130
+}
+trap interrupted INT
+lane() { trap 'exit 130' INT; "$@"; }  # lane F ARGS...: F in a subshell of its own (as `( lane F ) &`)
 
 say() { echo "[$(date +%H:%M:%S)]${RUN:+ ${RUN##*/}:} $*" >&2; }
 
@@ -167,8 +219,8 @@ evaluate() {
 together() {
   if [ "$LANES" = 1 ]; then "$1"; "$2"; return; fi
   local rc=0 a b
-  ( "$1" ) & a=$!
-  ( "$2" ) & b=$!
+  ( lane "$1" ) & a=$!
+  ( lane "$2" ) & b=$!
   wait "$a" || rc=$?
   wait "$b" || rc=$?
   [ $rc = 0 ] || exit $rc
@@ -241,9 +293,23 @@ pipeline() {
     stage "$RUN/eval/numpy_rpa_best_$split.metrics.json" last_line "$PY" infer_numpy.py "$RUN/rpa/best.npz" \
       --split "$split" --limit "$EVAL_LIMIT" --out "$RUN/eval/numpy_rpa_best_$split.results.json"
   done
-  say "report of seed $1"
-  "$PY" -m support.report "$RUN" --wall "$(( $(date +%s) - t_seed ))"
+  if fresh "$RUN" "$RUN"; then say "report of seed $1: no stage output newer than $RUN/results.md, kept as it was"
+  else
+    say "report of seed $1"
+    "$PY" -m support.report "$RUN" --wall "$(( $(date +%s) - t_seed ))"
+  fi
   say "done: $RUN/results.md"
+}
+
+# fresh OUT RUN...: OUT/results.md exists and no stage output of the RUNs (a baseline, a done.json, a metrics file)
+# is newer: the report is redone only when something new was made (a rerun that trains nothing keeps the report and
+# its wall time, "train.sh: N s", the time of the invocation that last made something), or when a report was cut
+# short (results.md is its last file). After changing the report's code: python -m support.report RUN --wall N.
+fresh() {
+  local out=$1; shift
+  [ -f "$out/results.md" ] &&
+    [ -z "$(find "$@" \( -name 'baseline_*.json' -o -name done.json -o -name '*.metrics.json' \) \
+      -newer "$out/results.md" -print -quit)" ]
 }
 
 LANES=1
@@ -263,7 +329,7 @@ else
   for seed in "${seeds[@]}"; do
     if [ ${#pids[@]} -ge "$JOBS" ]; then wait "${pids[0]}" || rc=$?; pids=("${pids[@]:1}"); fi
     [ $rc = 0 ] || break  # a seed failed: start no other; the running ones go on to their end
-    ( pipeline "$seed" ) &
+    ( lane pipeline "$seed" ) &
     pids+=($!)
   done
   for pid in "${pids[@]}"; do wait "$pid" || rc=$?; done
@@ -271,6 +337,7 @@ else
 fi
 if [ ${#seeds[@]} -gt 1 ]; then
   dirs=(); for seed in "${seeds[@]}"; do dirs+=("$RUNS/$PRESET-$FTAG-s$seed"); done
-  "$PY" -m support.report "${dirs[@]}" --out "$RUNS/$PRESET-$FTAG"
+  if fresh "$RUNS/$PRESET-$FTAG" "${dirs[@]}"; then say "report over seeds ${seeds[*]}: nothing new, kept as it was"
+  else "$PY" -m support.report "${dirs[@]}" --out "$RUNS/$PRESET-$FTAG"; fi
   say "done: $RUNS/$PRESET-$FTAG/results.md (mean and standard deviation over seeds ${seeds[*]})"
 fi

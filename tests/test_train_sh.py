@@ -1,17 +1,22 @@
 """train.sh as a user runs it, in real processes, in seconds: every bad setting is refused before any work (one
 line, exit 2); a failing stage stops it with that stage's exit status and leaves no .tmp file; a rerun skips what
-is done and resumes what was killed; RPA's two controls train from RPA's start for as many iterations.
+is done and resumes what was killed; RPA's two controls train from RPA's start for as many iterations; RUNS is one
+invocation's (a second is refused, changing nothing); Ctrl-C leaves no .tmp and says one line.
 
 Most tests run train.sh with PYTHON=<a fake python> (FAKE below), which logs every call and fakes each step in a
 moment, so they check train.sh's own logic; one runs the real env_r2r.py on data that names a missing scan.
 The end-to-end run on the real code is tests/test_pipeline.py (slow)."""
+import fcntl
+import hashlib
 import json
 import os
 import pathlib
 import re
+import signal
 import stat
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -26,7 +31,9 @@ FAKE = '''#!{python}
 import check passes, other `-c` code runs for real. The call whose arguments, joined by spaces, match the regular
 expression $FAKE_FAIL prints a line and fails with exit status 7 (a training run leaves its last.pt first, as
 a killed one does). With $FAKE_WAIT=A:B,C:D..., call A waits (up to a minute) until call B has started, and fails
-with exit status 9 if it never does: a training run is named by its folder, `rpa.py eval` eval or shuffled."""
+with exit status 9 if it never does: a training run is named by its folder, `rpa.py eval` eval or shuffled. While it
+waits it is listed in $FAKE_LOG.waiting; Ctrl-C there ends it half a second later as rpa.py ends (one line, exit
+130), listed in $FAKE_LOG.interrupted."""
 import json, os, re, sys
 args = sys.argv[1:]
 if args[0] == "-m":  # python -m support.report ...: logged as support.report ...
@@ -49,13 +56,23 @@ if me:
     other = dict(pair.split(":") for pair in os.environ.get("FAKE_WAIT", "").split(",") if pair).get(me)
     if other:
         import time
-        for _ in range(600):
-            if os.path.exists(os.environ["FAKE_LOG"] + ".started." + other):
-                break
-            time.sleep(0.1)
-        else:
-            sys.stderr.write("error: %s never started beside %s\\n" % (other, me))
-            sys.exit(9)
+        try:
+            with open(os.environ["FAKE_LOG"] + ".waiting", "a") as f:
+                f.write(me + "\\n")
+            for _ in range(600):
+                if os.path.exists(os.environ["FAKE_LOG"] + ".started." + other):
+                    break
+                time.sleep(0.1)
+            else:
+                sys.stderr.write("error: %s never started beside %s\\n" % (other, me))
+                sys.exit(9)
+        except KeyboardInterrupt:
+            time.sleep(0.5)  # a moment to end in, as a training finishing a write
+            with open(os.environ["FAKE_LOG"] + ".interrupted", "a") as f:
+                f.write(me + "\\n")
+            sys.stderr.write("error: interrupted; every file written so far is complete (a training continues with "
+                             "--resume)\\n")
+            sys.exit(130)
 if args[:2] == ["rpa.py", "train"]:
     out = opt("--out")
     if ("--resume" in args) != os.path.exists(os.path.join(out, "last.pt")):
@@ -95,10 +112,29 @@ def fake(tmp_path):
     return str(path), tmp_path / "calls.jsonl"
 
 
-def train_sh(env, **settings):
-    env = {**{k: v for k, v in os.environ.items() if k not in SETTINGS}, **env, **settings}
-    return subprocess.run(["bash", os.path.join(ROOT, "train.sh")], cwd=ROOT, env=env, capture_output=True,
-                          text=True, timeout=300)
+def environment(env, **settings):
+    return {**{k: v for k, v in os.environ.items() if k not in SETTINGS}, **env, **settings}
+
+
+def train_sh(env, *args, **settings):
+    return subprocess.run(["bash", os.path.join(ROOT, "train.sh"), *args], cwd=ROOT, env=environment(env, **settings),
+                          capture_output=True, text=True, timeout=300)
+
+
+def started(env, **settings):
+    """train.sh started in a process group of its own, as a terminal starts a command, with SIGINT at its default
+    (a shell that started these tests in the background may have left it ignored, and bash cannot trap it then)."""
+    return subprocess.Popen(["bash", os.path.join(ROOT, "train.sh")], cwd=ROOT, env=environment(env, **settings),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+
+
+def until(condition, what, seconds=60):
+    for _ in range(seconds * 20):
+        if condition():
+            return
+        time.sleep(0.05)
+    raise AssertionError("never happened: " + what)
 
 
 def calls(log):
@@ -148,6 +184,21 @@ BAD = [
     ({"SEEDS": " "}, "SEEDS is empty"),
     ({"SEEDS": ""}, "SEEDS is empty"),
     ({"SEED": " "}, "SEED is empty"),
+    ({"SEED": ""}, "SEED is empty"),
+    ({"SEED": "abc", "SEEDS": "1"}, "SEED=abc and SEEDS=1 differ"),
+    ({"SEED": "1", "SEEDS": "0 1"}, "SEED=1 and SEEDS=0 1 differ"),
+    ({"PRESET": ""}, "PRESET is empty"),
+    ({"FEATURES": " "}, "FEATURES is empty"),
+    ({"DEVICE": ""}, "DEVICE is empty"),
+    ({"ABLATION": ""}, "ABLATION is empty"),
+    ({"EVAL_LIMIT": ""}, "EVAL_LIMIT is empty"),
+    ({"CONT_ITERS": ""}, "CONT_ITERS is empty"),
+    ({"JOBS": ""}, "JOBS is empty"),
+    ({"R2R_DATA": ""}, "R2R_DATA is empty"),
+    ({"PYTHON": ""}, "PYTHON is empty"),
+    ({"PYTHON": "/nonexistent/python"}, "PYTHON=/nonexistent/python: not a Python"),
+    ({"PYTHON": "{tmp}/file"}, "PYTHON={tmp}/file: not a Python"),
+    ({"PYTHON": "{tmp}/folder"}, "PYTHON={tmp}/folder: not a Python"),
     ({"SEEDS": "1 1"}, "seed 1 is named twice"),
     ({"SEEDS": "2 1 02"}, "seed 2 is named twice"),
     ({"DEVICE": "tpu"}, "DEVICE=tpu"),
@@ -165,6 +216,8 @@ BAD = [
     ({"RUNS": "  "}, "RUNS is empty"),
     ({"RUNS": "{tmp}/file"}, "RUNS={tmp}/file"),
     ({"RUNS": "{tmp}/file/runs"}, "RUNS={tmp}/file/runs"),
+    ({"RUNS": "-x"}, "RUNS=-x starts with -"),
+    ({"RUNS": "/proc/runs"}, "RUNS=/proc/runs: /proc is not a folder this user can write"),
     ({"RUNS": "{data}"}, "RUNS={data} lies in the R2R data folder"),
     ({"RUNS": "{data}/connectivity/runs"}, "lies in the R2R data folder"),
     ({"R2R_DATA": "/nonexistent"}, "R2R_DATA=/nonexistent"),
@@ -179,29 +232,36 @@ def refused(p, says):
         (p.returncode, p.stderr)
 
 
-def tree(folder):
-    return sorted(str(p.relative_to(folder)) for p in pathlib.Path(folder).rglob("*"))
+def snapshot(top):
+    """{path: (its bytes' hash, its time)} of a file, or of every file under a folder (and each folder's name)."""
+    top = pathlib.Path(top)
+    paths = [top] if top.is_file() else sorted(top.rglob("*"))
+    return {str(p): (hashlib.sha256(p.read_bytes()).hexdigest(), p.stat().st_mtime_ns) if p.is_file() else "folder"
+            for p in paths}
 
 
 def assert_no_work(tmp_path, before, log):
     """Nothing was written under tmp_path (the RUNS folder, the data, the fake's call log: no python was
     started, so no set-up, download, baseline or training)."""
     assert not log.exists(), "python was started: %s" % calls(log)
-    assert tree(tmp_path) == before
+    assert snapshot(tmp_path) == before
 
 
 @pytest.mark.parametrize("setting, says", BAD, ids=["%s=%s" % kv for s, _ in BAD for kv in list(s.items())[-1:]])
 def test_a_bad_setting_is_refused_before_any_work(setting, says, fake, synth_dir, tmp_path):
     """Planted bugs caught, one at a time: each check of train.sh's settings block removed (FEATURES' file,
     repeated seeds, CONT_ITERS, EVAL_LIMIT, an empty RUNS, RUNS in the data folder, RUNS' writable folder,
-    R2R_DATA): that setting's cases reach the fake python, or a later error that is not one line of exit 2;
+    R2R_DATA, the empty settings, SEED against SEEDS, a leading - of RUNS, PYTHON): that setting's cases reach the
+    fake python, or a later error that is not one line of exit 2 (PRESET= ran the cpu pipeline, SEED= seed 0, SEED=abc
+    SEEDS=1 seed 1, RUNS=-x ended in mkdir's exit 1, PYTHON=/nonexistent/python in two lines and exit 127); RUNS'
+    folder checked by its permission bits (-w), not tried: /proc/runs passed as root and ended in a mkdir error;
     `set -f` removed: SEEDS="*" became the file names of the checkout."""
     (tmp_path / "file").write_text("not a folder")
     (tmp_path / "folder").mkdir()
     fill = lambda s: s.format(tmp=tmp_path, data=synth_dir)  # noqa: E731
     env = {"RUNS": str(tmp_path / "runs"), "R2R_DATA": synth_dir, "PYTHON": fake[0], "FAKE_LOG": str(fake[1]),
            "PRESET": "smoke"}
-    before = tree(tmp_path)
+    before = snapshot(tmp_path)
     p = train_sh(env, **{k: fill(v) for k, v in setting.items()})
     refused(p, fill(says))
     assert_no_work(tmp_path, before, fake[1])
@@ -220,13 +280,160 @@ def test_an_unreadable_feature_file_or_unwritable_runs_folder_is_refused(what, f
     else:
         locked.chmod(0o500)
         env["RUNS"] = str(locked / "runs")
-    before = tree(tmp_path)
+    before = snapshot(tmp_path)
     try:
         refused(train_sh(env), "FEATURES=" if what == "features" else "RUNS=")
     finally:
         locked.chmod(0o700)
         (locked / "feat.tsv").chmod(0o600)
     assert_no_work(tmp_path, before, fake[1])
+
+
+def test_an_argument_other_than_test_is_refused(fake, synth_dir, tmp_path):
+    """`bash train.sh smoke` (a setting written as an argument): one line, exit 2, no work. Planted bug caught: the
+    argument check removed (the cpu pipeline started)."""
+    env = {"RUNS": str(tmp_path / "runs"), "R2R_DATA": synth_dir, "PYTHON": fake[0], "FAKE_LOG": str(fake[1])}
+    before = snapshot(tmp_path)
+    refused(train_sh(env, "smoke"), "smoke: train.sh takes no argument but test")
+    assert_no_work(tmp_path, before, fake[1])
+
+
+def test_device_cuda_is_checked_before_any_work(fake, synth_dir, tmp_path):
+    """DEVICE=cuda where torch sees no CUDA device: one line, exit 2, after the set-up and before the data or any
+    stage (it failed after the baselines); where torch sees one, the pipeline runs. Planted bug caught: the CUDA
+    check removed (the baselines ran, then the fake's stages with --device cuda)."""
+    cuda = subprocess.run([sys.executable, "-c", "import sys, torch; sys.exit(not torch.cuda.is_available())"]
+                          ).returncode == 0
+    env = {"RUNS": str(tmp_path / "runs"), "R2R_DATA": synth_dir, "PYTHON": fake[0], "FAKE_LOG": str(fake[1]),
+           "PRESET": "smoke", "DEVICE": "cuda"}
+    before = snapshot(tmp_path)
+    p = train_sh(env)
+    if cuda:
+        assert p.returncode == 0 and calls(fake[1])[-1][0] == "support.report", p.stderr[-3000:]
+    else:
+        refused(p, "DEVICE=cuda: torch sees no CUDA device")
+        assert_no_work(tmp_path, before, fake[1])
+
+
+# ----------------------------------------------------------------------------------------------------------
+# RUNS is one invocation's; Ctrl-C
+
+
+def test_a_second_train_sh_on_the_same_runs_is_refused_and_changes_nothing(fake, synth_dir, tmp_path):
+    """A second train.sh on the same RUNS while the first trains RPA (the issue's case): one line naming the
+    first's process, exit 2, no python call, every file and folder under RUNS as it was (bytes and times); the
+    first then goes on to its end: RPA done, evaluated, the report, no .tmp, machines.txt one line. Planted bugs
+    caught: the lock removed (the second trained RPA again, rewrote wall_s and started, appended to machines.txt,
+    and exited 0; the first's `mv` of done.json.tmp then failed); the lock file opened with `>` (emptied: the
+    message named no process)."""
+    runs = tmp_path / "runs"
+    env = {"RUNS": str(runs), "R2R_DATA": synth_dir, "PYTHON": fake[0], "FAKE_LOG": str(fake[1]), "PRESET": "smoke",
+           "JOBS": "1"}  # one stage at a time: nothing of the first's moves while RPA waits
+    first = started(env, FAKE_WAIT="rpa:go")
+    try:
+        until(lambda: os.path.exists(str(fake[1]) + ".waiting") or first.poll() is not None, "the first in RPA")
+        assert first.poll() is None, first.communicate()
+        before = snapshot(runs)
+        second_log = tmp_path / "second.jsonl"
+        p = train_sh(env, FAKE_LOG=str(second_log))
+        refused(p, "RUNS=%s is in use by another train.sh (process %d)" % (runs, first.pid))
+        assert snapshot(runs) == before and not second_log.exists()
+        open(str(fake[1]) + ".started.go", "w").close()
+        out, err = first.communicate(timeout=120)
+    finally:
+        if first.poll() is None:
+            first.kill()
+    run = runs / "smoke-geometry-s0"
+    assert first.returncode == 0, err[-3000:]
+    assert (run / "rpa" / "done.json").exists() and (run / "eval" / "rpa_last_val_unseen.metrics.json").exists()
+    assert calls(fake[1])[-1][0] == "support.report" and (run / "results.md").exists()
+    assert leftovers(tmp_path) == [] and len((run / "machines.txt").read_text().splitlines()) == 1
+
+
+def test_train_sh_test_takes_no_lock(fake, synth_dir, tmp_path):
+    """`bash train.sh test` (CI) runs the suite whether or not RUNS is locked, and creates nothing there; the
+    pipeline is refused while another holds the lock, changing nothing. Planted bug caught: the lock taken
+    before the `test` branch (RUNS created with its lock file, and the tests refused while it was held)."""
+    runs = tmp_path / "runs"
+    env = {"RUNS": str(runs), "R2R_DATA": synth_dir, "PYTHON": fake[0], "FAKE_LOG": str(fake[1])}
+    p = train_sh(env, "test", "-k", "nothing")
+    assert p.returncode == 0 and calls(fake[1]) == [["pytest", "-q", "tests", "-k", "nothing"]], p.stderr
+    assert not runs.exists()
+    runs.mkdir()
+    with open(runs / ".train.sh.lock", "w") as held:  # another train.sh's lock
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        held.write("12345\n")
+        held.flush()
+        before = snapshot(runs)
+        assert train_sh(env, "test").returncode == 0 and len(calls(fake[1])) == 2
+        refused(train_sh(env, PRESET="smoke"), "is in use by another train.sh (process 12345)")
+        assert snapshot(runs) == before and len(calls(fake[1])) == 2
+
+
+@pytest.mark.parametrize("jobs, seeds, hung", [("2", "0", ["xe_sample", "envmodel"]), ("1", "0", ["xe_sample"]),
+                                               ("2", "0 1", ["xe_sample", "xe_sample"])],
+                         ids=["two lanes", "one stage", "two seeds"])
+def test_ctrl_c_leaves_no_tmp_and_says_one_line(jobs, seeds, hung, fake, synth_dir, tmp_path):
+    """Ctrl-C (SIGINT to train.sh's process group, as a terminal sends it) while stages train, in two lanes, one at
+    a time, and two seeds side by side: every training is interrupted (the fake's own line each) before train.sh
+    ends; exit 130, train.sh's one line last and no "stopped" line; no stage starts after it; no .tmp (each stage's
+    done.json.tmp removed); the rerun trains the stages afresh and ends. Planted bugs caught: the trap removed (no
+    line; done.json.tmp left, and with the lanes train.sh ended before them); the trap's `wait` removed (train.sh
+    said its line while the trainings still ended: theirs came after it); `lane` without its trap (each lane's
+    "stopped: ... failed with exit status 130")."""
+    env = {"RUNS": str(tmp_path / "runs"), "R2R_DATA": synth_dir, "PYTHON": fake[0], "FAKE_LOG": str(fake[1]),
+           "PRESET": "smoke", "JOBS": jobs, "SEEDS": seeds}
+    waiting = pathlib.Path(str(fake[1]) + ".waiting")
+    p = started(env, FAKE_WAIT=",".join("%s:never" % name for name in set(hung)))
+    try:
+        until(lambda: waiting.exists() and sorted(waiting.read_text().split()) == sorted(hung) or p.poll() is not None,
+              "every hung stage waiting")
+        assert p.poll() is None, p.communicate()
+        n = len(calls(fake[1]))
+        os.killpg(p.pid, signal.SIGINT)
+        out, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+    lines = err.splitlines()
+    assert p.returncode == 130, (p.returncode, err)
+    assert lines[-1] == "error: interrupted; train.sh goes on from here when started again with the same settings"
+    assert [x for x in lines if x.startswith("error: interrupted; train.sh")] == lines[-1:], err
+    assert not any("stopped" in x for x in lines), err
+    assert sorted(pathlib.Path(str(fake[1]) + ".interrupted").read_text().split()) == sorted(hung)
+    assert len([x for x in lines if x.startswith("error: interrupted; every file")]) == len(hung), err
+    assert len(calls(fake[1])) == n and leftovers(tmp_path) == [], leftovers(tmp_path)
+    again = train_sh(env)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert leftovers(tmp_path) == []
+
+
+def test_a_rerun_that_makes_nothing_new_keeps_the_reports(fake, synth_dir, tmp_path):
+    """Two seeds, then the same command again: nothing trains or is evaluated, and neither seed's report nor the
+    one over the seeds is redone (each results.md's bytes and time as they were; the first's wall time kept);
+    ABLATION=predictor then trains rpa_plain and redoes all three; a seed's report cut short (no results.md) is
+    redone, and only it. Planted bugs caught: `fresh` removed (the reports redone, each seed's with the rerun's
+    --wall); `fresh` true whenever results.md exists (the reports without rpa_plain)."""
+    runs = tmp_path / "runs"
+    env = {"RUNS": str(runs), "R2R_DATA": synth_dir, "PYTHON": fake[0], "FAKE_LOG": str(fake[1]), "PRESET": "smoke",
+           "SEEDS": "0 1"}
+    seed = [str(runs / ("smoke-geometry-s%d" % i)) for i in (0, 1)]
+    def reports(n):  # (first run folder, over the seeds?) of each report made after call n
+        return sorted((c[1], "--out" in c) for c in calls(fake[1])[n:] if c[0] == "support.report")
+    assert train_sh(env).returncode == 0 and reports(0) == sorted([(seed[0], False), (seed[1], False), (seed[0], True)])
+    kept = {f: snapshot(f) for f in (seed[0] + "/results.md", seed[1] + "/results.md",
+                                     runs / "smoke-geometry" / "results.md")}
+    n = len(calls(fake[1]))
+    again = train_sh(env)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert [c[:2] for c in calls(fake[1])[n:]] == [["rpa.py", "export"]] * 2 and reports(n) == []
+    assert {f: snapshot(f) for f in kept} == kept and again.stderr.count("kept as it was") == 3
+    n = len(calls(fake[1]))
+    assert train_sh(env, ABLATION="predictor").returncode == 0
+    assert reports(n) == sorted([(seed[0], False), (seed[1], False), (seed[0], True)])
+    os.remove(seed[1] + "/results.md")
+    n = len(calls(fake[1]))
+    assert train_sh(env, ABLATION="predictor").returncode == 0 and reports(n) == [(seed[1], False)]
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -236,9 +443,10 @@ def test_an_unreadable_feature_file_or_unwritable_runs_folder_is_refused(what, f
 def test_the_stages_their_arguments_and_a_rerun_that_skips_them(fake, synth_dir, tmp_path):
     """The cpu preset's chain; rpa_zeros and rpa_untrained train from RPA's start with RPA's arguments and
     iterations (rpa_zeros: --imagination zeros, rpa_untrained: --imagination untrained and no --envmodel), and
-    are evaluated; a rerun starts no stage again. Planted bugs caught: rpa_untrained given --envmodel; a control
-    without "${CONT[@]}"; a control left out of the evaluated names; a stage no longer skipped when done; a later
-    invocation's evaluation log written over the first's (ABLATION=predictor on a finished seed)."""
+    are evaluated; a rerun starts no stage again, nor the report. Planted bugs caught: rpa_untrained given
+    --envmodel; a control without "${CONT[@]}"; a control left out of the evaluated names; a stage no longer skipped
+    when done; a later invocation's evaluation log written over the first's (ABLATION=predictor on a finished seed);
+    the report redone by a rerun that made nothing."""
     runs = tmp_path / "runs" / "new" / "nested"
     env = {"RUNS": str(runs), "R2R_DATA": synth_dir, "PYTHON": fake[0], "FAKE_LOG": str(fake[1]), "PRESET": "cpu",
            "SEED": "3"}
@@ -265,33 +473,37 @@ def test_the_stages_their_arguments_and_a_rerun_that_skips_them(fake, synth_dir,
     assert {os.path.basename(os.path.dirname(a)) for c in evals for a in c if a.endswith(".pt")} == EVALUATED
     assert len(list(run.glob("baseline_*_val_*.json"))) == 6 and leftovers(tmp_path) == []
 
-    n = len(calls(fake[1]))
+    n, report = len(calls(fake[1])), snapshot(run / "results.md")
     again = train_sh(env)
     assert again.returncode == 0, again.stderr[-3000:]
     later = [c[:2] for c in calls(fake[1])[n:]]
-    assert later == [["rpa.py", "export"], ["support.report", run.as_posix()]], later  # nothing else runs again
+    assert later == [["rpa.py", "export"]], later  # nothing else runs again, not even the report
+    assert snapshot(run / "results.md") == report and "kept as it was" in again.stderr
     assert all("%s: done, skipped" % name in again.stderr for name in TRAINED)
     machines = (run / "machines.txt").read_text().splitlines()  # one line per invocation: its time and CPU
     assert len(machines) == 2 and all(re.match(r"^\d{4}-\d\d-\d\dT\S+Z .+, %d cores, OMP_NUM_THREADS=1$" % (
         os.cpu_count()), m) for m in machines), machines  # every core, not nproc's OMP_NUM_THREADS
     log = run / "eval" / "log.txt"
     first = log.read_text()
+    n = len(calls(fake[1]))
     assert train_sh({**env, "ABLATION": "predictor"}).returncode == 0  # a later invocation evaluates rpa_plain
     after = log.read_text()
     assert after.startswith(first) and len(after) > len(first)
+    assert [c[:2] for c in calls(fake[1])[n:] if c[0] == "support.report"] == [["support.report", run.as_posix()]]
 
 
 def test_settings_at_their_limits_are_accepted(fake, synth_dir, tmp_path):
-    """Two seeds at the ends of their range (one written 007), the largest CONT_ITERS, EVAL_LIMIT=0, both
-    ablations and a ResNet file: every stage runs, then the report over the seeds."""
+    """Two seeds at the ends of their range (one written 007), SEED naming them too (the same words), the largest
+    CONT_ITERS, EVAL_LIMIT=0, both ablations and a ResNet file: every stage runs, then the report over the seeds.
+    Planted bug caught: SEED and SEEDS compared as strings (refused)."""
     (tmp_path / "my feat.tsv").write_text("x")
     env = {"RUNS": str(tmp_path / "runs"), "R2R_DATA": synth_dir, "PYTHON": fake[0], "FAKE_LOG": str(fake[1]),
-           "PRESET": "smoke", "SEEDS": " 007\t999999999 ", "CONT_ITERS": "10000000", "EVAL_LIMIT": "0",
-           "ABLATION": "rewards predictor", "FEATURES": "resnet:%s" % (tmp_path / "my feat.tsv")}
+           "PRESET": "smoke", "SEEDS": " 007\t999999999 ", "SEED": "007  999999999", "CONT_ITERS": "10000000",
+           "EVAL_LIMIT": "0", "ABLATION": "rewards predictor", "FEATURES": "resnet:%s" % (tmp_path / "my feat.tsv")}
     p = train_sh(env)
     assert p.returncode == 0, p.stderr[-3000:]
     runs = ["smoke-resnet-my_feat-s7", "smoke-resnet-my_feat-s999999999"]
-    assert sorted(os.listdir(tmp_path / "runs")) == sorted(runs + ["smoke-resnet-my_feat"])
+    assert sorted(os.listdir(tmp_path / "runs")) == sorted(runs + ["smoke-resnet-my_feat", ".train.sh.lock"])
     c = calls(fake[1])
     assert c[-1] == (["support.report"] + [str(tmp_path / "runs" / r) for r in runs]
                      + ["--out", str(tmp_path / "runs" / "smoke-resnet-my_feat")])
