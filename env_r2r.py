@@ -1,39 +1,16 @@
-"""A compact Room-to-Room graph simulator on the Matterport3D connectivity graphs (NumPy only; SciPy optional).
+"""A compact Room-to-Room simulator on the Matterport3D connectivity graphs (NumPy only; SciPy optional).
 
-It reproduces the Matterport3D simulator's discretized-view mode, the one the RPA paper and the original
-R2R baseline use: 12 headings x 3 elevations per viewpoint, six low-level actions, and "forward" moving to
-navigable location 1 (the adjacent viewpoint nearest the centre of the view).
+The simulator's discretized-view mode, as the RPA paper and the original R2R baseline use it: 12 headings x 3
+elevations per viewpoint, six low-level actions, "forward" to navigable location 1 (the adjacent viewpoint nearest the
+view's centre). What does not change is tabulated once per World, so that a step of the batch is a few gathers. With
+infer_numpy.py it is all that NumPy-only evaluation needs; its command line is support/r2r_tools.py.
 
-The simulator comes first: the graph and the World that holds every loaded scan, the state (a viewpoint and
-one of its views), navigable locations, actions, the teacher, episodes, the batched environment R2RBatch
-and the metrics. Everything that does not change is tabulated once per World, so that a step of the whole
-batch is a few gathers. Then what it needs to load its files (the data folder, the feature cache, the ResNet
-TSV), and the edges every command shares (checked reads, atomic writes, one-line errors). Its command line
-(baselines, scoring, download) is support/r2r_tools.py.
-
-Legend for shape comments (shared with rpa.py and infer_numpy.py):
-  B batch, L instruction tokens, F state features, A = 6 actions, G viewpoints of all loaded scans, N
-  viewpoints of one scan, V = 36 discrete views of a viewpoint, K directed edges of all loaded scans,
-  E episodes, T steps.
+Shape legend (as rpa.py and infer_numpy.py): B batch, L instruction tokens, F state features, A = 6 actions, G
+viewpoints of all loaded scans, N of one scan, V = 36 views of a viewpoint, K directed edges, E episodes, T steps.
 """
-import argparse
-import base64
-import collections
-import copy
-import hashlib
-import json
-import math
-import os
-import re
-import stat
-import string
-import sys
-import tempfile
-import time
-import zipfile
+import argparse, base64, collections, copy, hashlib, json, math, os, re, stat, string, sys, tempfile, time, zipfile
 
 import numpy as np
-
 
 ACTIONS = ("left", "right", "up", "down", "forward", "stop")  # the paper's six actions, in its order
 LEFT, RIGHT, UP, DOWN, FORWARD, STOP = range(6)
@@ -46,28 +23,17 @@ SUCCESS_M = 3.0  # NE < 3 m counts as success (strict, as the official evaluator
 SPLITS = ("train", "val_seen", "val_unseen", "test")
 MAX_INSTR_LEN = 80
 GEOMETRY_DIM = 128
-# features=view: the geometric blocks of what the camera sees (the forward target, the elevation, the frustum)
-VIEW_DIMS = np.r_[24:32, 80:83, 84:108]
+VIEW_DIMS = np.r_[24:32, 80:83, 84:108]  # features=view: what the camera sees (forward target, elevation, frustum)
 GEOMETRY_VERSION = 1  # bump when the geometric features change, so stale caches are not read
 METRIC_KEYS = ("TL", "NE", "SR", "OSR", "SPL", "nDTW", "SDTW", "CLS")
 
 
-
-
-# ==========================================================================================================
-# The simulator
-# ==========================================================================================================
-
-
 # ----------------------------------------------------------------------------------------------------------
-# Graph: the included viewpoints of a scan, undirected edges, shortest paths
-
-
+# Graph: a scan's included viewpoints, undirected edges, shortest paths; World: all loaded scans in one index space
 def all_scans(data_dir):
     """The scan ids that connectivity/scans.txt lists (90 for the full data): World(d, all_scans(d))."""
     with open(os.path.join(data_dir, "connectivity", "scans.txt")) as f:
         return f.read().split()
-
 
 def read_connectivity(data_dir, scan):
     path = os.path.join(data_dir, "connectivity", "%s_connectivity.json" % scan)
@@ -84,21 +50,16 @@ def read_connectivity(data_dir, scan):
     np.fill_diagonal(adj, False)
     return ids, pos, adj, vis
 
-
 def shortest_paths(weights, use_scipy=True):
-    """All-pairs shortest distances and next hops of one scan's graph.
-
-    weights: (N, N) edge lengths, inf where no edge. Returns dist (N, N) and nxt (N, N), nxt[i, j] the
-    viewpoint after i on a shortest path from i to j (nxt[i, i] = i; -1 where j is unreachable).
-    """
+    """All-pairs shortest distances and next hops of one scan: weights (N, N) edge lengths, inf where no edge ->
+    dist (N, N), nxt (N, N) the viewpoint after i on a shortest path from i to j (nxt[i, i] = i; -1: unreachable)."""
     n = len(weights)
     try:
         if not use_scipy:
             raise ImportError
         from scipy.sparse import csgraph
-
-        w = np.where(np.isfinite(weights), weights, 0.0)
-        dist, pred = csgraph.shortest_path(w, method="D", directed=False, return_predecessors=True)
+        dist, pred = csgraph.shortest_path(np.where(np.isfinite(weights), weights, 0.0), method="D", directed=False,
+                                           return_predecessors=True)
         nxt = pred.T.copy()  # undirected: the hop after i toward j is i's predecessor on the path j -> i
     except ImportError:  # Floyd-Warshall with next hops, vectorised over the (N, N) matrix
         dist = np.where(np.isfinite(weights), weights, np.inf)
@@ -107,76 +68,46 @@ def shortest_paths(weights, use_scipy=True):
         for k in range(n):
             alt = dist[:, k, None] + dist[None, k, :]  # (N, N)
             better = alt < dist
-            dist = np.where(better, alt, dist)
-            nxt = np.where(better, nxt[:, k, None], nxt)
+            dist, nxt = np.where(better, alt, dist), np.where(better, nxt[:, k, None], nxt)
     nxt = np.where(np.isfinite(dist), nxt, -1)
     np.fill_diagonal(nxt, np.arange(n))
     return dist, nxt.astype(np.int64)
 
-
-# ----------------------------------------------------------------------------------------------------------
-# World: every loaded scan in one global index space, so that step() is a lookup over the batch
-
-
 class World:
-    """The graphs, shortest paths, forward targets, state features and step tables of a set of scans.
-
-    Viewpoints of all scans share one global index g, and a state (viewpoint, view) one index
-    s = g * V + view. Per-scan (N, N) matrices are stored flat, so that a distance or next hop of a batch
-    is one gather: flat[pair_off[scan] + i * n + j]. The teacher's action depends only on the edge to the
-    next hop and the view, so it is tabulated once per directed edge and view.
-    """
+    """The graphs, shortest paths, forward targets, state features and step tables of a set of scans. Viewpoints of
+    all scans share one global index g, a state (viewpoint, view) one index s = g * V + view; per-scan (N, N) matrices
+    are stored flat, so that a distance or next hop of a batch is one gather: flat[pair_off[scan] + i * n + j]."""
 
     def __init__(self, data_dir, scans, features="geometry", use_scipy=True, cache_dir=None, log=None):
-        self.data_dir, self.features = data_dir, features
-        self.scans = sorted(set(scans))
+        self.data_dir, self.features, self.scans = data_dir, features, sorted(set(scans))
         self.scan_index = {s: k for k, s in enumerate(self.scans)}
-        ids, pos, scan_of, local, dist, nxt, hop, fwd, adj_flat, src, dst = [], [], [], [], [], [], [], [], [], [], []
-        n_of, off, poff = [], [], []
-        self.graph = {}  # scan -> (pos (N, 3), adj (N, N), vis (N, N)) for features and plots
-        g = p = e = 0
+        self.graph, self.vp_ids, parts = {}, [], []  # graph: scan -> (pos (N, 3), adj (N, N), vis (N, N))
+        g = p = e = 0  # the scan's first viewpoint, pair and edge in the global numbering
         for k, scan in enumerate(self.scans):
             vids, xyz, adj, vis = read_connectivity(data_dir, scan)
             n = len(vids)
-            w = np.where(adj, np.linalg.norm(xyz[:, None] - xyz[None], axis=-1), np.inf)
-            d, x = shortest_paths(w, use_scipy)
+            d, x = shortest_paths(np.where(adj, np.linalg.norm(xyz[:, None] - xyz[None], axis=-1), np.inf), use_scipy)
             f, _ = forward_targets(xyz, adj)
-            self.graph[scan] = (xyz, adj, vis)
-            ids += vids
-            pos.append(xyz)
-            scan_of.append(np.full(n, k))
-            local.append(np.arange(n))
-            dist.append(d.ravel())
-            nxt.append(np.where(x >= 0, x + g, -1).ravel())
             i, j = np.nonzero(adj)  # the directed edges, numbered from 1: hop 0 is "no move"
             edge_id = np.zeros((n, n), np.int64)
             edge_id[i, j] = e + 1 + np.arange(len(i))
-            hop.append(np.where(x >= 0, edge_id[np.arange(n)[:, None], x], 0).ravel())
-            src.append(i + g)
-            dst.append(j + g)
-            fwd.append(np.where(f >= 0, f + g, -1))
-            adj_flat.append(adj.ravel())
-            n_of.append(n)
-            off.append(g)
-            poff.append(p)
-            g += n
-            p += n * n
-            e += len(i)
-        self.vp_ids = ids
-        self.index = {(self.scans[s], v): i for i, (s, v) in enumerate(zip(np.concatenate(scan_of), ids))}
-        self.pos = np.concatenate(pos)  # (G, 3)
-        self.scan_of = np.concatenate(scan_of)  # (G,)
-        self.local = np.concatenate(local)  # (G,)
-        self.n_of, self.off, self.pair_off = np.array(n_of), np.array(off), np.array(poff)
+            hop = np.where(x >= 0, edge_id[np.arange(n)[:, None], x], 0)  # (N, N) the edge of the first move
+            self.graph[scan] = (xyz, adj, vis)
+            self.vp_ids += vids
+            parts.append((xyz, np.full(n, k), np.arange(n), [n], [g], [p], d.ravel(),
+                          np.where(x >= 0, x + g, -1).ravel(), adj.ravel(), hop.ravel(), np.where(f >= 0, f + g, -1),
+                          i + g, j + g))
+            g, p, e = g + n, p + n * n, e + len(i)
+        # pos (G, 3); scan_of, local (G,) the scan of g and g's index in it; n_of, off, pair_off: each scan's size and
+        # first viewpoint and pair; dist_flat, next_flat, adj_flat, hop_flat (0 at the goal or without a path): each
+        # scan's (N, N), flat, one after the other; fwd (G, V) navigable location 1, or -1; src, dst (K,) the edges
+        (self.pos, self.scan_of, self.local, self.n_of, self.off, self.pair_off, self.dist_flat, self.next_flat,
+         self.adj_flat, self.hop_flat, self.fwd, src, dst) = map(np.concatenate, zip(*parts))
+        self.index = {(self.scans[s], v): i for i, (s, v) in enumerate(zip(self.scan_of, self.vp_ids))}
         self.row_start = self.pair_off[self.scan_of] + self.local * self.n_of[self.scan_of]  # (G,) flat row of g
-        self.dist_flat = np.concatenate(dist)  # each scan's (N, N), flat, one after the other
-        self.next_flat = np.concatenate(nxt)  # the same layout
-        self.adj_flat = np.concatenate(adj_flat)
-        self.fwd = np.concatenate(fwd)  # (G, V) global index of navigable location 1, or -1
-        # The tables that make a step and the teacher one gather each:
+        # The tables that make a step and the teacher one gather each; the teacher's action depends only on the edge
+        # to the next hop and the view, so it is tabulated once per directed edge and view.
         self.transition = transitions(self.fwd)  # (G * V, A) the state after each action
-        self.hop_flat = np.concatenate(hop)  # the same layout: the edge of the first move, 0 at the goal or no path
-        src, dst = np.concatenate(src), np.concatenate(dst)  # (K,), (K,)
         toward = teacher_toward(self.pos[dst] - self.pos[src], np.arange(N_VIEWS)[:, None])  # (V, K)
         self.teacher_by_hop = np.concatenate([np.full((1, N_VIEWS), STOP), toward.T])  # (1 + K, V)
         self.feats = load_features(self, features, cache_dir, log)  # (G, V, F)
@@ -207,118 +138,20 @@ class World:
 
 
 # ----------------------------------------------------------------------------------------------------------
-# State: a viewpoint and one of its V = 36 views; the geometric state features of a view
-
-
+# State: a viewpoint and one of its V = 36 views; navigable locations, actions, the teacher, the geometric features
 def wrap(a):
     """Angle to [-pi, pi)."""
     return (a + np.pi) % (2 * np.pi) - np.pi
-
 
 def view_angles():
     """Heading and elevation of the 36 discrete views: (V,), (V,)."""
     k = np.arange(N_VIEWS)
     return (k % 12) * HEADING_STEP, (k // 12 - 1) * HEADING_STEP
 
-
-def geometry_features(pos, adj, vis):
-    """The offline state s_t of every view of one scan: (N, V, F) in [0, 1], F = 128.
-
-    pos (N, 3) viewpoint positions, adj (N, N) navigable edges, vis (N, N) visible viewpoints. Headings
-    are relative to the view's heading, binned in 8 sectors of 45 degrees (sector 0 straight ahead).
-    The dimension blocks, in order (README lists them too):
-      0-23    navigable neighbours: 8 heading sectors x 3 distances (<1.5, <3, >=3 m), count / 2
-      24-31   the forward target: available, distance, rel. heading, rel. elevation, height step,
-              locations in view, its degree, its visible count
-      32-63   visible viewpoints: 8 sectors x 4 distances (<2, <4, <8, >=8 m), count / 4
-      64-71   furthest visible viewpoint per sector / 15 m
-      72-79   height steps of navigable, then visible viewpoints ahead (|rel. heading| < 90):
-              4 bins (< -0.5, < 0, < 0.5, >= 0.5 m), count / 3
-      80-82   the view's elevation, one-hot (down, level, up)
-      83      the viewpoint's height above the scan's lowest viewpoint / 10 m
-      84-107  inside the view's frustum: 4 columns of 20 deg x 3 distances (<3, <6, >=6 m)
-              x (navigable, only visible), count / 2
-      108-115 nearest navigable neighbour per sector: 1 - distance / 5 m (0 if none)
-      116-123 the largest degree of a navigable neighbour per sector / 8
-      124-127 degree / 8, visible count / 40, fraction of the scan visible, forward target is a dead end
-    """
-    n = len(pos)
-    hk, ek = view_angles()
-    d = pos[None, :, :] - pos[:, None, :]  # (N, N, 3) from i to j
-    dxy = np.hypot(d[..., 0], d[..., 1])  # (N, N)
-    dist = np.linalg.norm(d, axis=-1)  # (N, N)
-    rh = wrap(np.arctan2(d[..., 0], d[..., 1])[:, None, :] - hk[None, :, None])  # (N, V, N)
-    re_ = np.arctan2(d[..., 2], dxy)[:, None, :] - ek[None, :, None]  # (N, V, N)
-    sector = np.round(rh / (np.pi / 4)).astype(np.int64) % 8  # (N, V, N)
-    adj3 = np.broadcast_to(adj[:, None, :], rh.shape)
-    vis3 = np.broadcast_to((vis & ~np.eye(n, dtype=bool))[:, None, :], rh.shape)
-    dist3 = np.broadcast_to(dist[:, None, :], rh.shape)
-    dz3 = np.broadcast_to(d[None, ..., 2].transpose(1, 0, 2)[:, :, :].reshape(n, 1, n), rh.shape)
-
-    def hist(mask, bins, nbins, cap):  # count of j with mask per bin -> (N, V, nbins) / cap
-        onehot = (bins[..., None] == np.arange(nbins)) & mask[..., None]  # (N, V, N, nbins)
-        return np.minimum(onehot.sum(2), cap) / cap
-
-    feats = []
-    feats.append(hist(adj3, sector * 3 + np.digitize(dist3, [1.5, 3.0]), 24, 2))  # 0-23
-    fwd_j, in_view = forward_targets(pos, adj)  # (N, V), (N, V, N)
-    has = fwd_j >= 0
-    jj = np.where(has, fwd_j, 0)
-    ii = np.arange(n)[:, None]
-    vv = np.arange(N_VIEWS)[None, :]
-    deg = adj.sum(1)
-    fwd = np.stack([
-        has,
-        np.minimum(dist[ii, jj] / 5, 1),
-        (rh[ii, vv, jj] / HALF_HFOV + 1) / 2,
-        np.clip(re_[ii, vv, jj] / np.pi + 0.5, 0, 1),
-        np.clip(d[ii, jj, 2] / 2 + 0.5, 0, 1),
-        np.minimum(in_view.sum(2) / 4, 1),
-        np.minimum(deg[jj] / 8, 1),
-        np.minimum(vis.sum(1)[jj] / 40, 1),
-    ], -1) * has[..., None]  # (N, V, 8)
-    feats.append(fwd)  # 24-31
-    feats.append(hist(vis3, sector * 4 + np.digitize(dist3, [2.0, 4.0, 8.0]), 32, 4))  # 32-63
-    far = np.where(vis3[..., None] & (sector[..., None] == np.arange(8)), dist3[..., None], 0).max(2)
-    feats.append(np.minimum(far / 15, 1))  # 64-71
-    ahead = np.abs(rh) < np.pi / 2
-    zbin = np.digitize(dz3, [-0.5, 0.0, 0.5])
-    feats.append(hist(adj3 & ahead, zbin, 4, 3))  # 72-75
-    feats.append(hist(vis3 & ahead, zbin, 4, 3))  # 76-79
-    feats.append(np.broadcast_to(np.eye(3)[np.arange(N_VIEWS) // 12][None], (n, N_VIEWS, 3)))  # 80-82
-    feats.append(np.broadcast_to(np.minimum((pos[:, 2] - pos[:, 2].min()) / 10, 1)[:, None, None],
-                                 (n, N_VIEWS, 1)))  # 83
-    frustum = (np.abs(rh) <= HALF_HFOV) & (np.abs(re_) <= HALF_VFOV)
-    col = np.clip(((rh + HALF_HFOV) / (2 * HALF_HFOV) * 4).astype(np.int64), 0, 3)
-    fbin = col * 3 + np.digitize(dist3, [3.0, 6.0])
-    feats.append(hist(frustum & adj3, fbin, 12, 2))  # 84-95
-    feats.append(hist(frustum & vis3 & ~adj3, fbin, 12, 2))  # 96-107
-    near = np.where(adj3[..., None] & (sector[..., None] == np.arange(8)),
-                    1 - np.minimum(dist3[..., None], 5) / 5, 0).max(2)
-    feats.append(near)  # 108-115
-    branch = np.where(adj3[..., None] & (sector[..., None] == np.arange(8)),
-                      np.minimum(deg[None, None, :, None] / 8, 1), 0).max(2)
-    feats.append(branch)  # 116-123
-    misc = np.stack([np.minimum(deg / 8, 1), np.minimum(vis.sum(1) / 40, 1), vis.sum(1) / max(n - 1, 1)], -1)
-    feats.append(np.broadcast_to(misc[:, None, :], (n, N_VIEWS, 3)))  # 124-126
-    feats.append((has & (deg[jj] == 1))[..., None])  # 127
-    out = np.concatenate([np.asarray(f, dtype=np.float32) for f in feats], -1)  # (N, V, F)
-    assert out.shape[-1] == GEOMETRY_DIM
-    return np.clip(out, 0, 1)
-
-
-# ----------------------------------------------------------------------------------------------------------
-# Navigable locations: what forward moves to
-
-
 def forward_targets(pos, adj):
-    """Navigable location 1 of every view, as the simulator sorts them, and which neighbours are in view.
-
-    A neighbour is navigable from a view when its horizontal direction lies within the camera's half
-    horizontal field of view; the simulator sorts them by sqrt(rel_heading^2 + rel_elevation^2) after the
-    current viewpoint. Returns fwd (N, V) (-1 where no neighbour is in view) and in_view (N, V, N).
-    """
-    n = len(pos)
+    """Navigable location 1 of every view, fwd (N, V) (-1 where none), and the neighbours in view, (N, V, N). As the
+    simulator: a neighbour is navigable from a view when its horizontal direction lies within the camera's half
+    horizontal field of view, sorted by sqrt(rel_heading^2 + rel_elevation^2) after the current viewpoint."""
     hk, ek = view_angles()
     deg = adj.sum(1)
     nbr = np.argsort(~adj, axis=1, kind="stable")[:, : max(deg.max(), 1)]  # (N, D) neighbours first
@@ -329,49 +162,34 @@ def forward_targets(pos, adj):
     near = real[:, None, :] & (np.abs(rh) <= HALF_HFOV)  # (N, V, D)
     key = np.where(near, np.hypot(rh, re_), np.inf)
     fwd = np.where(near.any(2), np.take_along_axis(nbr[:, None, :], key.argmin(2)[..., None], 2)[..., 0], -1)  # (N, V)
-    in_view = np.zeros((n, N_VIEWS, n), dtype=bool)  # (N, V, N)
+    in_view = np.zeros((len(pos), N_VIEWS, len(pos)), dtype=bool)  # (N, V, N)
     ii, vv, kk = np.nonzero(near)
     in_view[ii, vv, nbr[ii, kk]] = True
     return fwd, in_view
 
-
-# ----------------------------------------------------------------------------------------------------------
-# Actions: the state after each action, as one table
-
-
 def transitions(fwd):
-    """The state after each action from every state s = g * V + view: (G * V, A).
-
-    Left and right turn by 30 degrees, up and down tilt by 30 within [-30, +30] (a no-op at the limit),
-    forward moves to navigable location 1 keeping the view (a no-op without one), stop stays.
-    """
+    """The state after each action from every state s = g * V + view: (G * V, A). Left and right turn by 30 degrees,
+    up and down tilt by 30 within [-30, +30], forward moves to navigable location 1 keeping the view, stop stays; a
+    move that is not possible (a tilt at the limit, forward without a navigable location) leaves the state as it is."""
     s = np.arange(fwd.size)  # (G * V,)
     g, view = np.divmod(s, N_VIEWS)
-    heading, level = view % 12, view // 12
+    heading, level, f = view % 12, view // 12, fwd.ravel()
     out = np.empty((fwd.size, N_ACTIONS), np.int64)
     out[:, LEFT] = g * N_VIEWS + (heading - 1) % 12 + 12 * level
     out[:, RIGHT] = g * N_VIEWS + (heading + 1) % 12 + 12 * level
     out[:, UP] = g * N_VIEWS + heading + 12 * np.minimum(level + 1, 2)
     out[:, DOWN] = g * N_VIEWS + heading + 12 * np.maximum(level - 1, 0)
-    f = fwd.ravel()
     out[:, FORWARD] = np.where(f >= 0, f * N_VIEWS + view, s)
     out[:, STOP] = s
     return out
 
-
-# ----------------------------------------------------------------------------------------------------------
-# Teacher: the original baseline's shortest-path teacher
-
-
 def teacher_toward(d, view):
-    """The shortest-path teacher of the original R2R baseline: the action toward a next hop that lies at d
-    (..., 3) from the agent, seen from view (...). World tabulates it for every edge and view."""
-    heading = (view % 12) * HEADING_STEP
-    level = view // 12  # 0 looks down, 1 level, 2 up
+    """The shortest-path teacher of the original R2R baseline: the action toward a next hop that lies at d (..., 3)
+    from the agent, seen from view (...). World tabulates it for every edge and view."""
+    heading, level = (view % 12) * HEADING_STEP, view // 12  # level 0 looks down, 1 level, 2 up
     target = np.arctan2(d[..., 0], d[..., 1])  # heading of the next hop, clockwise from +y
     rh = wrap(target - heading)
     re_ = np.arctan2(d[..., 2], np.hypot(d[..., 0], d[..., 1])) - (level - 1) * HEADING_STEP
-    in_view = np.abs(rh) <= HALF_HFOV
     seen = np.select(
         [rh > np.pi / 6, rh < -np.pi / 6, (re_ > np.pi / 6) & (level < 2), (re_ < -np.pi / 6) & (level > 0)],
         [RIGHT, LEFT, UP, DOWN], FORWARD)
@@ -379,30 +197,80 @@ def teacher_toward(d, view):
     dh = target % (2 * np.pi) - heading
     turn = np.where(((dh < 0) & (dh > -np.pi)) | (dh > np.pi), LEFT, RIGHT)
     unseen = np.select([level == 0, level == 2], [UP, DOWN], turn)
-    return np.where(in_view, seen, unseen).astype(np.int64)
-
+    return np.where(np.abs(rh) <= HALF_HFOV, seen, unseen).astype(np.int64)
 
 def teacher_action(world, vp, view, goal):
-    """The teacher's action of a batch: (B,). Stop at the goal, and where no path leads to it. Any world with
-    pos and next_hop will do; World.teacher looks the same actions up in a table built with teacher_toward."""
+    """The teacher's action of a batch: (B,). Stop at the goal, and where no path leads to it. Any world with pos and
+    next_hop will do; World.teacher looks the same actions up in a table built with teacher_toward."""
     hop = world.next_hop(vp, goal)  # (B,)
     toward = teacher_toward(world.pos[hop] - world.pos[vp], view)  # (B,)
     return np.where((vp == goal) | (hop < 0), STOP, toward)
 
+def geometry_features(pos, adj, vis):
+    """The offline state s_t of every view of one scan: (N, V, F) in [0, 1], F = 128, from pos (N, 3) viewpoint
+    positions, adj (N, N) navigable edges and vis (N, N) visible viewpoints. Headings are relative to the view's, in
+    8 sectors of 45 degrees (sector 0 straight ahead); the blocks, at their lines, are docs/simulator.md's table."""
+    n = len(pos)
+    hk, ek = view_angles()
+    d = pos[None, :, :] - pos[:, None, :]  # (N, N, 3) from i to j
+    dist = np.linalg.norm(d, axis=-1)  # (N, N)
+    rh = wrap(np.arctan2(d[..., 0], d[..., 1])[:, None, :] - hk[None, :, None])  # (N, V, N)
+    re_ = np.arctan2(d[..., 2], np.hypot(d[..., 0], d[..., 1]))[:, None, :] - ek[None, :, None]  # (N, V, N)
+    sector = np.round(rh / (np.pi / 4)).astype(np.int64) % 8  # (N, V, N)
+    adj3 = np.broadcast_to(adj[:, None, :], rh.shape)  # (N, V, N), as vis3, dist3, dz3
+    vis3 = np.broadcast_to((vis & ~np.eye(n, dtype=bool))[:, None, :], rh.shape)
+    dist3 = np.broadcast_to(dist[:, None, :], rh.shape)
+    dz3 = np.broadcast_to(d[:, None, :, 2], rh.shape)  # the height step from i to j
+
+    def hist(mask, bins, nbins, cap):  # count of j with mask per bin -> (N, V, nbins) / cap
+        onehot = (bins[..., None] == np.arange(nbins)) & mask[..., None]  # (N, V, N, nbins)
+        return np.minimum(onehot.sum(2), cap) / cap
+
+    def per_sector(mask, value):  # the largest value of a j with mask in each sector (0 if none) -> (N, V, 8)
+        return np.where(mask[..., None] & (sector[..., None] == np.arange(8)), value[..., None], 0).max(2)
+
+    fwd_j, in_view = forward_targets(pos, adj)  # (N, V), (N, V, N)
+    has, deg = fwd_j >= 0, adj.sum(1)
+    ii, jj, vv = np.arange(n)[:, None], np.where(has, fwd_j, 0), np.arange(N_VIEWS)[None, :]  # jj: the forward target
+    ahead, zbin = np.abs(rh) < np.pi / 2, np.digitize(dz3, [-0.5, 0.0, 0.5])
+    frustum = (np.abs(rh) <= HALF_HFOV) & (np.abs(re_) <= HALF_VFOV)
+    fbin = np.clip(((rh + HALF_HFOV) / (2 * HALF_HFOV) * 4).astype(np.int64), 0, 3) * 3 + np.digitize(dist3, [3.0, 6.0])
+    feats = [
+        hist(adj3, sector * 3 + np.digitize(dist3, [1.5, 3.0]), 24, 2),  # 0-23 navigable neighbours per sector
+        np.stack([has, np.minimum(dist[ii, jj] / 5, 1), (rh[ii, vv, jj] / HALF_HFOV + 1) / 2,
+                  np.clip(re_[ii, vv, jj] / np.pi + 0.5, 0, 1), np.clip(d[ii, jj, 2] / 2 + 0.5, 0, 1),
+                  np.minimum(in_view.sum(2) / 4, 1), np.minimum(deg[jj] / 8, 1), np.minimum(vis.sum(1)[jj] / 40, 1)],
+                 -1) * has[..., None],  # 24-31 the forward target
+        hist(vis3, sector * 4 + np.digitize(dist3, [2.0, 4.0, 8.0]), 32, 4),  # 32-63 visible viewpoints per sector
+        np.minimum(per_sector(vis3, dist3) / 15, 1),  # 64-71 the furthest visible viewpoint per sector
+        hist(adj3 & ahead, zbin, 4, 3),  # 72-75 height steps of the navigable viewpoints ahead
+        hist(vis3 & ahead, zbin, 4, 3),  # 76-79 height steps of the visible viewpoints ahead
+        np.broadcast_to(np.eye(3)[np.arange(N_VIEWS) // 12][None], (n, N_VIEWS, 3)),  # 80-82 the view's elevation
+        np.broadcast_to(np.minimum((pos[:, 2] - pos[:, 2].min()) / 10, 1)[:, None, None],
+                        (n, N_VIEWS, 1)),  # 83 the height above the scan's lowest viewpoint
+        hist(frustum & adj3, fbin, 12, 2),  # 84-95 navigable viewpoints in the frustum: 4 columns x 3 distances
+        hist(frustum & vis3 & ~adj3, fbin, 12, 2),  # 96-107 only visible viewpoints inside it
+        per_sector(adj3, 1 - np.minimum(dist3, 5) / 5),  # 108-115 the nearest navigable neighbour per sector
+        per_sector(adj3, np.minimum(deg / 8, 1)[None, None, :]),  # 116-123 its largest degree per sector
+        np.broadcast_to(np.stack([np.minimum(deg / 8, 1), np.minimum(vis.sum(1) / 40, 1), vis.sum(1) / max(n - 1, 1)],
+                                 -1)[:, None, :], (n, N_VIEWS, 3)),  # 124-126 degree, visible count and fraction
+        (has & (deg[jj] == 1))[..., None],  # 127 the forward target is a dead end
+    ]
+    out = np.concatenate([np.asarray(f, dtype=np.float32) for f in feats], -1)  # (N, V, F)
+    assert out.shape[-1] == GEOMETRY_DIM
+    return np.clip(out, 0, 1)
+
 
 # ----------------------------------------------------------------------------------------------------------
-# Instructions and episodes
-
-
+# Instructions, episodes and R2RBatch, the batched environment
 _SPLIT_RE = re.compile(r"(\W+)")
-
+BASE_VOCAB = ("<PAD>", "<UNK>", "<EOS>")
+PAD, UNK, EOS = range(3)
 
 def tokenize(sentence):
-    """The original R2R tokenizer: split on non-alphanumerics, lowercase, punctuation as tokens.
-
-    As the original: a run of punctuation is split into characters ("!?" -> "!", "?") unless it is only
-    full stops ("..." stays one token) or holds other characters, such as the space in ". ,".
-    """
+    """The original R2R tokenizer: split on non-alphanumerics, lowercase, punctuation as tokens. As the original, a
+    run of punctuation is split into characters ("!?" -> "!", "?") unless it is only full stops ("..." stays one
+    token) or holds other characters, such as the space in ". ,"."""
     toks = []
     for word in [s.strip().lower() for s in _SPLIT_RE.split(sentence.strip()) if len(s.strip()) > 0]:
         if all(c in string.punctuation for c in word) and not all(c == "." for c in word):
@@ -411,52 +279,33 @@ def tokenize(sentence):
             toks.append(word)
     return toks
 
-
-BASE_VOCAB = ("<PAD>", "<UNK>", "<EOS>")
-PAD, UNK, EOS = range(3)
-
-
 def build_vocab(tasks, min_count=5):
     """Vocabulary of the train instructions: words seen at least min_count times, most frequent first."""
     count = collections.Counter(w for t in tasks for s in t["instructions"] for w in tokenize(s))
     return list(BASE_VOCAB) + [w for w, n in count.most_common() if n >= min_count]
 
-
 def encode(sentence, word_to_index, max_len=MAX_INSTR_LEN):
-    """Token ids of the reversed sentence, cut to max_len - 1, then <EOS>: at most max_len ids.
-
-    The sentence is reversed as in the original R2R baseline (the seq2seq trick of feeding the source
-    backwards, so the encoder's last state is near the instruction's first words). Our attention decoder
-    does not need it, but the paper builds on that code, so we keep it; the cut keeps the instruction's end.
-    The original appends <EOS> before cutting, so its longest instructions (80 or more tokens, 0.6 % of
-    train) lose the <EOS>; here every instruction ends with one.
-    """
+    """Token ids of the reversed sentence, cut to max_len - 1, then <EOS>: at most max_len ids. Reversed as the
+    original R2R baseline (a seq2seq trick our attention decoder does not need, kept as the paper builds on that code);
+    the cut keeps the instruction's end. The original appends <EOS> before cutting, so its longest instructions (80 or
+    more tokens, 0.6 % of train) lose it; here every instruction ends with one."""
     ids = [word_to_index.get(w, UNK) for w in tokenize(sentence)[::-1]][: max_len - 1]
     return ids + [EOS]
-
 
 class Episodes:
     """One entry per instruction of a set of task items: ids, scan, start, goal, heading, tokens."""
 
     def __init__(self, world, tasks, vocab):
         w2i = {w: i for i, w in enumerate(vocab)}
-        self.instr_ids, self.paths, self.scans, self.instructions = [], [], [], []
-        start, goal, heading, tokens = [], [], [], []
-        for t in tasks:
-            for k, instr in enumerate(t["instructions"]):
-                self.instr_ids.append("%s_%d" % (t["path_id"], k))
-                self.scans.append(t["scan"])
-                self.instructions.append(instr)
-                path = [world.vp(t["scan"], v, "task %s" % t["path_id"]) for v in t["path"]]
-                self.paths.append(path)
-                start.append(path[0])
-                goal.append(path[-1])
-                heading.append(t["heading"])
-                tokens.append(encode(instr, w2i))
-        if not self.instr_ids:
+        items = [(t, k, s) for t in tasks for k, s in enumerate(t["instructions"])]  # one per instruction
+        if not items:
             raise DataError("the split has no instructions")
-        self.start, self.goal = np.array(start), np.array(goal)
-        self.heading = np.array(heading)
+        self.instr_ids = ["%s_%d" % (t["path_id"], k) for t, k, _ in items]
+        self.scans, self.instructions = [t["scan"] for t, _, _ in items], [s for _, _, s in items]
+        self.paths = [[world.vp(t["scan"], v, "task %s" % t["path_id"]) for v in t["path"]] for t, _, _ in items]
+        self.start, self.goal = np.array([p[0] for p in self.paths]), np.array([p[-1] for p in self.paths])
+        self.heading = np.array([t["heading"] for t, _, _ in items])
+        tokens = [encode(s, w2i) for s in self.instructions]
         self.instr_len = np.array([len(x) for x in tokens])  # (E,)
         self.instr = np.zeros((len(tokens), self.instr_len.max()), dtype=np.int64)  # (E, L)
         for i, x in enumerate(tokens):
@@ -482,24 +331,13 @@ class Episodes:
         sub.instr, sub.instr_len, sub.instructions = self.instr[p], self.instr_len[p], [self.instructions[i] for i in p]
         return sub
 
-
-# ----------------------------------------------------------------------------------------------------------
-# R2RBatch: the batched environment
-
-
 class R2RBatch:
-    """A batch of R2R episodes: reset() and step(actions) return a dict of (B, ...) arrays.
-
-    obs keys: feature (B, F) the current view's state s_t, teacher (B,), can_forward (B,), ended (B,),
-    distance (B,) metres to the goal, instr (B, L) token ids, instr_len (B,), view (B,), vp (B,).
-    A step is one gather in World.transition; an episode that has ended stays where it is.
-    Training batches come from a seeded permutation of the episodes (state_dict() records the position);
-    reset(idx) runs given episodes, as evaluation does.
-    """
+    """A batch of R2R episodes: reset() and step(actions) return a dict of (B, ...) arrays (see observe). A step is
+    one gather in World.transition; an episode that has ended stays where it is. Training batches come from a seeded
+    permutation of the episodes (state_dict() records the position); reset(idx) runs given episodes, as evaluation."""
 
     def __init__(self, world, episodes, batch_size=100, seed=0, max_steps=20):
-        self.world, self.episodes = world, episodes
-        self.batch_size, self.max_steps = batch_size, max_steps
+        self.world, self.episodes, self.batch_size, self.max_steps = world, episodes, batch_size, max_steps
         self.rng = np.random.default_rng(seed)
         self.perm, self.pos = self.rng.permutation(len(episodes)), 0
 
@@ -523,37 +361,29 @@ class R2RBatch:
     def reset(self, idx=None):
         self.idx = self.next_indices() if idx is None else np.asarray(idx)
         ep = self.episodes
-        self.vp = ep.start[self.idx].copy()
+        self.vp, self.goal = ep.start[self.idx].copy(), ep.goal[self.idx]
         self.view = np.round(ep.heading[self.idx] / HEADING_STEP).astype(np.int64) % 12 + 12  # elevation 0
-        self.goal = ep.goal[self.idx]
         self.instr_len = ep.instr_len[self.idx]  # (B,)
         self.instr = ep.instr[self.idx][:, : self.instr_len.max()]  # (B, L)
-        self.ended = np.zeros(len(self.idx), dtype=bool)
-        self.t = 0
-        self.history = [(self.vp, self.view)]  # trajectories, as arrays: one (vp, view) pair per step
-        self.active = []
+        self.ended, self.t = np.zeros(len(self.idx), dtype=bool), 0
+        self.history, self.active = [(self.vp, self.view)], []  # the trajectories: (vp, view) and live per step
         return self.observe()
 
     def observe(self):
         w = self.world
-        pair = w.pair(self.vp, self.goal)  # (B,)
         return {
-            "feature": w.feats[self.vp, self.view],  # (B, F)
+            "feature": w.feats[self.vp, self.view],  # (B, F) the current view's state s_t
             "teacher": np.where(self.ended, STOP, w.teacher(self.vp, self.view, self.goal)),  # (B,)
-            "can_forward": w.fwd[self.vp, self.view] >= 0,  # (B,)
-            "ended": self.ended.copy(),  # (B,)
-            "distance": w.dist_flat[pair],  # (B,)
-            "instr": self.instr.copy(),  # (B, L)
-            "instr_len": self.instr_len.copy(),  # (B,)
-            "view": self.view.copy(), "vp": self.vp.copy(),
+            "can_forward": w.fwd[self.vp, self.view] >= 0, "ended": self.ended.copy(),  # (B,), (B,)
+            "distance": w.dist_flat[w.pair(self.vp, self.goal)],  # (B,) metres to the goal
+            "instr": self.instr.copy(), "instr_len": self.instr_len.copy(),  # (B, L) token ids, (B,)
+            "view": self.view.copy(), "vp": self.vp.copy(),  # (B,), (B,)
         }
 
     def step(self, actions):
-        a = np.asarray(actions)
-        live = ~self.ended
+        a, live = np.asarray(actions), ~self.ended
         s = self.vp * N_VIEWS + self.view  # (B,) state index
-        s = np.where(live, self.world.transition[s, a], s)
-        self.vp, self.view = np.divmod(s, N_VIEWS)
+        self.vp, self.view = np.divmod(np.where(live, self.world.transition[s, a], s), N_VIEWS)
         self.t += 1
         self.ended = self.ended | (a == STOP) | (self.t >= self.max_steps)
         self.history.append((self.vp, self.view))
@@ -565,20 +395,17 @@ class R2RBatch:
         out = []
         for b, e in enumerate(self.idx):
             traj = [self._pose(*self.history[0], b)]
-            for t, live in enumerate(self.active):
-                if live[b]:
-                    traj.append(self._pose(*self.history[t + 1], b))
+            traj += [self._pose(*self.history[t + 1], b) for t, live in enumerate(self.active) if live[b]]
             out.append({"instr_id": self.episodes.instr_ids[e], "trajectory": traj})
         return out
 
     def _pose(self, vp, view, b):
-        return [self.world.vp_ids[vp[b]], float((view[b] % 12) * HEADING_STEP), float((view[b] // 12 - 1) * HEADING_STEP)]
+        return [self.world.vp_ids[vp[b]], float((view[b] % 12) * HEADING_STEP),
+                float((view[b] // 12 - 1) * HEADING_STEP)]
 
 
 # ----------------------------------------------------------------------------------------------------------
 # Metrics: one pure function over trajectories
-
-
 def dtw(dist_matrix):
     """Dynamic time warping cost over a (P, R) matrix of distances."""
     P, R = dist_matrix.shape
@@ -589,13 +416,10 @@ def dtw(dist_matrix):
             cost[i, j] = dist_matrix[i - 1, j - 1] + min(cost[i - 1, j], cost[i, j - 1], cost[i - 1, j - 1])
     return cost[P, R]
 
-
 def path_metrics(pred, ref, dist, threshold=SUCCESS_M):
-    """Metrics of one episode. pred, ref: viewpoint sequences; dist(a, b): shortest distance of arrays.
-
-    TL, NE, SR, OSR, SPL as the official R2R evaluator; nDTW and SDTW (Ilharco et al. 2019) and CLS
-    (Jain et al. 2019) on the predicted path with consecutive repeats (turns in place) removed.
-    """
+    """Metrics of one episode. pred, ref: viewpoint sequences; dist(a, b): shortest distance of arrays. TL, NE, SR,
+    OSR, SPL as the official R2R evaluator; nDTW and SDTW (Ilharco et al. 2019) and CLS (Jain et al. 2019) on the
+    predicted path with consecutive repeats (turns in place) removed."""
     pred, ref = np.asarray(pred), np.asarray(ref)
     tl = float(dist(pred[:-1], pred[1:]).sum())
     ne = float(dist(pred[-1:], ref[-1:])[0])
@@ -613,17 +437,13 @@ def path_metrics(pred, ref, dist, threshold=SUCCESS_M):
     return {"TL": tl, "NE": ne, "SR": sr, "OSR": float(oracle < threshold), "SPL": spl,
             "nDTW": ndtw, "SDTW": sr * ndtw, "CLS": pc * ls}
 
-
 def score(world, episodes, results):
-    """Mean metrics of a results list [{"instr_id", "trajectory": [[vp, heading, elevation], ...]}].
-
-    Checks what the official evaluator checks: every instruction of the split once, the start position
-    first, and moves only along graph edges. Returns (means, per-episode list).
-    """
+    """Mean metrics of a results list [{"instr_id", "trajectory": [[vp, heading, elevation], ...]}], checked as the
+    official evaluator checks them: every instruction of the split once, the start position first, and moves only
+    along graph edges. Returns (means, per-episode list)."""
     if any(len(p) < 2 for p in episodes.paths):
         raise DataError("results: the split has no goals to score against (test is scored by the leaderboard server)")
-    seen = set()
-    per = []
+    seen, per = set(), []
     for r in results:
         iid = r.get("instr_id") if isinstance(r, dict) else None
         if not isinstance(iid, str) or iid not in episodes.by_id:
@@ -632,49 +452,41 @@ def score(world, episodes, results):
             raise DataError("results: instruction id %r appears twice" % iid)
         seen.add(iid)
         e = episodes.by_id[iid]
-        scan = episodes.scans[e]
         try:
-            pred = np.array([world.vp(scan, p[0], "results %s" % iid) for p in r["trajectory"]])
+            pred = np.array([world.vp(episodes.scans[e], p[0], "results %s" % iid) for p in r["trajectory"]])
         except (KeyError, TypeError, IndexError):
             raise DataError("results %s: trajectory is not a list of [viewpoint, heading, elevation]" % iid) from None
         if len(pred) == 0 or pred[0] != episodes.start[e]:
             raise DataError("results %s: the trajectory must start at the episode's start position" % iid)
-        moved = pred[1:] != pred[:-1]
-        bad = moved & ~world.is_edge(pred[:-1], pred[1:])
+        bad = (pred[1:] != pred[:-1]) & ~world.is_edge(pred[:-1], pred[1:])  # (T,) a move along no edge
         if bad.any():
             t = int(np.flatnonzero(bad)[0])
             raise DataError("results %s: step %d jumps from %s to %s, which is no edge of the graph"
                             % (iid, t + 1, world.vp_ids[pred[t]], world.vp_ids[pred[t + 1]]))
         per.append(dict(path_metrics(pred, episodes.paths[e], world.distance), instr_id=iid))
-    missing = len(episodes) - len(seen)
-    if missing:
-        first = next(i for i in episodes.instr_ids if i not in seen)
-        raise DataError("results: %d instruction ids of the split are missing, e.g. %s" % (missing, first))
+    if len(seen) < len(episodes):
+        raise DataError("results: %d instruction ids of the split are missing, e.g. %s" % (
+            len(episodes) - len(seen), next(i for i in episodes.instr_ids if i not in seen)))
     return {k: float(np.mean([m[k] for m in per])) for k in METRIC_KEYS}, per
+
+def metrics_table(rows):
+    """A small human-readable table of {name: metrics}."""
+    lines = ["%-22s" % "" + "".join("%8s" % k for k in METRIC_KEYS)]
+    for name, m in rows.items():
+        lines.append("%-22s" % name + "".join("%8.2f" % m[k] if k in ("TL", "NE") else "%8.3f" % m[k]
+                                              for k in METRIC_KEYS))
+    return "\n".join(lines)
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Loading in one call
-
-
+# Loading: the data folder, task and graph files, the cache of the geometric features, the ResNet TSV
 def load(data_dir=None, splits="val_unseen", features="geometry", vocab=None, log=None, **world_kw):
     """(world, episodes, vocab) of the given splits; the vocabulary is built from train unless given."""
     data_dir = resolve_data_dir(data_dir)
     tasks = load_tasks(data_dir, splits)
-    if vocab is None:
-        vocab = build_vocab(load_tasks(data_dir, "train"))
+    vocab = build_vocab(load_tasks(data_dir, "train")) if vocab is None else vocab
     world = World(data_dir, {t["scan"] for t in tasks}, features, log=log, **world_kw)
     return world, Episodes(world, tasks, vocab), vocab
-
-
-# ==========================================================================================================
-# Loading: files, feature cache, ResNet features
-# ==========================================================================================================
-
-
-# ----------------------------------------------------------------------------------------------------------
-# Files: the data directory, task and graph files, safe writes
-
 
 def resolve_data_dir(data_dir=None):
     """--data-dir, else $R2R_DATA, else ./data/r2r; the first that holds the connectivity graphs."""
@@ -687,7 +499,6 @@ def resolve_data_dir(data_dir=None):
     raise DataError("no R2R data in %s; fetch it with: python -m support.r2r_tools download --dest data/r2r"
                     % " or ".join(tried))
 
-
 def load_tasks(data_dir, splits):
     """The task items of one or more splits ("train" or "train,val_seen"), one per path."""
     items, splits = [], splits.split(",") if isinstance(splits, str) else list(splits)
@@ -699,28 +510,18 @@ def load_tasks(data_dir, splits):
         path = os.path.join(data_dir, "R2R_%s.json" % split)
         if not os.path.isfile(path):
             raise DataError("missing %s; fetch it with: python -m support.r2r_tools download" % path)
-        split_items = read_task_file(path)
+        split_items = read_json(path)
+        check_tasks(split_items, path)
         if not split_items:
             raise DataError("%s holds no tasks: the split %s is empty" % (path, split))
         items += split_items
     return items
 
-
-TASK_KEYS = ("scan", "path_id", "path", "heading", "instructions")
-
-
-def read_task_file(path):
-    items = read_json(path)
-    check_tasks(items, path)
-    return items
-
-
 def is_task(t):
-    return (isinstance(t, dict) and all(key in t for key in TASK_KEYS) and isinstance(t["scan"], str)
-            and isinstance(t["path_id"], (int, str)) and not isinstance(t["path_id"], bool)
-            and is_list_of(t["path"], str) and len(t["path"]) > 0 and is_number(t["heading"])
-            and is_list_of(t["instructions"], str))
-
+    return (isinstance(t, dict) and all(k in t for k in ("scan", "path_id", "path", "heading", "instructions"))
+            and isinstance(t["scan"], str) and isinstance(t["path_id"], (int, str))
+            and not isinstance(t["path_id"], bool) and is_list_of(t["path"], str) and len(t["path"]) > 0
+            and is_number(t["heading"]) and is_list_of(t["instructions"], str))
 
 def check_tasks(items, where):
     """Raise DataError unless items is a list of R2R task items: scan (string), path_id, path (viewpoint ids),
@@ -730,10 +531,9 @@ def check_tasks(items, where):
         raise DataError("%s: item %d is not an R2R task (needs scan, path_id, path: a list of viewpoint ids, "
                         "heading: a number, instructions: a list of strings)" % (where, bad))
 
-
 def check_connectivity(data, where):
-    """Raise DataError unless data is a connectivity graph: a list of viewpoints with a 4x4 pose (16 numbers)
-    and included / visible / unobstructed flags (booleans) over all viewpoints of the scan."""
+    """Raise DataError unless data is a connectivity graph: a list of viewpoints with a 4x4 pose (16 numbers) and
+    included / visible / unobstructed flags (booleans) over all viewpoints of the scan."""
     ok = isinstance(data, list) and len(data) > 0 and all(
         isinstance(x, dict) and isinstance(x.get("image_id"), str) and isinstance(x.get("included"), bool)
         and isinstance(x.get("pose"), list) and len(x["pose"]) == 16 and all(map(is_number, x["pose"]))
@@ -743,21 +543,14 @@ def check_connectivity(data, where):
         raise DataError("%s is not a connectivity graph (a list of viewpoints with image_id, pose: 16 numbers, "
                         "included, visible, unobstructed: booleans)" % where)
 
-
-# ----------------------------------------------------------------------------------------------------------
-# Feature cache
-
-
 def _cache_dir(data_dir):
     """$R2R_CACHE, else <data_dir>/features when writable, else $XDG_CACHE_HOME (~/.cache)/rpa_r2r/features."""
     if os.environ.get("R2R_CACHE"):
         return os.environ["R2R_CACHE"]
-    # The permission bits, not os.access: root may write anywhere, but a data folder laid read-only
-    # (such as a shared copy of the dataset) must stay untouched.
+    # the permission bits, not os.access (root may write anywhere): a data folder laid read-only stays untouched
     if os.stat(data_dir).st_mode & stat.S_IWUSR:
         return os.path.join(data_dir, "features")
     return os.path.join(os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "rpa_r2r", "features")
-
 
 def inputs_of(data_dir, features=(), cache_dir=None):
     """What a command reads beside its checkpoints, for check_output: the data folder (task files, graphs,
@@ -765,38 +558,30 @@ def inputs_of(data_dir, features=(), cache_dir=None):
     resnet = [f[len("resnet:"):] for f in features if f and f.startswith("resnet:")]
     return [data_dir, cache_dir or _cache_dir(data_dir)] + resnet
 
-
 def geometry_cache_path(cache_dir, scan, graph):
     """The cache file of a scan's geometric features, named by a digest of its graph (positions, navigable and
     visible viewpoints), so that an edited graph never reuses the features of the old one."""
     digest = hashlib.sha256(b"".join(np.ascontiguousarray(a).tobytes() for a in graph)).hexdigest()[:16]
     return os.path.join(cache_dir, "geometry-v%d" % GEOMETRY_VERSION, "%s-%s.npy" % (scan, digest))
 
-
 def load_features(world, features, cache_dir=None, log=None):
-    """State features of every view: (G, V, F). features: geometry | view | none | resnet:PATH. view keeps the
-    geometric blocks of what the camera sees (VIEW_DIMS: the forward target, the elevation, the frustum; F = 35),
-    nothing from beside or behind the agent: the paper's state is the current view's image."""
-    G = len(world.vp_ids)
+    """State features of every view: (G, V, F). features: geometry | view | none | resnet:PATH; view keeps VIEW_DIMS
+    (F = 35), nothing from beside or behind the agent, as the paper's state is the current view's image."""
     if features == "none":
-        return np.broadcast_to(np.zeros(GEOMETRY_DIM, np.float32), (G, N_VIEWS, GEOMETRY_DIM))
+        return np.broadcast_to(np.zeros(GEOMETRY_DIM, np.float32), (len(world.vp_ids), N_VIEWS, GEOMETRY_DIM))
     if features.startswith("resnet:"):
         return read_resnet_tsv(features[len("resnet:"):], world)
     if features not in ("geometry", "view"):
         raise DataError("unknown features %r; use geometry, view, none or resnet:PATH" % features)
-    cache_dir = cache_dir or _cache_dir(world.data_dir)
-    out, computed = [], 0
-    t0 = time.time()
+    cache_dir, out, computed, t0 = cache_dir or _cache_dir(world.data_dir), [], 0, time.time()
     for k, scan in enumerate(world.scans):
         path = geometry_cache_path(cache_dir, scan, world.graph[scan])
-        f = None
-        if os.path.isfile(path):
-            try:
-                f = np.load(path, allow_pickle=False)
-            except (ValueError, OSError, EOFError, MemoryError):
-                f = None  # a damaged cache file is recomputed, never trusted
+        try:
+            f = np.load(path, allow_pickle=False)
+        except (ValueError, OSError, EOFError, MemoryError):
+            f = None  # no cache file yet, or an unreadable one
         if f is None or f.shape != (world.n_of[k], N_VIEWS, GEOMETRY_DIM) or f.dtype != np.float32 or not \
-                np.isfinite(f).all():  # a damaged cache file (wrong shape, type or values) is recomputed
+                np.isfinite(f).all():  # a damaged cache file (wrong shape, type or values) is recomputed, never trusted
             f = geometry_features(*world.graph[scan])
             try:
                 atomic_save(path, lambda fh: np.save(fh, f))
@@ -811,41 +596,33 @@ def load_features(world, features, cache_dir=None, log=None):
     feats = np.concatenate(out)  # (G, V, GEOMETRY_DIM)
     return np.ascontiguousarray(feats[..., VIEW_DIMS]) if features == "view" else feats
 
-
-# ----------------------------------------------------------------------------------------------------------
-# ResNet features: the standard R2R TSV
-
-
 def read_resnet_tsv(path, world):
     """The standard R2R ResNet-152 TSV: scanId, viewpointId, image_w, image_h, vfov, features (base64 f32 36x2048)."""
     if not os.path.isfile(path):
         raise DataError("no ResNet feature file at %s" % path)
-    feats = None
-    seen = np.zeros(len(world.vp_ids), dtype=bool)
+    feats, seen = None, np.zeros(len(world.vp_ids), dtype=bool)
     with open(path, encoding="ascii", errors="replace") as f:  # a binary file fails the field checks below
         for lineno, line in enumerate(f, 1):
-            cols = line.rstrip("\n").split("\t")
+            cols, where = line.rstrip("\n").split("\t"), "%s:%d:" % (path, lineno)
             if len(cols) != 6:
-                raise DataError("%s:%d: expected 6 tab-separated fields, got %d" % (path, lineno, len(cols)))
+                raise DataError("%s expected 6 tab-separated fields, got %d" % (where, len(cols)))
             g = world.index.get((cols[0], cols[1]))
             if g is None:
                 continue  # a viewpoint of a scan we did not load
             try:
                 x = np.frombuffer(base64.b64decode(cols[5], validate=True), dtype=np.float32)
             except (ValueError, TypeError):
-                raise DataError("%s:%d: features are not base64 float32" % (path, lineno)) from None
+                raise DataError("%s features are not base64 float32" % where) from None
             if x.size == 0 or x.size % N_VIEWS:
-                raise DataError("%s:%d: %d floats is not 36 views" % (path, lineno, x.size))
+                raise DataError("%s %d floats is not 36 views" % (where, x.size))
             if not np.isfinite(x).all():
-                raise DataError("%s:%d: features that are not finite (NaN or infinite)" % (path, lineno))
+                raise DataError("%s features that are not finite (NaN or infinite)" % where)
             x = x.reshape(N_VIEWS, -1)
             if feats is None:
                 feats = np.zeros((len(world.vp_ids), N_VIEWS, x.shape[1]), np.float32)
             elif x.shape[1] != feats.shape[2]:
-                raise DataError("%s:%d: feature dimension %d, earlier lines %d"
-                                % (path, lineno, x.shape[1], feats.shape[2]))
-            feats[g] = x
-            seen[g] = True
+                raise DataError("%s feature dimension %d, earlier lines %d" % (where, x.shape[1], feats.shape[2]))
+            feats[g], seen[g] = x, True
     if not seen.all():
         g = int(np.flatnonzero(~seen)[0])
         raise DataError("%s has no features for viewpoint %s of scan %s (%d missing)"
@@ -853,28 +630,15 @@ def read_resnet_tsv(path, world):
     return feats
 
 
-def metrics_table(rows):
-    """A small human-readable table of {name: metrics}."""
-    lines = ["%-22s" % "" + "".join("%8s" % k for k in METRIC_KEYS)]
-    for name, m in rows.items():
-        lines.append("%-22s" % name + "".join(
-            "%8.2f" % m[k] if k in ("TL", "NE") else "%8.3f" % m[k] for k in METRIC_KEYS))
-    return "\n".join(lines)
-
-
-# ==========================================================================================================
-# The commands' edges: files read with checks and written atomically, one-line errors, progress lines (shared
-# by every command of the project, NumPy only, so that env_r2r.py and infer_numpy.py run on their own)
-# ==========================================================================================================
-
-
+# ----------------------------------------------------------------------------------------------------------
+# The edges every command shares, NumPy only (so that the two files run alone): checked reads, atomic writes, errors
 MAX_JSON_BYTES = 256 << 20  # refused unread: the largest real file (R2R_train.json, results of train) is under 30 MB
 MAX_MODEL_BYTES = 4 << 30  # checkpoints and exports: a resumable paper-preset last.pt is about 0.2 GB
-
+TMP_PREFIX = ".tmp-"  # atomic_save's temp files: one left by a killed write is never a file of the user's
+NPY_HEADERS = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
 
 class DataError(Exception):
     """A user's mistake (missing data, bad file, bad argument): the CLIs print it on one line, exit 2."""
-
 
 def check_size(path, limit):
     """Refuse a file far larger than any real one before reading it whole."""
@@ -882,7 +646,6 @@ def check_size(path, limit):
     if size > limit:
         raise DataError("%s is %.1f GB, far larger than any file of this kind (at most %.2f GB); refused unread"
                         % (path, size / 1e9, limit / 1e9))
-
 
 def read_json(path):
     """A JSON file's content; a file that is too large, unreadable or not JSON is a DataError naming it."""
@@ -897,13 +660,9 @@ def read_json(path):
     except RecursionError:
         raise DataError("%s is nested too deeply to be a file of this project; refused" % path) from None
 
-
-NPY_HEADERS = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
-
-
 def read_npz(path, what):
-    """The arrays of an .npz file, read without pickles and only once every .npy header claims no more than the
-    zip holds (no array is allocated that the file does not hold); anything else is `path: not <what> (why)`."""
+    """The arrays of an .npz file, read without pickles and only once every .npy header claims no more than the zip
+    holds (no array is allocated that the file does not hold); anything else is `path: not <what> (why)`."""
     if not os.path.isfile(path):
         raise DataError("%s: no such file" % path)
     check_size(path, MAX_MODEL_BYTES)
@@ -923,25 +682,17 @@ def read_npz(path, what):
     except (KeyError, ValueError, OSError, EOFError, zipfile.BadZipFile) as err:
         raise DataError("%s: not %s (%s)" % (path, what, str(err).splitlines()[0][:150])) from None
 
-
 def is_number(x):
     """A finite JSON number (not a boolean)."""
     return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
 
-
 def is_list_of(x, kind):
     return isinstance(x, list) and all(isinstance(v, kind) for v in x)
 
-
-TMP_PREFIX = ".tmp-"  # atomic_save's temp files: one left by a killed write is never a file of the user's
-
-
 def atomic_save(path, write):
-    """Write a file through a temp file in the same folder, fsync and rename: never a half file. The file gets
-    the permissions of any new file (0666 less the umask; a temp file alone would be 0600); a write that
-    fails is a DataError naming the file."""
-    folder = os.path.dirname(os.path.abspath(path))
-    tmp = None
+    """Write a file through a temp file in the same folder, fsync and rename: never a half file, and with the
+    permissions of any new file (0666 less the umask, not a temp file's 0600); a failed write: a DataError naming it."""
+    folder, tmp = os.path.dirname(os.path.abspath(path)), None
     try:
         os.makedirs(folder, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=folder, prefix=TMP_PREFIX)
@@ -960,13 +711,13 @@ def atomic_save(path, write):
             raise DataError("cannot write %s: %s" % (path, err.strerror or err)) from None
         raise
 
+def write_json(path, obj):
+    atomic_save(path, lambda f: f.write(json.dumps(obj).encode()))
 
 def check_output(path, inputs=()):
-    """Refuse, before any work, an output path that cannot be written (a directory, under a file, a read-only
-    place) or that is, or lies inside, anything the command reads: each of `inputs` is a file or a folder (its
-    checkpoints or export, the data folder, the feature cache, a ResNet file; see env_r2r.inputs_of). Both sides are
-    compared as resolved real paths, so that neither a symlink nor `..` gets around the rule, and an existing
-    output that is the same file as an input (a hard link) counts too. No path (None, ""): nothing to check."""
+    """Refuse, before any work, an output path that cannot be written (a directory, under a file, a read-only place)
+    or that is, or lies in, one of `inputs` (what the command reads: see inputs_of), compared as real paths (no symlink
+    or `..` gets round it) and as files (an existing output that is an input's hard link). None or "": no output."""
     if not path:
         return
     real = os.path.realpath(path)
@@ -989,18 +740,12 @@ def check_output(path, inputs=()):
     except OSError as err:
         raise DataError("cannot write %s: %s" % (path, err.strerror or err)) from None
 
-
-def write_json(path, obj):
-    atomic_save(path, lambda f: f.write(json.dumps(obj).encode()))
-
-
 class ArgParser(argparse.ArgumentParser):
     """argparse, but a usage mistake is one line and exit 2, as every other mistake (rpa.py and infer_numpy.py too)."""
 
     def error(self, message):
         print("error: %s (see --help)" % message, file=sys.stderr)
         sys.exit(2)
-
 
 def bounded(kind, lo, hi=None):
     """An argparse type: a finite int or float from lo to hi (inclusive); else a usage error (one line, exit 2)."""
@@ -1015,21 +760,17 @@ def bounded(kind, lo, hi=None):
         return x
     return parse
 
-
 PLAIN_EVERY_S = 30.0  # off a terminal, one plain progress line at most this often (as tqdm's mininterval)
 _progress = {"open": False, "last": -PLAIN_EVERY_S}  # a line on a terminal waits for its newline; last plain line
 
-
 def progress(msg):
-    """A progress message on stderr. On a terminal it is written as it is: a progress line starts with \\r and
-    rewrites itself, and the last message ends with a newline. Off a terminal (a file, a pipe, nohup) each
-    \\r line becomes a plain line, at most one per PLAIN_EVERY_S seconds, so that a log stays readable.
-    Remembers whether a terminal line is left open, so that an error starts on a line of its own."""
+    """A progress message on stderr: on a terminal as it is (a line starting with \\r rewrites itself; the last
+    message ends with a newline), elsewhere (a file, a pipe, nohup) each \\r line a plain line, at most one per
+    PLAIN_EVERY_S seconds. Remembers an open terminal line, so that an error starts on a line of its own."""
     if not msg:
         return
     if not sys.stderr.isatty():
-        now = time.monotonic()
-        line = msg.strip("\r\n").rstrip()
+        now, line = time.monotonic(), msg.strip("\r\n").rstrip()
         rewrites = msg.startswith("\r") and not msg.endswith("\n")
         if not line or (rewrites and now - _progress["last"] < PLAIN_EVERY_S):
             return
@@ -1040,10 +781,9 @@ def progress(msg):
     print(msg, end="", file=sys.stderr, flush=True)
     _progress["open"] = not msg.endswith("\n")
 
-
 def cli_exit(err):
-    """How every CLI stops on err: one line on stderr and an exit code. A user's mistake (DataError) exits 2,
-    Ctrl-C 130; output piped into a reader that has gone (| head) ends quietly with 141, as on SIGPIPE."""
+    """How every CLI stops on err: one line on stderr and an exit code. A user's mistake (DataError) exits 2, Ctrl-C
+    130; output piped into a reader that has gone (| head) ends quietly with 141, as on SIGPIPE."""
     if isinstance(err, BrokenPipeError):
         devnull = os.open(os.devnull, os.O_WRONLY)
         for fd in (1, 2):  # Python flushes both at exit: a closed pipe must not raise again there

@@ -1,16 +1,13 @@
-"""Greedy RPA inference in pure NumPy (no torch in the import chain) from `python rpa.py export CKPT OUT.npz`:
-rpa.py's agent (Wang et al., ECCV 2018) as pure functions, one per module, over the exported arrays nested by
-state_dict key (`p["policy"]["head"]["fc1"]["weight"]` is policy.head.fc1.weight), in torch's layout (`x @ W.T + b`,
-LSTM gates i, f, g, o); load_export checks them. Shape legend (as rpa.py): B batch, L words, H hidden, F state
-features, J look-ahead rollouts, M depth, A actions (6), T steps, K rows per episode (1 model-free, J imagined).
+"""Greedy RPA inference in pure NumPy from `python rpa.py export CKPT OUT.npz`: it needs only env_r2r.py beside it.
+
+rpa.py's agent (Wang et al., ECCV 2018), one pure function per module over the exported arrays nested by state_dict key
+(`p["policy"]["head"]["fc1"]["weight"]` is policy.head.fc1.weight), in torch's layout (`x @ W.T + b`, LSTM gates i, f,
+g, o). Shape legend (as rpa.py): B batch, L words, H hidden, F state features, J look-ahead rollouts, M depth, A actions
+(6), T steps, K rows per episode (1 or J). No torch anywhere in its import chain.
 
     python infer_numpy.py MODEL.npz --split val_unseen [--out results.json] [--batch 100] [--limit N] [--data-dir D]
 """
-import functools
-import json
-import os
-import sys
-import time
+import functools, json, os, sys, time
 
 import numpy as np
 
@@ -19,19 +16,15 @@ import env_r2r as E
 A = E.N_ACTIONS
 START = A  # the <start> token of the previous-action embedding
 EXPORT_FORMAT = 3  # 3: the layers named in the keys (policy.head.fc1), as the plain modules of rpa.py
-
 SIZES = ("word_emb", "enc_hidden", "hidden", "action_emb", "env_action_emb", "env_proj", "traj_hidden", "J", "depth",
          "max_steps")  # the config's positive integers that infer_numpy.py reads
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Layers
-
-
+# The model: its layers, then one function per module of rpa.py
 def linear(x, weight, bias):
     """nn.Linear: [..., in] -> [..., out], as one 2-D matmul (NumPy runs 3-D @ 2-D as one per leading index)."""
     return (x.reshape(-1, x.shape[-1]) @ weight.T + bias).reshape(*x.shape[:-1], len(weight))
-
 
 def mlp(p, x, act):
     """rpa.mlp: the layers fc1, fc2, ... with act between them. [..., in] -> [..., out]."""
@@ -39,25 +32,17 @@ def mlp(p, x, act):
         x = act(linear(x, **p["fc%d" % k]))
     return linear(x, **p["fc%d" % len(p)])
 
-
 def relu(x):
     return np.maximum(x, 0)
 
-
 def sigmoid(x):
     return 0.5 * np.tanh(0.5 * x) + 0.5  # = 1 / (1 + exp(-x)) to float32 rounding, without overflow
-
 
 def lstm_cell(xw, h, cell, weight_hh, bias_hh):
     """nn.LSTMCell from xw = W_ih x + b_ih: [..., 4H], h and cell [..., H] -> h, cell [..., H]."""
     i, f, g, o = np.split(xw + linear(h, weight_hh, bias_hh), 4, -1)
     cell = sigmoid(f) * cell + sigmoid(i) * np.tanh(g)
     return sigmoid(o) * np.tanh(cell), cell
-
-
-# ----------------------------------------------------------------------------------------------------------
-# The model: one function per module of rpa.py
-
 
 def language_encoder(p, instr, lengths):
     """LanguageEncoder, Sec. 3.2, Appendix B: w_i = tanh(W_proj LSTM(embed(x))_i). instr (B, L), lengths (B,) -> the
@@ -71,7 +56,6 @@ def language_encoder(p, instr, lengths):
         out.append(h)
     return np.tanh(linear(np.stack(out, 1), **p["proj"])), np.arange(instr.shape[1]) < lengths[:, None]  # w, mask
 
-
 def attend(h, words, mask):
     """Sec. 3.4, Eqs. 4-5: e_{t,i} = h_{t-1}^T w_i, alpha_t = softmax(e_t), c_t = sum_i alpha_{t,i} w_i.
     h (B, K, H), the K rows of an episode attending over its words (B, L, H) -> c (B, K, H)."""
@@ -79,16 +63,13 @@ def attend(h, words, mask):
     alpha = np.exp(e - e.max(-1, keepdims=True))  # (B, K, L)
     return (alpha / alpha.sum(-1, keepdims=True)) @ words  # (B, K, H) Eq. 4
 
-
 def policy_step(p, words, mask, s, a_prev, h, cell):
     """RecurrentPolicy.step, Sec. 3.4, Eq. 6: h_t = LSTM(h_{t-1}, [c_t, s_t, a_{t-1}]). s (B, K, F), a_prev (B, K),
     h and cell (B, K, H) -> [h_t; c_t] (B, K, 2H), h, cell (B, K, H). Its head: mlp(p["head"], feat, np.tanh)."""
     c, lstm = attend(h, words, mask), p["lstm"]  # (B, K, H) Eqs. 4-5 on h_{t-1}
     x = np.concatenate([c, s, p["action_embedding"]["weight"][a_prev]], -1)  # (B, K, H + F + action_emb)
-    xw = linear(x, lstm["weight_ih"], lstm["bias_ih"])  # (B, K, 4H)
-    h, cell = lstm_cell(xw, h, cell, lstm["weight_hh"], lstm["bias_hh"])  # Eq. 6
+    h, cell = lstm_cell(linear(x, lstm["weight_ih"], lstm["bias_ih"]), h, cell, lstm["weight_hh"], lstm["bias_hh"])
     return np.concatenate([h, c], -1), h, cell  # (B, K, 2H)
-
 
 def environment_model(p, cfg, s, a):
     """EnvironmentModel, Sec. 3.4 (Eqs. 2-3), Appendix B: s'_{t+1} = f_transition(f_proj(s_t, a_t)) (with env_residual
@@ -98,11 +79,9 @@ def environment_model(p, cfg, s, a):
     out = mlp(p["transition"], z, relu)  # (B, K, F)
     return s + out if cfg["env_residual"] else sigmoid(out), mlp(p["reward"], z, relu)[..., 0]  # Eqs. 2, 3
 
-
 def look_ahead(p, cfg, policy, words, mask, s, h, cell):
     """LookAhead.forward, Sec. 3.3, Figure 2(b), Algorithm 1 lines 12-13: J imagined rollouts of depth M, the j-th
-    from action j, then the greedy look-ahead policy. s (B, F), h and cell (B, H) after s_t
-    -> tau' (B, J traj_hidden)."""
+    from action j, then the greedy look-ahead policy. s (B, F), h, cell (B, H) after s_t -> tau' (B, J traj_hidden)."""
     B, J, M, enc = len(s), cfg["J"], cfg["depth"], p["traj_encoder"]
     a, s_j, steps = np.broadcast_to(np.arange(J), (B, J)), s[:, None], []  # (B, J) a'_t = the j-th action, (B, 1, F)
     h, cell = (np.broadcast_to(x[:, None], (B, J, x.shape[1])) for x in (h, cell))  # (B, J, H): all start alike
@@ -116,7 +95,6 @@ def look_ahead(p, cfg, policy, words, mask, s, h, cell):
     for x in steps:  # the trajectory encoder reads the imagined steps in time order
         tau, c = lstm_cell(linear(x, enc["weight_ih"], enc["bias_ih"]), tau, c, enc["weight_hh"], enc["bias_hh"])
     return tau.reshape(B, -1)  # (B, J traj_hidden): [tau'_1 .. tau'_J], concatenated
-
 
 def act(params, cfg, words, mask, s, a_prev, h, cell):
     """Agent.act, Figure 2(a): the model-free agent, or RPA's action predictor over [tau'_1 .. tau'_J, h_t, c_t]
@@ -133,7 +111,6 @@ def act(params, cfg, words, mask, s, a_prev, h, cell):
         tau = look_ahead(params["lookahead"], cfg, policy, words, mask, s, h, cell)  # (B, J traj_hidden)
     logits = mlp(params["predictor"], np.concatenate([tau, feat], -1), relu)  # (B, A) the action predictor
     return logits + head if cfg["predictor_residual"] else logits, h, cell
-
 
 def rollout(params, cfg, env, obs):
     """rpa.rollout, greedy -> logits (T, B, A), actions (T, B). Only the episodes still running are computed: without
@@ -156,7 +133,6 @@ def rollout(params, cfg, env, obs):
         obs = env.step(a_prev)
     return tuple(map(np.stack, zip(*out)))  # (T, B, A), (T, B)
 
-
 def evaluate(params, cfg, world, episodes, batch_size, limit=0):
     """rpa.evaluate: greedy decoding of the episodes (the first `limit` when > 0) -> (metrics, results)."""
     episodes, results = episodes.first(limit), []
@@ -168,33 +144,27 @@ def evaluate(params, cfg, world, episodes, batch_size, limit=0):
 
 
 # ----------------------------------------------------------------------------------------------------------
-# The export: every weight under its state_dict key, plus __meta__ (a JSON string: format, phase, config, vocab,
-# feature_dim, iteration), checked whole before any array is used
-
-
+# The export, checked whole before any array is used: every weight under its state_dict key, and __meta__ (a JSON
+# string: format, phase, config, vocab, feature_dim, iteration); then the command line
 def shapes(phase, c, V, F):
     """{state_dict key: shape} of the agent that rpa.py builds for this phase, config c, V words and F features."""
-    def linear(k, n_in, n_out):
-        return {k + ".weight": (n_out, n_in), k + ".bias": (n_out,)}
-
-    def lstm(k, n_in, n, sfx=""):
-        return {k + ".weight_ih" + sfx: (4 * n, n_in), k + ".weight_hh" + sfx: (4 * n, n),
-                k + ".bias_ih" + sfx: (4 * n,), k + ".bias_hh" + sfx: (4 * n,)}
     H, T, P, e = c["hidden"], c["traj_hidden"], c["env_proj"], "lookahead.env_model."
-    want = {"encoder.embedding.weight": (V, c["word_emb"]),
-            **lstm("encoder.lstm", c["word_emb"], c["enc_hidden"], "_l0"),
-            **linear("encoder.proj", c["enc_hidden"], H), "policy.action_embedding.weight": (A + 1, c["action_emb"]),
-            **lstm("policy.lstm", H + F + c["action_emb"], H), **linear("policy.head.fc1", 2 * H, H),
-            **linear("policy.head.fc2", H, A)}
+    want = {"encoder.embedding.weight": (V, c["word_emb"]), "policy.action_embedding.weight": (A + 1, c["action_emb"])}
+    lstms = [("encoder.lstm", c["word_emb"], c["enc_hidden"], "_l0"), ("policy.lstm", H + F + c["action_emb"], H, "")]
+    linears = [("encoder.proj", c["enc_hidden"], H), ("policy.head.fc1", 2 * H, H), ("policy.head.fc2", H, A)]
     if phase == "rpa":  # Appendix B's sizes, as rpa.py
-        want.update({e + "action_embedding.weight": (A, c["env_action_emb"]),
-                     **linear(e + "proj", F + c["env_action_emb"], P), **linear(e + "transition.fc1", P, 256),
-                     **linear(e + "transition.fc2", 256, 512), **linear(e + "transition.fc3", 512, F),
-                     **linear(e + "reward.fc1", P, 256), **linear(e + "reward.fc2", 256, 1),
-                     **lstm("lookahead.traj_encoder", F + 1, T), **linear("predictor.fc1", c["J"] * T + 2 * H, 512),
-                     **linear("predictor.fc2", 512, 256), **linear("predictor.fc3", 256, A)})
+        want[e + "action_embedding.weight"] = (A, c["env_action_emb"])
+        lstms.append(("lookahead.traj_encoder", F + 1, T, ""))
+        linears += [(e + "proj", F + c["env_action_emb"], P), (e + "transition.fc1", P, 256),
+                    (e + "transition.fc2", 256, 512), (e + "transition.fc3", 512, F), (e + "reward.fc1", P, 256),
+                    (e + "reward.fc2", 256, 1), ("predictor.fc1", c["J"] * T + 2 * H, 512), ("predictor.fc2", 512, 256),
+                    ("predictor.fc3", 256, A)]
+    for k, n_in, n, x in lstms:  # (key, input, hidden, suffix): nn.LSTM's layer 0, or an nn.LSTMCell
+        want.update({k + ".weight_ih" + x: (4 * n, n_in), k + ".weight_hh" + x: (4 * n, n),
+                     k + ".bias_ih" + x: (4 * n,), k + ".bias_hh" + x: (4 * n,)})
+    for k, n_in, n_out in linears:
+        want.update({k + ".weight": (n_out, n_in), k + ".bias": (n_out,)})
     return want
-
 
 def load_export(path):
     """(params, meta) of an export: its float32 arrays nested by state_dict key, each checked against the shape rpa.py
@@ -214,7 +184,8 @@ def load_export(path):
     config_ok = (bool(c) and all(type(c.get(k)) is int and c[k] > 0 for k in SIZES) and c["J"] < A
                  and all(type(c.get(k)) is bool for k in ("env_residual", "predictor_residual"))
                  and c.get("imagination") in ("learned", "untrained", "zeros") and isinstance(c.get("features"), str))
-    bad = [k for k, ok in {"phase": meta.get("phase") in ("xe", "rl", "rpa"), "vocab": E.is_list_of(meta.get("vocab"), str),
+    bad = [k for k, ok in {"phase": meta.get("phase") in ("xe", "rl", "rpa"),
+                           "vocab": E.is_list_of(meta.get("vocab"), str),
                            "feature_dim": type(meta.get("feature_dim")) is int, "config": config_ok}.items() if not ok]
     need(not bad, "__meta__ lacks or has a bad %s" % ", ".join(bad))
     want = shapes(meta["phase"], c, len(meta["vocab"]), meta["feature_dim"])
@@ -229,7 +200,6 @@ def load_export(path):
         *parents, leaf = key.split(".")
         functools.reduce(lambda node, k: node.setdefault(k, {}), parents, params)[leaf] = v.astype(np.float32)
     return params, meta
-
 
 def main(argv=None):
     p = E.ArgParser(description=__doc__.split("\n\n")[0])
@@ -246,16 +216,15 @@ def main(argv=None):
         E.check_output(args.out, [args.model, *E.inputs_of(data_dir, [cfg["features"]])])
         world, episodes, _ = E.load(data_dir, args.split, cfg["features"], meta["vocab"], E.progress)
         if world.feature_dim != meta["feature_dim"]:
-            raise E.DataError("%s: feature dimension %d; the data gives %d" % (args.model, meta["feature_dim"],
-                                                                              world.feature_dim))
+            raise E.DataError("%s: feature dimension %d; the data gives %d"
+                              % (args.model, meta["feature_dim"], world.feature_dim))
         t0 = time.time()
         metrics, results = evaluate(params, cfg, world, episodes, args.batch, args.limit)
         dt, name = time.time() - t0, "%s %s" % (os.path.basename(args.model), args.split)
         print("%s: %d episodes in %.1f s (%.0f episodes/s)" % (name, len(results), dt, len(results) / dt))
         E.write_json(args.out, results) if args.out else None
-        print(E.metrics_table({name: metrics}))
-        print(json.dumps(metrics))
-        sys.stdout.flush()  # here, not at exit: a reader that has gone (| head) is answered by cli_exit
+        # the human table, then the metrics JSON, flushed here, not at exit: a reader gone (| head) meets cli_exit
+        print(E.metrics_table({name: metrics}), json.dumps(metrics), sep="\n", flush=True)
     except (E.DataError, KeyboardInterrupt, BrokenPipeError) as err:
         return E.cli_exit(err)
     return 0

@@ -4,13 +4,15 @@ On the smoke preset, for xe, rl, RPA (with the cpu preset's residual environment
 RPA as the paper (no residuals) and RPA with imagination zeros, with random weights and with weights trained for
 a few iterations by rpa.py's own phases: per-step logits allclose (rtol = atol = 1e-5, float32) and identical greedy
 actions and trajectories, on the synthetic episodes of conftest.py and (random weights) on 200 real val_unseen
-episodes; other J and M; the CLI without torch equals rpa.evaluate; then every refusal of the loader.
+episodes; other J and M; the CLI without torch, from a folder holding only infer_numpy.py and env_r2r.py,
+equals rpa.evaluate; then every refusal of the loader.
 """
 import dataclasses
 import io
 import json
 import os
 import pickle
+import shutil
 import struct
 import subprocess
 import sys
@@ -198,19 +200,28 @@ def test_float32_throughout(synth, tmp_path, monkeypatch):
     assert seen == {np.dtype(np.float32)} and logits.dtype == np.float32
 
 
-def test_cli_without_torch_equals_rpa_evaluate(synth, trained, tmp_path):
+def test_the_two_files_alone_without_torch_equal_rpa_evaluate(synth, trained, tmp_path):
+    """A constrained user's evaluation (docs/numpy.md): only infer_numpy.py and env_r2r.py, copied into an empty
+    folder and run there with PYTHONPATH cleared and `import torch` failing, score an exported smoke RPA model as
+    rpa.evaluate (what `rpa.py eval` runs) does: the same metrics JSON and results file. Planted bug caught:
+    infer_numpy.py importing `from support import r2r_tools` (NumPy only, so a run from the checkout still passes)."""
     d, world, _, vocab = synth
     model, _, meta = trained["rpa"]
     _, episodes, _ = E.load(d, "val_seen", vocab=vocab)
     metrics, results = rpa.evaluate(model, world, episodes, 100, torch.device("cpu"))
-    npz, out = tmp_path / "m.npz", tmp_path / "results.json"
+    npz, out, alone = tmp_path / "m.npz", tmp_path / "results.json", tmp_path / "alone"
     runs.export({**meta, "model": model.state_dict()}, str(npz))
-    cli = subprocess.run([sys.executable, "-c", NO_TORCH, "infer_numpy.py", str(npz), "--split",
-                          "val_seen", "--data-dir", d, "--out", str(out)], cwd=ROOT, capture_output=True, text=True)
+    alone.mkdir()
+    for name in ("infer_numpy.py", "env_r2r.py"):
+        shutil.copy(os.path.join(ROOT, name), alone / name)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PYTHON")}  # PYTHONPATH and the like cleared
+    cli = subprocess.run([sys.executable, "-c", NO_TORCH, "infer_numpy.py", str(npz), "--split", "val_seen",
+                          "--data-dir", d, "--out", str(out)], cwd=alone, env=env, capture_output=True, text=True)
     assert cli.returncode == 0, cli.stderr
     assert json.loads(cli.stdout.splitlines()[-1]) == metrics
     assert "SPL" in cli.stdout.splitlines()[-3]  # the human table above the JSON
     assert json.loads(out.read_text()) == results
+    assert set(os.listdir(alone)) - {"__pycache__"} == {"env_r2r.py", "infer_numpy.py"}  # and nothing written there
 
 
 def test_cli_limit_equals_rpa_eval_limit(synth, tmp_path):
