@@ -1,10 +1,7 @@
 """RPA: Reinforced Planning Ahead for vision-and-language navigation (Wang, Xiong, Wang and Wang, ECCV 2018).
 
-One file, in the paper's order: Config and presets; the modules of Figure 2 (language encoder, recurrent
-policy, environment model, look-ahead module with its trajectory encoder, the agent with its action
-predictor); returns and the mixed loss; rollouts; the two training phases of Algorithm 1 (environment model
-learning, policy learning); a thin command line. Run folders, checkpoints and their checks live in support/runs.py,
-the benchmarks in support/bench.py.
+One file, in the paper's order: Config and presets; the modules of Figure 2; returns and the mixed loss; rollouts;
+the two phases of Algorithm 1; a thin command line. Its plumbing is support/runs.py, its benchmarks support/bench.py.
 
     python rpa.py train --phase xe --feedback sample --preset cpu --out runs/cpu/xe_sample
     python rpa.py train --phase rl --preset cpu --init runs/cpu/xe_sample/last.pt --out runs/cpu/rl
@@ -15,25 +12,21 @@ the benchmarks in support/bench.py.
     python rpa.py export runs/cpu/rpa/best.pt rpa.npz
 
 Shape legend: B batch, L words, H hidden, F state features, J look-ahead rollouts, M look-ahead depth,
-A actions (6), T steps, K rows per episode (1 on the model-free path, J in imagination).
-"""
-import argparse
+A actions (6), T steps, K rows per episode (1 on the model-free path, J in imagination)."""
 import collections
 import dataclasses
 import json
 import math
 import sys
-import time
 
 import numpy as np
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 
-import env_r2r as E
-from support import runs as R
+import env_r2r
+from support import runs
 
-A = E.N_ACTIONS
+A = env_r2r.N_ACTIONS
 START = A  # the <start> token of the previous-action embedding
 
 
@@ -162,7 +155,7 @@ class LanguageEncoder(nn.Module):
 
     def __init__(self, vocab_size, cfg):
         super().__init__()
-        self.embedding = nn.Embedding(vocab_size, cfg.word_emb, padding_idx=E.PAD)
+        self.embedding = nn.Embedding(vocab_size, cfg.word_emb, padding_idx=env_r2r.PAD)
         self.lstm = nn.LSTM(cfg.word_emb, cfg.enc_hidden, batch_first=True)
         self.proj = nn.Linear(cfg.enc_hidden, cfg.hidden)
         self.drop = nn.Dropout(cfg.dropout)
@@ -235,17 +228,16 @@ class RecurrentPolicy(nn.Module):
 
 
 class EnvironmentModel(nn.Module):
-    """Sec. 3.4 (Eqs. 2-3) and Appendix B: from (s_t, a_t), the next state s'_{t+1} = f_transition(f_proj(s_t,
-    a_t)) and the reward r'_t = f_reward(f_proj(s_t, a_t)).
+    """Sec. 3.4 (Eqs. 2-3) and Appendix B: from (s_t, a_t), the next state s'_{t+1} = f_transition(f_proj(s_t, a_t))
+    and the reward r'_t = f_reward(f_proj(s_t, a_t)).
 
-    Sec. 3.5 gives the environment model a language encoder of its own, but Appendix B lists no language input
-    for f_proj, f_transition or f_reward. By default we build what the appendix specifies (a model of the
-    environment, which does not depend on the instruction); with env_language, f_proj also reads g, the mean of
-    the word features of the environment model's own language encoder, so that r'_t can depend on the goal
-    (our reading of Sec. 3.5; the paper gives no form). With env_residual (our deviation, off in the paper preset)
-    f_transition's last layer is linear and predicts the change of the state, so that "nothing changes"
-    (stop, up at the top) is the easy prediction rather than a sigmoid's to learn.
-    """
+    Sec. 3.5 gives the environment model a language encoder of its own, but Appendix B lists no language input for
+    f_proj, f_transition or f_reward. By default we build what the appendix specifies (a model of the environment,
+    which does not depend on the instruction); with env_language, f_proj also reads g, the mean of the word features
+    of the model's own language encoder, so that r'_t can depend on the goal (our reading of Sec. 3.5; the paper
+    gives no form). With env_residual (our deviation, off in the paper preset) f_transition's last layer is linear
+    and predicts the change of the state, so that "nothing changes" (stop, up at the top) is the easy prediction
+    rather than a sigmoid's to learn."""
 
     def __init__(self, feature_dim, cfg, vocab_size):
         super().__init__()
@@ -275,15 +267,13 @@ class EnvironmentModel(nn.Module):
 
 
 class LookAhead(nn.Module):
-    """Sec. 3.3, Figure 2(b), Algorithm 1 lines 12-13: the look-ahead module. J imagined rollouts of depth M
-    from the state s_t, encoded by the trajectory encoder into [tau'_1 .. tau'_J].
-
-    The j-th rollout starts with action j (Sec. 4.1); the look-ahead policy picks the following actions
-    greedily (the model-free path's recurrent policy, as in all the paper's experiments, passed in); the frozen
-    environment model imagines (s'_{t+1}, r'_t), (s'_{t+2}, r'_{t+1}), ... All B x J rollouts run as one batch,
-    the J rows of an episode sharing its word features. Discrete actions and a frozen model carry no gradient,
-    so the rollouts run without autograd; of this module only the trajectory encoder learns.
-    """
+    """Sec. 3.3, Figure 2(b), Algorithm 1 lines 12-13: the look-ahead module. J imagined rollouts of depth M from the
+    state s_t, encoded by the trajectory encoder into [tau'_1 .. tau'_J]. The j-th rollout starts with action j
+    (Sec. 4.1); the look-ahead policy picks the following actions greedily (the model-free path's recurrent policy, as
+    in all the paper's experiments, passed in); the frozen environment model imagines (s'_{t+1}, r'_t), (s'_{t+2},
+    r'_{t+1}), ... All B x J rollouts run as one batch, the J rows of an episode sharing its word features. Discrete
+    actions and a frozen model carry no gradient, so the rollouts run without autograd; of this module only the
+    trajectory encoder learns."""
 
     def __init__(self, feature_dim, cfg, vocab_size):
         super().__init__()
@@ -336,13 +326,9 @@ class LookAhead(nn.Module):
 
 
 class Agent(nn.Module):
-    """The model-free agent (language encoder + recurrent policy), and with rpa=True the full RPA agent of
-    Figure 2(a): the look-ahead module (model-based path) and the action predictor (Sec. 3.4, Appendix B)
-    over [tau'_1 .. tau'_J, h_t, c_t].
-
-    act(words, mask, s, a_prev, h, cell, g) is one decision: the action logits (B, A), the policy's new
-    state and its feature [h_t; c_t]; g is the environment model's goal encoding (env_language) or None.
-    """
+    """The model-free agent (language encoder + recurrent policy); with rpa=True the full RPA agent of Figure 2(a),
+    adding the look-ahead module (model-based path) and the action predictor over [tau'_1 .. tau'_J, h_t, c_t]
+    (Sec. 3.4, Appendix B). g, in act: the environment model's goal encoding (env_language) or None."""
 
     def __init__(self, vocab_size, feature_dim, cfg, rpa=False):
         super().__init__()
@@ -385,11 +371,11 @@ def w_sl(cfg, iteration):
 
 def discount(r, gamma):
     """R_t = sum_k gamma^k r_{t+k} over (T, B)."""
-    R, acc = torch.zeros_like(r), torch.zeros_like(r[0])
+    ret, acc = torch.zeros_like(r), torch.zeros_like(r[0])  # (T, B), (B,)
     for t in reversed(range(len(r))):
         acc = r[t] + gamma * acc
-        R[t] = acc
-    return R
+        ret[t] = acc
+    return ret
 
 
 def returns(cfg, dist, active):
@@ -399,10 +385,9 @@ def returns(cfg, dist, active):
       global:  the same per-path reward on every action, D(s_0) - D(s_T) (the distance travelled toward the goal)
       success: 1 on every action when the episode succeeds (NE < 3 m), else 0
       discounted: r_t = D(s_t) - D(s_{t+1}) (Eq. 10), then R_t = sum_{t' >= t} gamma^{t'-t} r_{t'} (Eq. 11)
-      discounted_success: as discounted, with the success bonus added to the final action's r_t
-    """
+      discounted_success: as discounted, with the success bonus added to the final action's r_t"""
     r = (dist[:-1] - dist[1:]) * active  # (T, B)
-    success = (dist[-1] < E.SUCCESS_M).float()  # (B,)
+    success = (dist[-1] < env_r2r.SUCCESS_M).float()  # (B,)
     if cfg.reward == "global":
         return (dist[0] - dist[-1])[None] * active
     if cfg.reward == "success":
@@ -410,22 +395,19 @@ def returns(cfg, dist, active):
     if cfg.reward == "discounted_success":
         last = (active.sum(0).long() - 1).clamp(min=0)  # (B,) index of each episode's final action
         r = r.clone()
-        r[last, torch.arange(r.shape[1])] += cfg.success_reward * success
+        r[last, torch.arange(r.shape[1], device=r.device)] += cfg.success_reward * success
     return discount(r, cfg.gamma) * active
 
 
-def losses(cfg, roll, iteration, rl):
+def losses(cfg, roll, iteration, rl, model=None):
     """Algorithm 1: l_policy = - w_SL J_sl - (1 - w_SL) J_rl.
 
-    J_sl = sum_t mean_b log pi(a_h | s_t) (Eq. 9), over the running episodes of each step, and J_rl (Eq. 12) by
-    its REINFORCE surrogate sum_t mean_b log pi(a_t | s_t) (R_t - b_t) (Eq. 13). Summing the per-step means
-    over the steps is the original R2R code's normalisation; it sets how strongly Adam's coupled L2 decay
-    pulls against the data (a mean over all steps would make the decay ten to twenty times stronger).
-    The baseline b_t (our deviation, for variance) is the mean return of the batch's running episodes at
-    step t. With the stand-alone predictor (predictor_residual false) no term reaches the model-free head,
-    which the look-ahead policy acts by: roll["head"] then holds its logits over the detached feature, and
-    their -J_sl is added, so that the head follows the LSTM beneath it (our deviation 10).
-    """
+    J_sl = sum_t mean_b log pi(a_h | s_t) (Eq. 9), over the running episodes of each step, and J_rl (Eq. 12) by its
+    REINFORCE surrogate sum_t mean_b log pi(a_t | s_t) (R_t - b_t) (Eq. 13). Summing the per-step means over the steps
+    is the original R2R code's normalisation; it sets how strongly Adam's coupled L2 decay pulls against the data (a
+    mean over all steps would make the decay ten to twenty times stronger). The baseline b_t (our deviation, for
+    variance) is the mean return of the batch's running episodes at step t. model: the agent that made roll, for
+    its model-free head's own term (deviation 10, below; a roll made by hand has none)."""
     active = roll["active"]  # (T, B)
     n_t = active.sum(1).clamp(min=1)  # (T,) running episodes per step
 
@@ -437,15 +419,18 @@ def losses(cfg, roll, iteration, rl):
     xe = neg_j_sl(logp)
     if not rl:
         return xe, {"xe": xe.item()}
-    R = returns(cfg, roll["dist"], active)  # (T, B) R(s_t, a_t) of Eq. 11, or another reward of Table 2
-    b = (R * active).sum(1, keepdim=True) / n_t[:, None]  # (T, 1) the baseline b_t
+    ret = returns(cfg, roll["dist"], active)  # (T, B) R(s_t, a_t) of Eq. 11, or another reward of Table 2
+    b = (ret * active).sum(1, keepdim=True) / n_t[:, None]  # (T, 1) the baseline b_t
     log_pi_a = logp.gather(-1, roll["actions"][..., None])[..., 0]  # (T, B) log pi(a_t)
-    pg = -((log_pi_a * (R - b) * active).sum(1) / n_t).sum()  # -J_rl
+    pg = -((log_pi_a * (ret - b) * active).sum(1) / n_t).sum()  # -J_rl
     w = w_sl(cfg, iteration)
     loss, terms = w * xe + (1 - w) * pg, {"xe": xe.item(), "rl": pg.item(), "w_sl": w,
-                                          "reward": (R[0] * active[0]).sum().item() / max(active[0].sum().item(), 1)}
-    if "head" in roll:  # the look-ahead policy's head, trained on its own (deviation 10)
-        xe_head = neg_j_sl(torch.log_softmax(roll["head"], -1))
+                                          "reward": (ret[0] * active[0]).sum().item() / max(active[0].sum().item(), 1)}
+    # Deviation 10: with the stand-alone predictor no term reaches the model-free head, which the look-ahead policy
+    # acts by; it learns by -J_sl of its own logits over the detached [h_t; c_t], to follow the LSTM beneath it.
+    if model is not None and model.rpa and not cfg.predictor_residual:
+        head = torch.stack([model.policy.head(feat) for feat in roll["feat"]])  # (T, B, A), step by step as it acted
+        xe_head = neg_j_sl(torch.log_softmax(head.masked_fill(roll["no_fwd"], -1e9), -1))  # forward masked as in roll
         loss, terms["xe_head"] = loss + xe_head, xe_head.item()
     return loss, terms
 
@@ -455,9 +440,9 @@ def losses(cfg, roll, iteration, rl):
 
 
 def rollout(model, env, obs, mode, device):
-    """One batch of episodes, at most max_steps actions. mode: teacher (feed the teacher's action),
-    sample (sample from the policy), greedy (argmax; evaluation). The forward logit is masked where
-    forward is not available, as in the original agent. Returns per-step tensors (T, B, ...)."""
+    """One batch of episodes, at most max_steps actions. mode: teacher (feed the teacher's action), sample (sample
+    from the policy), greedy (argmax; evaluation). The forward logit is masked where forward is not available, as in
+    the original agent. Returns per-step tensors (T, B, ...), among them the features [h_t; c_t], detached."""
     def tensor(x, dtype=torch.float32):
         return torch.as_tensor(x, dtype=dtype, device=device)
 
@@ -470,17 +455,13 @@ def rollout(model, env, obs, mode, device):
     B = len(obs["ended"])
     h = cell = torch.zeros(B, model.cfg.hidden, device=device)  # (B, H)
     a_prev = torch.full((B,), START, dtype=torch.long, device=device)  # (B,)
-    out = {k: [] for k in ("logits", "actions", "teacher", "active", "dist")}
-    if model.rpa and not model.cfg.predictor_residual:
-        out["head"] = []  # the look-ahead policy's own logits, for its head's loss (losses, deviation 10)
+    out = {k: [] for k in ("logits", "actions", "teacher", "active", "dist", "feat", "no_fwd")}
     for t in range(model.cfg.max_steps):
         if obs["ended"].all():
             break
         logits, h, cell, feat = model.act(words, mask, tensor(obs["feature"]), a_prev, h, cell, g)  # (B, A)
-        no_fwd = tensor(~obs["can_forward"], torch.bool)[:, None] & (torch.arange(A, device=device) == E.FORWARD)
+        no_fwd = tensor(~obs["can_forward"], torch.bool)[:, None] & (torch.arange(A, device=device) == env_r2r.FORWARD)
         logits = logits.masked_fill(no_fwd, -1e9)  # (B, A) forward is masked where it is not available
-        if "head" in out:
-            out["head"].append(model.policy.head(feat.detach()).masked_fill(no_fwd, -1e9))  # (B, A)
         teacher, ended = tensor(obs["teacher"], torch.long), tensor(obs["ended"], torch.bool)  # (B,), (B,)
         if mode == "teacher":
             a = teacher
@@ -488,9 +469,9 @@ def rollout(model, env, obs, mode, device):
             a = torch.multinomial(torch.softmax(logits.detach(), -1), 1)[:, 0]
         else:
             a = logits.argmax(-1)
-        a = a.masked_fill(ended, E.STOP)  # (B,)
+        a = a.masked_fill(ended, env_r2r.STOP)  # (B,)
         for k, v in (("logits", logits), ("actions", a), ("teacher", teacher), ("active", (~ended).float()),
-                     ("dist", tensor(obs["distance"]))):
+                     ("dist", tensor(obs["distance"])), ("feat", feat.detach()), ("no_fwd", no_fwd)):
             out[k].append(v)
         obs = env.step(a.cpu().numpy())
         a_prev = a
@@ -498,42 +479,55 @@ def rollout(model, env, obs, mode, device):
     return {k: torch.stack(v) for k, v in out.items()}
 
 
+@torch.no_grad()
 def evaluate(model, world, episodes, batch_size, device, limit=0):
     """Greedy decoding over the episodes (the first `limit` when > 0): (metrics, results)."""
     model.eval()
     episodes = episodes.first(limit)
-    env = E.R2RBatch(world, episodes, batch_size, max_steps=model.cfg.max_steps)
+    env = env_r2r.R2RBatch(world, episodes, batch_size, max_steps=model.cfg.max_steps)
     results = []
-    with torch.no_grad():
-        for s in range(0, len(episodes), batch_size):
-            obs = env.reset(np.arange(s, min(s + batch_size, len(episodes))))
-            rollout(model, env, obs, "greedy", device)
-            results += env.trajectories()
-    metrics, _ = E.score(world, episodes, results)
+    for s in range(0, len(episodes), batch_size):
+        obs = env.reset(np.arange(s, min(s + batch_size, len(episodes))))
+        rollout(model, env, obs, "greedy", device)
+        results += env.trajectories()
+    metrics, _ = env_r2r.score(world, episodes, results)
     return metrics, results
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Environment model learning (Algorithm 1, lines 3-6)
+# Environment model learning (Algorithm 1, lines 3-6), beginning with the checkpoint of both phases
+
+
+def checkpoint(phase, cfg, model, vocab, feature_dim, iteration, notes, opt=None, env=None, rng=None):
+    """One dict that carries its own config, as nanoGPT's. best.pt: the weights and what they are, with the run's
+    notes (best SR so far, the last validation); last.pt, given the optimizer opt: also its state and the random states
+    of torch, the data order and (rng) the randomized teacher, to resume from. support/runs.py writes it."""
+    ckpt = {"phase": phase, "model": model.state_dict(), "config": dataclasses.asdict(cfg), "iteration": iteration,
+            "vocab": vocab, "feature_dim": feature_dim, "notes": json.loads(json.dumps(notes))}  # plain data
+    if opt is not None:
+        rng_states = {"torch": torch.get_rng_state(), "env": env.state_dict()}
+        ckpt.update(optimizer=opt.state_dict(),
+                    rng=rng_states if rng is None else {**rng_states, "numpy": rng.bit_generator.state})
+    return ckpt
 
 
 def teacher_transitions(cfg, env, obs, rng):
     """(s_t, a_t, s_{t+1}, r_t) of one batch of episodes under the randomized teacher (Algorithm 1 line 4):
     the teacher's action with probability p_human, else a uniform random action; and the episode (the row of
     obs) of each. (N, F), (N,), (N, F), (N,), (N,)."""
-    S, Act, S1, R, Rows = [], [], [], [], []
+    states, actions, next_states, rewards, rows = [], [], [], [], []
     while not obs["ended"].all():
         live = ~obs["ended"]
         n = len(live)
         a = np.where(rng.random(n) < cfg.p_human, obs["teacher"], rng.integers(0, A, n))
         nxt = env.step(a)
-        S.append(obs["feature"][live])
-        Act.append(a[live])
-        S1.append(nxt["feature"][live])
-        R.append((obs["distance"] - nxt["distance"])[live])  # Eq. 10: r_t = D(s_t) - D(s_{t+1})
-        Rows.append(np.flatnonzero(live))
+        states.append(obs["feature"][live])
+        actions.append(a[live])
+        next_states.append(nxt["feature"][live])
+        rewards.append((obs["distance"] - nxt["distance"])[live])  # Eq. 10: r_t = D(s_t) - D(s_{t+1})
+        rows.append(np.flatnonzero(live))
         obs = nxt
-    return [np.concatenate(x) for x in (S, Act, S1, R, Rows)]
+    return [np.concatenate(x) for x in (states, actions, next_states, rewards, rows)]
 
 
 def predict_transitions(model, obs, batch, device):
@@ -551,37 +545,25 @@ def envmodel_losses(model, obs, batch, device):
     """l_transition and l_reward (Eqs. 7-8): mean squared errors of the predicted s'_{t+1} and r'_t."""
     s_pred, r_pred = predict_transitions(model, obs, batch, device)  # (N, F), (N,)
     s1, r = (torch.as_tensor(x, device=device).float() for x in batch[2:4])
-    return F.mse_loss(s_pred, s1), F.mse_loss(r_pred, r)
+    return torch.nn.functional.mse_loss(s_pred, s1), torch.nn.functional.mse_loss(r_pred, r)
 
 
+@torch.no_grad()
 def val_transition_losses(cfg, model, world, val_sets, device):
-    """Both losses on the randomized teacher's transitions of each val split (a fixed seed, so every
-    validation sees the same transitions), beside two predictors that imagine nothing: the average next
-    state of those transitions (mean_state) and a copy of the current state (copy_state); overall and per
-    action."""
+    """Both losses on the randomized teacher's transitions of each val split (a fixed seed, so every validation
+    sees the same transitions), beside two predictors that imagine nothing, overall and per action (runs.py)."""
     model.eval()
     res = {}
-    with torch.no_grad():
-        for name, ep in val_sets.items():
-            env, rng = E.R2RBatch(world, ep, cfg.batch_size, max_steps=cfg.max_steps), np.random.default_rng(12345)
-            n = len(ep) if cfg.val_max <= 0 else min(cfg.val_max, len(ep))
-            s, a, s1, r, s_pred, r_pred = [], [], [], [], [], []
-            for start in range(0, n, cfg.batch_size):
-                obs = env.reset(np.arange(start, min(start + cfg.batch_size, n)))
-                batch = teacher_transitions(cfg, env, obs, rng)
-                for x, v in zip((s, a, s1, r), batch):
-                    x.append(v)
-                for x, v in zip((s_pred, r_pred), predict_transitions(model, obs, batch, device)):
-                    x.append(v.cpu().numpy())
-            s, a, s1, r, s_pred, r_pred = map(np.concatenate, (s, a, s1, r, s_pred, r_pred))  # (N, F), (N,), ...
-            err = {"model": ((s_pred - s1) ** 2).mean(1),  # (N,) squared error per transition
-                   "mean_state": ((s1.mean(0) - s1) ** 2).mean(1), "copy_state": ((s - s1) ** 2).mean(1)}
-            res[name] = {"l_transition": float(err["model"].mean()),
-                         "l_reward": float(((r_pred - r) ** 2).mean()), "mean_reward": float(r.var()),
-                         "mean_state": float(err["mean_state"].mean()), "copy_state": float(err["copy_state"].mean()),
-                         "per_action": {E.ACTIONS[k]: {**{p: float(e[a == k].mean()) for p, e in err.items()},
-                                                       "n": int((a == k).sum())}
-                                        for k in range(A) if (a == k).any()}}
+    for name, ep in val_sets.items():
+        env = env_r2r.R2RBatch(world, ep, cfg.batch_size, max_steps=cfg.max_steps)
+        rng = np.random.default_rng(12345)
+        n = len(ep) if cfg.val_max <= 0 else min(cfg.val_max, len(ep))
+        batches = []  # per batch of episodes: s_t, a_t, s_{t+1}, r_t and the predicted s'_{t+1}, r'_t
+        for start in range(0, n, cfg.batch_size):
+            obs = env.reset(np.arange(start, min(start + cfg.batch_size, n)))
+            batch = teacher_transitions(cfg, env, obs, rng)
+            batches.append([*batch[:4], *(v.cpu().numpy() for v in predict_transitions(model, obs, batch, device))])
+        res[name] = runs.transition_errors(*map(np.concatenate, zip(*batches)))
     model.train()
     return res
 
@@ -589,14 +571,14 @@ def val_transition_losses(cfg, model, world, val_sets, device):
 def train_envmodel(cfg, world, train_ep, val_sets, vocab, out, resume=False, quiet=False):
     """Environment model learning, the first phase (Algorithm 1, lines 3-6): l = 1 * l_transition + 0.001 *
     l_reward on the randomized teacher's transitions. Returns the last log row."""
-    device = R.pick_device(cfg)
-    env = E.R2RBatch(world, train_ep, cfg.batch_size, seed=cfg.seed, max_steps=cfg.max_steps)
+    device = runs.pick_device(cfg)
+    env = env_r2r.R2RBatch(world, train_ep, cfg.batch_size, seed=cfg.seed, max_steps=cfg.max_steps)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed + 1)  # the randomized teacher's draws
     model = EnvironmentModel(world.feature_dim, cfg, len(vocab)).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.env_lr, weight_decay=cfg.weight_decay)
-    run = R.Run(out, "envmodel", cfg, model, opt, env, rng, vocab, world.feature_dim, cfg.env_iters, resume, quiet)
-    model.train()
+    run = runs.Run(out=out, phase="envmodel", cfg=cfg, model=model, opt=opt, env=env, rng=rng, total=cfg.env_iters,
+                   resume=resume, quiet=quiet)
     row = run.notes.get("row", {})
     for it in range(run.start, cfg.env_iters):
         obs = env.reset()
@@ -606,15 +588,15 @@ def train_envmodel(cfg, world, train_ep, val_sets, vocab, out, resume=False, qui
         loss.backward()
         nn.utils.clip_grad_norm_(model.parameters(), cfg.clip)
         opt.step()
-        R.check_finite(it + 1, {"l_transition": l_t.item(), "l_reward": l_r.item(), "loss": loss.item()}, model)
+        runs.check_finite(it + 1, {"l_transition": l_t.item(), "l_reward": l_r.item(), "loss": loss.item()}, model)
         row = {"iteration": it + 1, "l_transition": l_t.item(), "l_reward": l_r.item()}
         if (it + 1) % cfg.val_every == 0 or it + 1 == cfg.env_iters:
             row["val"] = val_transition_losses(cfg, model, world, val_sets, device)
-        run.log(row)
-        run.progress(it + 1, "l_transition %.4f  l_reward %.3f" % (l_t.item(), l_r.item()))
+        run.log(row, "l_transition %.4f  l_reward %.3f" % (l_t.item(), l_r.item()))
         if (it + 1) % cfg.ckpt_every == 0 or it + 1 == cfg.env_iters:
             run.notes["row"] = row
-            run.save("last.pt", it + 1)
+            run.save("last.pt", checkpoint("envmodel", cfg, model, vocab, world.feature_dim, it + 1, run.notes, opt,
+                                           env, rng))
     run.done()
     return row
 
@@ -624,49 +606,47 @@ def train_envmodel(cfg, world, train_ep, val_sets, vocab, out, resume=False, qui
 
 
 def make_agent(cfg, vocab, feature_dim, phase, init=None, envmodel=None):
-    """The agent of a policy phase: rl and rpa start their model-free path (language encoder and recurrent
-    policy) from the checkpoint init; rpa's look-ahead takes the frozen environment model envmodel."""
+    """The agent of a policy phase: rl and rpa start their model-free path (language encoder and recurrent policy)
+    from the checkpoint init; rpa's look-ahead takes the frozen environment model envmodel."""
     model = Agent(len(vocab), feature_dim, cfg, rpa=phase == "rpa")
     if init:
-        R.load_into(model, init, Config, ("xe", "rl"), vocab, feature_dim, strict=False)
+        runs.load_into(model, init, Config, ("xe", "rl"), vocab, feature_dim, strict=False)
     if envmodel:
-        R.load_into(model.lookahead.env_model, envmodel, Config, ("envmodel",), vocab, feature_dim)
+        runs.load_into(model.lookahead.env_model, envmodel, Config, ("envmodel",), vocab, feature_dim)
     return model
 
 
 def agent_from_checkpoint(ckpt, path="checkpoint"):
-    """The agent that a checkpoint of a policy phase (loaded by runs.load_checkpoint) holds, its weights checked
-    against today's model (keys and shapes)."""
-    model = Agent(len(ckpt["vocab"]), ckpt["feature_dim"], R.config_from(ckpt, Config, path),
+    """The agent of a policy checkpoint (runs.load_checkpoint), its weights checked against today's (keys, shapes)."""
+    model = Agent(len(ckpt["vocab"]), ckpt["feature_dim"], runs.config_from(ckpt, Config, path),
                   rpa=ckpt["phase"] == "rpa")
-    R.load_weights(model, ckpt["model"], path)
+    runs.load_weights(model, ckpt["model"], path)
     return model
 
 
 def train_policy(cfg, phase, world, train_ep, val_sets, vocab, out, init=None, envmodel=None, resume=False,
                  quiet=False):
-    """Policy learning (Algorithm 1, lines 7-24). xe: cross-entropy with teacher or student forcing;
-    rl: the mixed loss with REINFORCE on the model-free policy; rpa: the same mixed loss on the action
-    predictor over the model-free and model-based paths, the environment model frozen.
-    Keeps best.pt (by val_unseen SR) and last.pt; returns the last validation."""
-    device = R.pick_device(cfg)
-    env = E.R2RBatch(world, train_ep, cfg.batch_size, seed=cfg.seed, max_steps=cfg.max_steps)
+    """Policy learning. xe: cross-entropy with teacher or student forcing; rl: the mixed loss with REINFORCE on the
+    model-free policy; rpa: the same mixed loss on the action predictor over the model-free and model-based paths,
+    the environment model frozen. Keeps best.pt (by val_unseen SR) and last.pt; returns the last validation."""
+    device = runs.pick_device(cfg)
+    env = env_r2r.R2RBatch(world, train_ep, cfg.batch_size, seed=cfg.seed, max_steps=cfg.max_steps)
     torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed + 1)  # unused here; one run state for every phase
     model = make_agent(cfg, vocab, world.feature_dim, phase, init, envmodel).to(device)
     params = [p for p in model.parameters() if p.requires_grad]  # not the frozen environment model
     opt = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-    run = R.Run(out, phase, cfg, model, opt, env, rng, vocab, world.feature_dim, cfg.iters, resume, quiet)
+    run = runs.Run(out=out, phase=phase, cfg=cfg, model=model, opt=opt, env=env, total=cfg.iters, resume=resume,
+                   quiet=quiet)
     mode = cfg.feedback if phase == "xe" else "sample"
     for it in range(run.start, cfg.iters):
         model.train()
         roll = rollout(model, env, env.reset(), mode, device)
-        loss, terms = losses(cfg, roll, it, rl=phase != "xe")
+        loss, terms = losses(cfg, roll, it, rl=phase != "xe", model=model)
         opt.zero_grad()
         loss.backward()
         nn.utils.clip_grad_norm_(params, cfg.clip)
         opt.step()
-        R.check_finite(it + 1, {**terms, "loss": loss.item()}, model)
+        runs.check_finite(it + 1, {**terms, "loss": loss.item()}, model)
         row = {"iteration": it + 1, **terms}
         if (it + 1) % cfg.val_every == 0 or it + 1 == cfg.iters:
             row["val"] = {name: evaluate(model, world, ep, cfg.batch_size, device, cfg.val_max)[0]
@@ -674,12 +654,11 @@ def train_policy(cfg, phase, world, train_ep, val_sets, vocab, out, init=None, e
             sr = row["val"].get("val_unseen", next(iter(row["val"].values())))["SR"]
             if sr > run.notes.get("best_sr", -1.0):
                 run.notes.update(best_sr=sr, best_iteration=it + 1)
-                run.save("best.pt", it + 1)
+                run.save("best.pt", checkpoint(phase, cfg, model, vocab, world.feature_dim, it + 1, run.notes))
             run.notes["val"] = row["val"]
-        run.log(row)
-        run.progress(it + 1, "loss %.3f%s" % (loss.item(), "  w_SL %.2f" % terms["w_sl"] if "w_sl" in terms else ""))
+        run.log(row, "loss %.3f%s" % (loss.item(), "  w_SL %.2f" % terms["w_sl"] if "w_sl" in terms else ""))
         if (it + 1) % cfg.ckpt_every == 0 or it + 1 == cfg.iters:
-            run.save("last.pt", it + 1)
+            run.save("last.pt", checkpoint(phase, cfg, model, vocab, world.feature_dim, it + 1, run.notes, opt, env))
     run.done()
     return run.notes.get("val", {})
 
@@ -690,66 +669,32 @@ def train_policy(cfg, phase, world, train_ep, val_sets, vocab, out, init=None, e
 
 def make_config(preset="paper", **overrides):
     """The preset's Config with the given fields changed, checked as the flags are."""
-    return R.checked_config(Config, PRESETS, preset, overrides)
+    return runs.checked_config(Config, PRESETS, preset, overrides)
 
 
 def main(argv=None):
-    p = E.ArgParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = p.add_subparsers(dest="cmd", required=True, parser_class=E.ArgParser)
-    t = sub.add_parser("train", help="train one phase", formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    t.add_argument("--phase", required=True, choices=R.PHASES)
-    t.add_argument("--preset", default="cpu", help="paper | cpu | smoke: sizes and budget (flags override); "
-                   "cpu, as train.sh, unless you name another")
-    t.add_argument("--out", required=True, help="run directory: log.jsonl, last.pt, best.pt")
-    t.add_argument("--init", help="rl / rpa: start the model-free path from this xe or rl checkpoint")
-    t.add_argument("--envmodel", help="rpa: the trained environment model checkpoint (kept frozen)")
-    t.add_argument("--resume", action="store_true", help="continue the run in --out from its last.pt")
-    t.add_argument("--quiet", action="store_true", help="no progress line")
-    R.add_config_flags(t, Config)
-    e = sub.add_parser("eval", help="greedy evaluation of checkpoints; last line: the metrics JSON")
-    R.add_eval_flags(e)
-    x = sub.add_parser("export", help="write a checkpoint's weights as .npz for infer_numpy.py")
-    x.add_argument("ckpt")
-    x.add_argument("out")
-    args = p.parse_args(argv)
+    args = runs.command_line(Config, __doc__).parse_args(argv)
     try:
         if args.cmd == "train":
-            cfg = make_config(args.preset, **R.config_overrides(args, Config))
-            R.check_train_args(args, cfg)
-            world, eps, vocab = R.load_splits(cfg, ["train", "val_seen", "val_unseen"], log=E.progress)
-            val = {k: eps[k] for k in ("val_seen", "val_unseen")}
+            cfg = make_config(args.preset, **runs.config_overrides(args, Config))
+            runs.check_train_args(args, cfg)
+            world, eps, vocab = runs.load_splits(cfg, ["train", "val_seen", "val_unseen"], log=env_r2r.progress)
+            train, val = eps.pop("train"), eps  # val: val_seen and val_unseen
             if args.phase == "envmodel":
-                res = train_envmodel(cfg, world, eps["train"], val, vocab, args.out, args.resume, args.quiet)
+                res = train_envmodel(cfg, world, train, val, vocab, args.out, args.resume, args.quiet)
             else:
-                res = train_policy(cfg, args.phase, world, eps["train"], val, vocab, args.out, args.init,
-                                   args.envmodel, args.resume, args.quiet)
+                res = train_policy(cfg, args.phase, world, train, val, vocab, args.out, args.init, args.envmodel,
+                                   args.resume, args.quiet)
             print(json.dumps(res))
         elif args.cmd == "eval":
-            table, last = {}, {}
-            for path, ckpt, cfg, split, ep, world, outputs in R.eval_jobs(args, Config):
-                model = agent_from_checkpoint(ckpt, path)
-                device, t0 = R.pick_device(cfg), time.time()
-                m, results = evaluate(model.to(device), world, ep, args.batch, device, args.limit)
-                print("%s %s: %d episodes in %.1f s" % (path, split, len(results), time.time() - t0))
-                R.write_eval(outputs, results, m)
-                table["%s %s" % (path, split)] = last.setdefault(path, {})[split] = m
-            print(E.metrics_table(table))
-            print(json.dumps(next(iter(table.values())) if len(table) == 1 else last))
+            runs.eval_command(args, Config, agent_from_checkpoint, evaluate)
         elif args.cmd == "export":
-            E.check_output(args.out, [args.ckpt])
-            ckpt = R.load_checkpoint(args.ckpt, Config, ("xe", "rl", "rpa"))
-            agent_from_checkpoint(ckpt, args.ckpt)  # its weights fit today's model: keys and shapes
-            if ckpt["phase"] == "rpa" and ckpt["config"].get("env_language"):
-                raise E.DataError("%s: its environment model reads the instruction (env_language), which "
-                                  "infer_numpy.py does not implement; evaluate it with rpa.py eval" % args.ckpt)
-            print(json.dumps({"out": args.out, "arrays": R.export(ckpt, args.out), "phase": ckpt["phase"]}))
+            print(json.dumps(runs.export_command(args.ckpt, args.out, Config, agent_from_checkpoint)))
         sys.stdout.flush()  # here, not at exit: a reader that has gone (| head) is answered by cli_exit
-    except (E.DataError, KeyboardInterrupt, BrokenPipeError) as err:
-        return E.cli_exit(err)
+    except (env_r2r.DataError, KeyboardInterrupt, BrokenPipeError) as err:
+        return env_r2r.cli_exit(err)
     return 0
 
 
 if __name__ == "__main__":
-    import rpa  # this file, imported as the module that support/ sees (one Config class)
-
-    sys.exit(rpa.main())
+    sys.exit(main())

@@ -68,7 +68,7 @@ def bench(cfg, iters=5, log=None, plain=False):
         spent.clear()
         t0 = time.perf_counter()
         roll = rpa.rollout(model, env, env.reset(), cfg.feedback if phase.startswith("xe") else "sample", device)
-        loss, _ = rpa.losses(cfg, roll, it, rl=not phase.startswith("xe"))
+        loss, _ = rpa.losses(cfg, roll, it, rl=not phase.startswith("xe"), model=model)
         t1 = time.perf_counter()
         opts[phase].zero_grad()
         loss.backward()

@@ -1,5 +1,6 @@
-"""The plumbing of rpa.py's runs: config checks and flags, checkpoints and their checks, run folders with their
-lock, log, progress line and random states, the data a run loads, evaluation jobs and the export.
+"""The plumbing of rpa.py's runs: config checks and flags, checkpoints and their checks (rpa.checkpoint builds the
+dict), run folders with their lock, log, progress line and random states, the data a run loads, the environment
+model's validation figures, and rpa.py's command line: its parser, eval's jobs and loop, export's checks.
 
 Every check of what a user gives (flags, checkpoints, folders) is here, at the edge, so that rpa.py holds the
 method alone. A user's mistake is an env_r2r.DataError: one line and exit 2 from every command.
@@ -236,12 +237,14 @@ def export(ckpt, path):
 
 class Run:
     """A run directory while one run owns it: its lock; resuming from last.pt (model, optimizer, random states,
-    notes) when asked; log.jsonl (rows past a resumed checkpoint dropped); the progress line; and checkpoints.
-    `notes` is the run's bookkeeping kept in its checkpoints (best SR so far, the last validation)."""
+    notes) when asked; log.jsonl (rows past a resumed checkpoint dropped); the progress line; and writing the
+    checkpoints that rpa.py builds (rpa.checkpoint). `notes` is the run's bookkeeping kept in its checkpoints
+    (best SR so far, the last validation). rng: the phase's NumPy generator (the randomized teacher of
+    environment model learning), or None where a phase draws none."""
 
-    def __init__(self, out, phase, cfg, model, opt, env, rng, vocab, feature_dim, total, resume=False, quiet=False):
+    def __init__(self, *, out, phase, cfg, model, opt, env, total, rng=None, resume=False, quiet=False):
         self.out, self.phase, self.cfg, self.model, self.opt, self.env, self.rng = out, phase, cfg, model, opt, env, rng
-        self.vocab, self.feature_dim, self.total, self.quiet = vocab, feature_dim, total, quiet
+        self.total, self.quiet = total, quiet
         last = os.path.join(out, "last.pt")
         if resume and not os.path.isfile(last):
             raise E.DataError("--resume: there is no %s to continue; start without --resume" % last)
@@ -285,24 +288,21 @@ class Run:
             self.opt.load_state_dict(ckpt["optimizer"])
             torch.set_rng_state(ckpt["rng"]["torch"])
             self.env.load_state_dict(ckpt["rng"]["env"])
-            self.rng.bit_generator.state = ckpt["rng"]["numpy"]
+            if self.rng is not None:  # a policy phase's last.pt of before issue 37 holds an unused one: ignored
+                self.rng.bit_generator.state = ckpt["rng"]["numpy"]
             return ckpt["iteration"], dict(ckpt["notes"])
         except (KeyError, TypeError, ValueError, RuntimeError):
             raise E.DataError("%s holds no resumable state (optimizer, random states): not a last.pt" % last) from None
 
-    def save(self, name, it):
-        """last.pt (resumable: optimizer, the random states of torch, the data order and the randomized
-        teacher) or best.pt (weights only)."""
-        ckpt = dict(phase=self.phase, model=self.model.state_dict(), config=dataclasses.asdict(self.cfg), iteration=it,
-                    vocab=self.vocab, feature_dim=self.feature_dim, notes=json.loads(json.dumps(self.notes)))
-        if name == "last.pt":
-            ckpt.update(optimizer=self.opt.state_dict(), rng={"torch": torch.get_rng_state(),
-                        "env": self.env.state_dict(), "numpy": self.rng.bit_generator.state})
-        save_checkpoint(os.path.join(self.out, name), **ckpt)
+    def save(self, name, checkpoint):
+        """Write the checkpoint (a dict, rpa.checkpoint) as out/name, atomically."""
+        save_checkpoint(os.path.join(self.out, name), **checkpoint)
 
-    def log(self, row):
+    def log(self, row, msg):
+        """The row into log.jsonl, then the progress line of its iteration, msg."""
         with open(self.log_path, "a") as f:
             f.write(json.dumps(row) + "\n")
+        self.progress(row["iteration"], msg)
 
     def progress(self, it, msg):
         if self.quiet:
@@ -353,6 +353,21 @@ def check_finite(it, terms, model):
                           % (it, len(bad), bad[0]))
 
 
+def transition_errors(s, a, s1, r, s_pred, r_pred):
+    """The validation of environment model learning (rpa.val_transition_losses), from the transitions s (N, F),
+    a (N,), s1 (N, F), r (N,) and the predictions s_pred (N, F), r_pred (N,): l_transition and l_reward, beside
+    two predictors that imagine nothing, the average next state of those transitions (mean_state) and a copy of
+    the current state (copy_state), and the reward's variance (mean_reward, the l_reward of its mean); overall
+    and per action."""
+    err = {"model": ((s_pred - s1) ** 2).mean(1),  # (N,) squared error per transition
+           "mean_state": ((s1.mean(0) - s1) ** 2).mean(1), "copy_state": ((s - s1) ** 2).mean(1)}
+    return {"l_transition": float(err["model"].mean()),
+            "l_reward": float(((r_pred - r) ** 2).mean()), "mean_reward": float(r.var()),
+            "mean_state": float(err["mean_state"].mean()), "copy_state": float(err["copy_state"].mean()),
+            "per_action": {E.ACTIONS[k]: {**{p: float(e[a == k].mean()) for p, e in err.items()},
+                                          "n": int((a == k).sum())} for k in range(E.N_ACTIONS) if (a == k).any()}}
+
+
 def pick_device(cfg):
     if cfg.device == "cuda" and not torch.cuda.is_available():
         raise E.DataError("--device cuda: no CUDA device here; use --device auto or cpu")
@@ -369,7 +384,28 @@ def load_splits(cfg, splits, vocab=None, log=None):
 
 
 # ----------------------------------------------------------------------------------------------------------
-# rpa.py eval: flags, outputs, jobs
+# rpa.py's command line: its parser; eval's flags, outputs, jobs and loop; export's checks
+
+
+def command_line(config_cls, doc):
+    """The parser of rpa.py: train (every Config field a flag, beside the run's own), eval and export."""
+    p = E.ArgParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="cmd", required=True, parser_class=E.ArgParser)
+    t = sub.add_parser("train", help="train one phase", formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    t.add_argument("--phase", required=True, choices=PHASES)
+    t.add_argument("--preset", default="cpu", help="paper | cpu | smoke: sizes and budget (flags override); "
+                   "cpu, as train.sh, unless you name another")
+    t.add_argument("--out", required=True, help="run directory: log.jsonl, last.pt, best.pt")
+    t.add_argument("--init", help="rl / rpa: start the model-free path from this xe or rl checkpoint")
+    t.add_argument("--envmodel", help="rpa: the trained environment model checkpoint (kept frozen)")
+    t.add_argument("--resume", action="store_true", help="continue the run in --out from its last.pt")
+    t.add_argument("--quiet", action="store_true", help="no progress line")
+    add_config_flags(t, config_cls)
+    add_eval_flags(sub.add_parser("eval", help="greedy evaluation of checkpoints; last line: the metrics JSON"))
+    x = sub.add_parser("export", help="write a checkpoint's weights as .npz for infer_numpy.py")
+    x.add_argument("ckpt")
+    x.add_argument("out")
+    return p
 
 
 def add_eval_flags(e):
@@ -439,6 +475,33 @@ def write_eval(outputs, results, metrics):
     for path, obj in zip(outputs, (results, metrics)):
         if path:
             E.write_json(path, obj)
+
+
+def eval_command(args, config_cls, agent_from_checkpoint, evaluate):
+    """rpa.py eval: each job of eval_jobs evaluated (rpa.evaluate) and written; then the table of metrics and, last
+    line, their JSON (of the one job, or {checkpoint: {split: metrics}})."""
+    table, last = {}, {}
+    for path, ckpt, cfg, split, ep, world, outputs in eval_jobs(args, config_cls):
+        model = agent_from_checkpoint(ckpt, path)
+        device, t0 = pick_device(cfg), time.time()
+        m, results = evaluate(model.to(device), world, ep, args.batch, device, args.limit)
+        print("%s %s: %d episodes in %.1f s" % (path, split, len(results), time.time() - t0))
+        write_eval(outputs, results, m)
+        table["%s %s" % (path, split)] = last.setdefault(path, {})[split] = m
+    print(E.metrics_table(table))
+    print(json.dumps(next(iter(table.values())) if len(table) == 1 else last))
+
+
+def export_command(path, out, config_cls, agent_from_checkpoint):
+    """rpa.py export: the policy checkpoint at path, checked (its weights fit today's model, keys and shapes, and
+    infer_numpy.py implements it), written as the .npz out. Returns what the command prints."""
+    E.check_output(out, [path])
+    ckpt = load_checkpoint(path, config_cls, POLICY_PHASES)
+    agent_from_checkpoint(ckpt, path)
+    if ckpt["phase"] == "rpa" and ckpt["config"].get("env_language"):
+        raise E.DataError("%s: its environment model reads the instruction (env_language), which infer_numpy.py "
+                          "does not implement; evaluate it with rpa.py eval" % path)
+    return {"out": out, "arrays": export(ckpt, out), "phase": ckpt["phase"]}
 
 
 def read_log(path, upto=None):

@@ -616,7 +616,7 @@ def test_the_rl_term_of_rpa_reaches_the_action_predictor_and_the_trajectory_enco
     torch.manual_seed(3)
     roll = rpa.rollout(model, env, env.reset(), "sample", CPU)
     monkeypatch.setattr(rpa, "w_sl", lambda cfg, it: 0.0)
-    loss, terms = rpa.losses(cfg, roll, 0, rl=True)
+    loss, terms = rpa.losses(cfg, roll, 0, rl=True, model=model)
     active, logp = roll["active"], torch.log_softmax(roll["logits"].detach(), -1)  # (T, B), (T, B, A)
     R = rpa.returns(cfg, roll["dist"], active)  # (T, B)
     n = active.sum(1).clamp(min=1)  # (T,)
@@ -643,7 +643,7 @@ def test_the_look_ahead_policy_s_head_learns_by_its_own_term_and_it_alone(residu
     env = E.R2RBatch(world, eps["train"], 8, seed=0, max_steps=cfg.max_steps)
     torch.manual_seed(3)
     roll = rpa.rollout(model, env, env.reset(), "sample", CPU)
-    assert ("head" in roll) == (not residual)
+    assert ("xe_head" in rpa.losses(cfg, roll, 5, rl=True, model=model)[1]) == (not residual)
     if residual:
         return
 
@@ -652,9 +652,10 @@ def test_the_look_ahead_policy_s_head_learns_by_its_own_term_and_it_alone(residu
         loss.backward(retain_graph=True)
         return {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
 
-    with_term = grads(rpa.losses(cfg, roll, 5, rl=True)[0])
-    without = grads(rpa.losses(cfg, {k: v for k, v in roll.items() if k != "head"}, 5, rl=True)[0])
-    alone = grads(rpa.losses(cfg, {**roll, "logits": roll["head"]}, 0, rl=False)[0])  # -J_sl of the head's logits
+    with_term = grads(rpa.losses(cfg, roll, 5, rl=True, model=model)[0])
+    without = grads(rpa.losses(cfg, roll, 5, rl=True)[0])  # no model: no head term
+    head = torch.stack([model.policy.head(f) for f in roll["feat"]]).masked_fill(roll["no_fwd"], -1e9)  # (T, B, A)
+    alone = grads(rpa.losses(cfg, {**roll, "logits": head}, 0, rl=False)[0])  # -J_sl of the head's logits
     assert not any(n.startswith("policy.head.") for n in without)  # nothing else reaches the head
     assert set(alone) == {n for n in with_term if n.startswith("policy.head.")}
     for n, g in with_term.items():

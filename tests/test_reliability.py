@@ -252,8 +252,8 @@ def test_a_non_finite_loss_stops_the_run_and_keeps_the_last_good_checkpoint(synt
     cfg = smoke(synth_dir)
     real = rpa.losses
 
-    def poisoned(cfg, roll, iteration, rl):
-        loss, terms = real(cfg, roll, iteration, rl)
+    def poisoned(cfg, roll, iteration, rl, model=None):
+        loss, terms = real(cfg, roll, iteration, rl, model)
         if iteration == 4:  # the fifth iteration
             return loss * float("nan"), {**terms, "xe": float("nan")}
         return loss, terms
