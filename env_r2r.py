@@ -8,7 +8,7 @@ infer_numpy.py it is all that NumPy-only evaluation needs; its command line is s
 Shape legend (as rpa.py and infer_numpy.py): B batch, L instruction tokens, F state features, A = 6 actions, G
 viewpoints of all loaded scans, N of one scan, V = 36 views of a viewpoint, K directed edges, E episodes, T steps.
 """
-import argparse, base64, collections, copy, hashlib, json, math, os, re, stat, string, sys, tempfile, time, zipfile
+import argparse, base64, collections, copy, hashlib, io, json, math, os, re, stat, string, sys, tempfile, time, zipfile
 
 import numpy as np
 
@@ -576,12 +576,15 @@ def load_features(world, features, cache_dir=None, log=None):
     cache_dir, out, computed, t0 = cache_dir or _cache_dir(world.data_dir), [], 0, time.time()
     for k, scan in enumerate(world.scans):
         path = geometry_cache_path(cache_dir, scan, world.graph[scan])
-        try:
-            f = np.load(path, allow_pickle=False)
-        except (ValueError, OSError, EOFError, MemoryError):
+        try:  # a plain .npy of the scan's shape (its header read first), else recomputed: a zip, a pickle, NaN
+            with open(path, "rb") as fh:
+                head = NPY_HEADERS[np.lib.format.read_magic(fh)](fh)
+                f = np.fromfile(fh, np.float32) if head == ((world.n_of[k], N_VIEWS, GEOMETRY_DIM), False,
+                                                             np.dtype(np.float32)) else None
+            f = f.reshape(head[0]) if f is not None and np.isfinite(f).all() else None
+        except (KeyError, ValueError, OSError, EOFError, MemoryError):
             f = None  # no cache file yet, or an unreadable one
-        if f is None or f.shape != (world.n_of[k], N_VIEWS, GEOMETRY_DIM) or f.dtype != np.float32 or not \
-                np.isfinite(f).all():  # a damaged cache file (wrong shape, type or values) is recomputed, never trusted
+        if f is None:
             f = geometry_features(*world.graph[scan])
             try:
                 atomic_save(path, lambda fh: np.save(fh, f))
@@ -691,9 +694,15 @@ def is_list_of(x, kind):
 
 def atomic_save(path, write):
     """Write a file through a temp file in the same folder, fsync and rename: never a half file, and with the
-    permissions of any new file (0666 less the umask, not a temp file's 0600); a failed write: a DataError naming it."""
+    permissions of any new file (0666 less the umask, not a temp file's 0600); a failed write: a DataError naming it.
+    A stream (STREAMS) is written into in place: renaming over /dev/null would replace the device with a file."""
     folder, tmp = os.path.dirname(os.path.abspath(path)), None
     try:
+        if is_stream(path):  # written whole from memory: a zip writer seeks, which a stream cannot
+            buf = io.BytesIO()
+            write(buf)
+            with open(path, "wb") as f:
+                return f.write(buf.getvalue())
         os.makedirs(folder, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=folder, prefix=TMP_PREFIX)
         umask = os.umask(0)  # read the umask: setting it is the only way
@@ -714,22 +723,59 @@ def atomic_save(path, write):
 def write_json(path, obj):
     atomic_save(path, lambda f: f.write(json.dumps(obj).encode()))
 
-def check_output(path, inputs=()):
-    """Refuse, before any work, an output path that cannot be written (a directory, under a file, a read-only place)
-    or that is, or lies in, one of `inputs` (what the command reads: see inputs_of), compared as real paths (no symlink
-    or `..` gets round it) and as files (an existing output that is an input's hard link). None or "": no output."""
-    if not path:
+STREAMS = ("/dev/null", "/dev/stdout", "/dev/stderr")  # the outputs that are no regular file: written in place
+
+def is_stream(path):
+    return os.path.abspath(path) in STREAMS or os.path.realpath(path) == os.devnull
+
+def model_kind(path):
+    """"a checkpoint" (a torch zip: data.pkl) or "an export" (an .npz holding __meta__) of rpa.py, else None."""
+    try:
+        with zipfile.ZipFile(path) as z:
+            names = {n.rsplit("/", 1)[-1] for n in z.namelist()}
+    except (OSError, ValueError, zipfile.BadZipFile):
+        return None
+    return "an export" if "__meta__.npy" in names else "a checkpoint" if "data.pkl" in names else None
+
+def run_mark(folder):
+    """The file that makes a folder a run folder (log.jsonl, last.pt) or a record (record.json), else None."""
+    return next((n for n in ("log.jsonl", "last.pt", "record.json") if os.path.isfile(os.path.join(folder, n))), None)
+
+def check_output(path, inputs=(), own=None, writes=None):
+    """Refuse, before any work and without opening it, an output path (None or "": none) that is, or lies in, one of
+    `inputs` (what the command reads: see inputs_of) or the project's data folder and feature cache, read or not (as
+    real paths, so that no link or `..` gets round it, and as files: no hard link); that exists and is not a regular
+    file (a FIFO, a device), but for a stream (STREAMS); that is a checkpoint or an export of rpa.py, unless the command
+    `writes` that kind in its own folder `own`; that lies in a run folder or a record (run_mark) other than `own` (a
+    run's --out, an export's checkpoint folder, the report's folder, the data folder a download fills); or that cannot
+    be written (a directory, under a file, a read-only place)."""
+    if not path or is_stream(path):
         return
-    real = os.path.realpath(path)
-    for inp in (i for i in inputs if i):
+    real, own = os.path.realpath(path), own and os.path.realpath(own)
+    try:
+        data = inputs_of(resolve_data_dir())  # the project's data is never an output, whether this command reads it
+    except DataError:
+        data = []
+    for inp in (i for i in [*inputs, *data] if i and os.path.realpath(i) != own):
         where = os.path.realpath(inp)
         if real == where or (os.path.exists(path) and os.path.exists(inp) and os.path.samefile(path, inp)):
-            raise DataError("%s is an input of this command; refusing to overwrite it (choose another output)" % path)
+            raise DataError("%s is an input of this command or the project's data; refusing to overwrite it" % path)
         if real.startswith(where.rstrip(os.sep) + os.sep):
-            raise DataError("%s lies in %s, which this command reads; refusing to write there (choose an output "
-                            "outside it)" % (path, inp))
+            raise DataError("%s lies in %s, which this command reads or the project's data; refusing to write there "
+                            "(choose an output outside it)" % (path, inp))
     if os.path.isdir(path):
         raise DataError("cannot write %s: it is a directory" % path)
+    if os.path.exists(path) and not os.path.isfile(path):  # os.stat, not open: opening a FIFO would block
+        raise DataError("%s is not a regular file (a FIFO, a device or a socket); refusing to replace it" % path)
+    kind = os.path.isfile(path) and model_kind(path)
+    if kind and (kind != writes or os.path.dirname(real) != own):
+        raise DataError("%s is %s of rpa.py; refusing to replace it" % (path, kind))
+    folder = os.path.dirname(real)
+    while folder != os.path.dirname(folder):  # the folders above it, up to the root
+        if folder != own and run_mark(folder):
+            raise DataError("%s lies in %s, a run folder or record (it holds %s) not this command's; refusing to write "
+                            "there" % (path, folder, run_mark(folder)))
+        folder = os.path.dirname(folder)
     folder = os.path.dirname(os.path.abspath(path))
     while not os.path.exists(folder):  # the nearest folder that exists: the rest will be created in it
         folder = os.path.dirname(folder)

@@ -16,8 +16,8 @@ import env_r2r as E
 A = E.N_ACTIONS
 START = A  # the <start> token of the previous-action embedding
 EXPORT_FORMAT = 3  # 3: the layers named in the keys (policy.head.fc1), as the plain modules of rpa.py
-SIZES = ("word_emb", "enc_hidden", "hidden", "action_emb", "env_action_emb", "env_proj", "traj_hidden", "J", "depth",
-         "max_steps")  # the config's positive integers that infer_numpy.py reads
+SIZES = {"J": A - 1, "depth": 20, "max_steps": 1000, **dict.fromkeys(("word_emb", "enc_hidden", "hidden", "action_emb",
+         "env_action_emb", "env_proj", "traj_hidden"), 1 << 14)}  # the config's integers read here, 1 to their bound
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -181,7 +181,7 @@ def load_export(path):
     need(fmt == EXPORT_FORMAT, "export format %r; this infer_numpy.py reads format %d (re-export it with the "
          "matching rpa.py)" % (fmt, EXPORT_FORMAT))
     c = meta["config"] if isinstance(meta.get("config"), dict) else {}
-    config_ok = (bool(c) and all(type(c.get(k)) is int and c[k] > 0 for k in SIZES) and c["J"] < A
+    config_ok = (bool(c) and all(type(c.get(k)) is int and 0 < c[k] <= hi for k, hi in SIZES.items())
                  and all(type(c.get(k)) is bool for k in ("env_residual", "predictor_residual"))
                  and c.get("imagination") in ("learned", "untrained", "zeros") and isinstance(c.get("features"), str))
     bad = [k for k, ok in {"phase": meta.get("phase") in ("xe", "rl", "rpa"),

@@ -4,7 +4,8 @@
 #   bash train.sh test     set up, then run the test suite
 # Settings (environment): PRESET=paper|cpu|smoke  FEATURES=geometry|view|none|resnet:PATH  SEEDS="0 1 2" (or SEED=0)
 #                         DEVICE=auto|cpu|cuda  R2R_DATA=path/to/r2r  RUNS=runs
-#                         ABLATION="rewards predictor" (Table 2's rewards; RPA with the paper's action predictor), 1: both
+#                         ABLATION="rewards predictor" (Table 2's rewards; RPA with the paper's action predictor,
+#                                  skipped on a preset whose RPA has it: smoke, paper), 1: both
 #                         EVAL_LIMIT=N: evaluate the first N instructions of each split (0: all; smoke: 200)
 #                         CONT_ITERS=N: iterations of RPA, its two controls and "RL, continued" (0: the preset's; cpu: 1000)
 #                         JOBS=N: with several seeds, how many train side by side, one torch thread each (default 2);
@@ -20,7 +21,9 @@
 # teacher forcing; evaluation; NumPy inference of RPA; the report. Each seed runs into
 # $RUNS/<preset>-<features>-s<seed>; with several seeds the report over them goes to $RUNS/<preset>-<features>.
 # A failing stage stops train.sh with its exit status and leaves no .tmp file. Started again with the same
-# settings, train.sh skips every finished stage and resumes a killed one from its last checkpoint.
+# settings, train.sh skips every finished stage and resumes a killed one from its last checkpoint. A training stage
+# records what it was made from (its inputs.json); one, done or killed, whose inputs differ now (another ResNet file's
+# content, a changed start checkpoint) stops train.sh before any work: one line, exit 2.
 set -euo pipefail
 set -f  # no file name expansion: SEEDS and ABLATION are split into words, never matched against files
 cd "$(dirname "$0")"
@@ -149,6 +152,45 @@ lane() { trap 'exit 130' INT; "$@"; }  # lane F ARGS...: F in a subshell of its 
 
 say() { echo "[$(date +%H:%M:%S)]${RUN:+ ${RUN##*/}:} $*" >&2; }
 
+# What a training stage is made from: the features by their content (a ResNet file by its sha256, once per
+# invocation: the run folder is named by the file's base name, which another file may share), its flags, its
+# --init and --envmodel checkpoints by their sha256.
+sha256() { if [ -f "$1" ]; then echo "sha256:$(sha256sum < "$1" | cut -c1-64)"; else echo missing; fi; }
+FEATURES_ID=$FEATURES
+if [ -n "${tsv:-}" ]; then FEATURES_ID="resnet $(sha256 "$tsv")"; fi
+
+# made_from ARGS...: what the stage that trains with `rpa.py train "${COMMON[@]}" ARGS...` is made from, as the JSON
+# of its inputs.json, one flag a line: each flag and value, but --device (where it runs, not what), the features and
+# the checkpoints as above. (Every value is a word of train.sh's: nothing to escape.)
+made_from() {
+  local sep='{' flag value
+  set -- "${COMMON[@]}" "$@"
+  while [ $# -gt 0 ]; do
+    flag=$1 value=$2; shift 2
+    case $flag in
+      --device) continue;;
+      --features) value=$FEATURES_ID;;
+      --init|--envmodel) value=$(sha256 "$value");;
+    esac
+    printf '%s"%s": "%s"\n' "$sep" "$flag" "$value"; sep=,
+  done
+  echo '}'
+}
+
+# check_inputs NAME ARGS...: the stage NAME of $RUN, when done or resumable (last.pt), was made from what train
+# NAME ARGS... would make it from now; else one line naming the flags that differ, exit 2. A stage done before
+# train.sh recorded inputs (no inputs.json) passes: what it was made from is unknown, and removing a finished
+# training on a guess would lose a user's work (its line says it is unchecked).
+check_inputs() {
+  local dir=$RUN/$1 was now changed; shift
+  [ -f "$dir/inputs.json" ] && { [ -f "$dir/done.json" ] || [ -f "$dir/last.pt" ]; } || return 0
+  was=$(cat -- "$dir/inputs.json"); now=$(made_from "$@")
+  [ "$was" != "$now" ] || return 0
+  changed=$(printf '%s\n%s\n' "$was" "$now" | sort | uniq -u | sed -n 's/^[{,]"\([^"]*\)".*/\1/p' | sort -u |
+            paste -sd ' ' -)
+  die "$dir was made from other inputs (${changed:-its inputs.json}): remove the stage folder to retrain it"
+}
+
 # stage OUT CMD...: one step that writes the file OUT from the standard output of CMD; skipped when OUT exists.
 # CMD writes OUT.tmp, renamed to OUT once CMD has succeeded; a failing CMD stops train.sh with its exit status,
 # OUT.tmp removed. (Not `[ -f OUT ] || { CMD > OUT.tmp && mv ...; }`: set -e is off inside such a list.)
@@ -163,11 +205,18 @@ stage() {
 last_line() { "$@" | tail -n 1; }  # last_line CMD...: the last line of CMD's output (its metrics); CMD's status
 
 # train NAME ARGS...: one phase into $RUN/NAME, a stage whose file is NAME/done.json; resumes a killed run.
+# With CHECKING set, it only checks the stage's inputs (check_inputs). Before it trains, it writes DIR/inputs.json.
 train() {
   local name=$1; shift
-  if [ -f "$RUN/$name/done.json" ]; then say "$name: done, skipped"; return; fi
+  if [ -n "${CHECKING:-}" ]; then check_inputs "$name" "$@"; return; fi
+  if [ -f "$RUN/$name/done.json" ]; then
+    say "$name: done$([ -f "$RUN/$name/inputs.json" ] || echo " before train.sh recorded inputs (unchecked)"), skipped"
+    return
+  fi
   say "$name: training ($*)"
   mkdir -p "$RUN/$name"
+  made_from "$@" > "$RUN/$name/inputs.json.tmp"
+  mv -- "$RUN/$name/inputs.json.tmp" "$RUN/$name/inputs.json"
   stage "$RUN/$name/done.json" run_phase "$RUN/$name" "$@"
 }
 
@@ -236,10 +285,50 @@ machine() {
   echo "$(date -u +%FT%TZ) ${cpu:-unknown CPU}, $simd, $(nproc --all) cores, OMP_NUM_THREADS=${OMP_NUM_THREADS:-unset}"
 }
 
-# pipeline SEED: every stage of one seed into $RUN.
-pipeline() {
+# use_seed SEED: the run folder $RUN of seed SEED, the flags COMMON to its stages, and RPA's (RPA and its controls).
+use_seed() {
   RUN=$RUNS/$PRESET-$FTAG-s$1
   COMMON=(--preset "$PRESET" --features "$FEATURES" --seed "$1" --device "$DEVICE")
+  RPA=(--phase rpa --reward discounted_success --init "$RUN/rl/last.pt")
+}
+
+# The paper's chain (Sec. 4.2): XE (student forcing), then model-free RL from it, then RPA from that model-free
+# policy, each with w_SL restarting at 1. Each link starts from the previous phase's last checkpoint: no choice made
+# on a validation split. Three controls start where RPA starts and train as many iterations with the same reward:
+# RPA with its imagined trajectories tau' replaced by zeros (the same agent, predictor and training, only the
+# model-based input removed), RPA with an untrained environment model, and "model-free RL, continued" (more
+# training of RPA's start).
+# With LANES=2 the stages run in two lanes, side by side, in three steps: the chain to model-free RL beside the
+# environment model and teacher forcing; then RPA and tau' = 0 beside the untrained environment model and RL
+# continued; then the ablations. Each stage's result does not depend on the order.
+chain() { train xe_sample --phase xe --feedback sample
+          train rl --phase rl --reward discounted_success --init "$RUN/xe_sample/last.pt"; }
+beside_chain() { train envmodel --phase envmodel; train xe_teacher --phase xe --feedback teacher; }
+lookahead() { train rpa "${RPA[@]}" --envmodel "$RUN/envmodel/last.pt" "${CONT[@]}"
+              train rpa_zeros "${RPA[@]}" --imagination zeros --envmodel "$RUN/envmodel/last.pt" "${CONT[@]}"; }
+beside_lookahead() { train rpa_untrained "${RPA[@]}" --imagination untrained "${CONT[@]}"
+                     train rl_cont --phase rl --reward discounted_success --init "$RUN/rl/last.pt" "${CONT[@]}"; }
+# The ablations: Table 2's other three rewards, from the same XE model; RPA with the paper's stand-alone action
+# predictor (on a preset whose RPA has it already, the paper's and smoke, skipped: it would be a copy of rpa). Two
+# rewards beside the third and the predictor: the lanes' stage times are closest so (a reward's RL 22 min, the
+# predictor's RPA 30 min on the 2-core machine, against 65 and 30 with the three rewards in one lane), and Table 2's
+# row is complete before the predictor's RPA ends.
+rewards=() predictor=()
+if [[ " $ABLATION " =~ " "(1|rewards)" " ]]; then rewards=(rl_global rl_success rl_discounted); fi
+if [[ " $ABLATION " =~ " "(1|predictor)" " ]]; then
+  residual=$("$PY" -c 'import sys, rpa; print(rpa.make_config(sys.argv[1]).predictor_residual)' "$PRESET")
+  if [ "$residual" = True ]; then predictor=(rpa_plain)
+  else say "ABLATION=predictor: skipped, the $PRESET preset's RPA has the stand-alone predictor already (rpa)"; fi
+fi
+ablate() { local name; for name in "$@"; do case $name in
+  rpa_plain) train rpa_plain "${RPA[@]}" --envmodel "$RUN/envmodel/last.pt" --predictor-residual false "${CONT[@]}";;
+  *) train "$name" --phase rl --reward "${name#rl_}" --init "$RUN/xe_sample/last.pt";; esac; done; }
+two_rewards() { ablate "${rewards[@]:0:2}"; }
+third_and_predictor() { ablate "${rewards[@]:2}" "${predictor[@]}"; }
+
+# pipeline SEED: every stage of one seed into $RUN.
+pipeline() {
+  use_seed "$1"
   mkdir -p "$RUN"
   machine >> "$RUN/machines.txt"
   local t_seed; t_seed=$(date +%s)
@@ -251,35 +340,7 @@ pipeline() {
     done
   done
 
-  # The paper's chain (Sec. 4.2): XE (student forcing), then model-free RL from it, then RPA from that
-  # model-free policy, each with w_SL restarting at 1. Each link starts from the previous phase's last
-  # checkpoint: no choice made on a validation split. Three controls start where RPA starts and train as many
-  # iterations with the same reward: RPA with its imagined trajectories tau' replaced by zeros (the same agent,
-  # predictor and training, only the model-based input removed), RPA with an untrained environment model, and
-  # "model-free RL, continued" (more training of RPA's start).
-  # With LANES=2 the stages run in two lanes, side by side, in three steps: the chain to model-free RL beside the
-  # environment model and teacher forcing; then RPA and tau' = 0 beside the untrained environment model and RL
-  # continued; then the ablations. Each stage's result does not depend on the order.
-  local rpa=(--phase rpa --reward discounted_success --init "$RUN/rl/last.pt")
-  chain() { train xe_sample --phase xe --feedback sample
-            train rl --phase rl --reward discounted_success --init "$RUN/xe_sample/last.pt"; }
-  beside_chain() { train envmodel --phase envmodel; train xe_teacher --phase xe --feedback teacher; }
-  lookahead() { train rpa "${rpa[@]}" --envmodel "$RUN/envmodel/last.pt" "${CONT[@]}"
-                train rpa_zeros "${rpa[@]}" --imagination zeros --envmodel "$RUN/envmodel/last.pt" "${CONT[@]}"; }
-  beside_lookahead() { train rpa_untrained "${rpa[@]}" --imagination untrained "${CONT[@]}"
-                       train rl_cont --phase rl --reward discounted_success --init "$RUN/rl/last.pt" "${CONT[@]}"; }
-  # The ablations: Table 2's other three rewards, from the same XE model; RPA with the paper's stand-alone
-  # action predictor. Two rewards beside the third and the predictor: the lanes' stage times are closest so
-  # (a reward's RL 22 min, the predictor's RPA 30 min on the 2-core machine, against 65 and 30 with the three
-  # rewards in one lane), and Table 2's row is complete before the predictor's RPA ends.
-  local names=(xe_teacher xe_sample rl rl_cont rpa rpa_zeros rpa_untrained) rewards=() predictor=()
-  if [[ " $ABLATION " =~ " "(1|rewards)" " ]]; then rewards=(rl_global rl_success rl_discounted); fi
-  if [[ " $ABLATION " =~ " "(1|predictor)" " ]]; then predictor=(rpa_plain); fi
-  ablate() { local name; for name in "$@"; do case $name in
-    rpa_plain) train rpa_plain "${rpa[@]}" --envmodel "$RUN/envmodel/last.pt" --predictor-residual false "${CONT[@]}";;
-    *) train "$name" --phase rl --reward "${name#rl_}" --init "$RUN/xe_sample/last.pt";; esac; done; }
-  two_rewards() { ablate "${rewards[@]:0:2}"; }
-  third_and_predictor() { ablate "${rewards[@]:2}" "${predictor[@]}"; }
+  local names=(xe_teacher xe_sample rl rl_cont rpa rpa_zeros rpa_untrained)
   together chain beside_chain
   together lookahead beside_lookahead
   together two_rewards third_and_predictor
@@ -311,6 +372,12 @@ fresh() {
     [ -z "$(find "$@" \( -name 'baseline_*.json' -o -name done.json -o -name '*.metrics.json' \) \
       -newer "$out/results.md" -print -quit)" ]
 }
+
+# Before any work: every training stage of every seed that is done or resumable was made from what it would be now.
+for s in "${seeds[@]}"; do
+  ( CHECKING=1; use_seed "$s"
+    chain; beside_chain; lookahead; beside_lookahead; ablate "${rewards[@]}" "${predictor[@]}" )
+done
 
 LANES=1
 if [ ${#seeds[@]} -eq 1 ] && [ "$JOBS" -ge 2 ]; then

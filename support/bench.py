@@ -285,8 +285,8 @@ def speed(data_dir, split="val_unseen", batch=100, seed=0, cli=True, ckpt_path="
         model = rpa.agent_from_checkpoint(ckpt, ckpt_path).eval()
     else:
         model, ckpt = random_agent(vocab, world.feature_dim, "cpu", "rpa", seed)
-    tmp = tempfile.mkdtemp()
-    path = os.path.join(tmp, "rpa_cpu.npz")
+    tmp = tempfile.TemporaryDirectory(prefix=E.TMP_PREFIX)  # removed on every exit, an error or Ctrl-C too
+    path = os.path.join(tmp.name, "rpa_cpu.npz")
     params, meta = exported(ckpt, path)
     env = E.R2RBatch(world, ep, batch, max_steps=cfg.max_steps)
     times, cpu, per_batch = {"torch": 0.0, "numpy": 0.0}, {"torch": 0.0, "numpy": 0.0}, []  # per_batch: torch / numpy
@@ -311,9 +311,9 @@ def speed(data_dir, split="val_unseen", batch=100, seed=0, cli=True, ckpt_path="
         for side in (("torch", "numpy") if k % 2 == 0 else ("numpy", "torch")):
             run(side, b)
         per_batch.append((times["torch"] - before["torch"]) / (times["numpy"] - before["numpy"]))
-        print("\rbatch %d/%d  torch %.1f s  numpy %.1f s" % (k + 1, -(-len(ep) // batch), times["torch"], times["numpy"]),
-              end="", file=sys.stderr, flush=True)
-    print(file=sys.stderr)
+        E.progress("\rbatch %d/%d  torch %.1f s  numpy %.1f s" % (k + 1, -(-len(ep) // batch), times["torch"],
+                                                                  times["numpy"]))
+    E.progress("\n")
     eps_s = {k: len(ep) / v for k, v in times.items()}
     # Peak memory of the NumPy CLI alone, torch made unimportable, read inside the child as VmHWM: the
     # child's ru_maxrss (and RUSAGE_CHILDREN here) would count this process's pages, which fork copies.
@@ -323,7 +323,8 @@ def speed(data_dir, split="val_unseen", batch=100, seed=0, cli=True, ckpt_path="
         cli = subprocess.run([sys.executable, "-c", PEAK_RSS, os.path.join(ROOT, "infer_numpy.py"), path, "--split",
                               split, "--batch", str(batch)], capture_output=True, text=True, env=env_vars)
         if cli.returncode != 0:
-            raise E.DataError("infer_numpy.py failed: %s" % cli.stderr.strip().splitlines()[-1:])
+            why = (cli.stderr.strip().splitlines() or ["exit %d" % cli.returncode])[-1]  # naming the export, not its path
+            raise E.DataError("infer_numpy.py failed: %s" % why.replace(path, "the export").replace("error: ", "", 1))
     cli_s = time.perf_counter() - t0
     m_torch = E.score(world, ep, results["torch"])[0]
     blas = next((os.environ[k] for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS") if os.environ.get(k)), "default")
@@ -346,8 +347,7 @@ def speed(data_dir, split="val_unseen", batch=100, seed=0, cli=True, ckpt_path="
     if cli:
         print("  NumPy CLI alone: %.1f s, peak resident memory %.0f MB; metrics identical to PyTorch's: %s"
               % (cli_s, out["numpy_peak_rss_mb"], out["cli_same_metrics"]))
-    os.unlink(path)
-    os.rmdir(tmp)
+    tmp.cleanup()
     return out
 
 

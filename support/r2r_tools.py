@@ -192,7 +192,7 @@ def main(argv=None):
     kw = {"cache_dir": args.cache_dir, "log": progress}
     try:
         if args.cmd == "download":
-            check_output(os.path.join(args.dest, "connectivity", "scans.txt"))
+            check_output(os.path.join(args.dest, "connectivity", "scans.txt"), own=args.dest)  # it fills the data folder
             download(args.dest, args.r2r_base, args.connectivity_base, log=progress)
             print(json.dumps({"dest": args.dest}))
         elif args.cmd == "features":

@@ -8,8 +8,10 @@ episode.png (Figure 5) and, over several seeds, study.png (every model's val_uns
     python -m support.report runs/cpu-geometry-s1 --record results/cpu-geometry-s1   # a record to keep in git, then
     python -m support.report results/cpu-geometry-s0 results/cpu-geometry-s1         # the report from the records
 
-Reads only what the pipeline measured; a missing file is "not run". Exit 0; 1 when infer_numpy.py does not
-reproduce the PyTorch metrics of RPA; 2 on bad input (one line, nothing written) or, with --strict, an empty cell.
+Reads only what the pipeline measured; a missing file is "not run". Writes into the one run it reports alone (a
+record: a plot it cannot draw keeps the record's file) or into a folder of its own, never into another run folder or
+record. Exit 0; 1 when infer_numpy.py does not reproduce the PyTorch metrics of RPA; 2 on bad input (one line, nothing
+written) or, with --strict, an empty cell; 130 on Ctrl-C (one line).
 What each row and table means: docs/results.md, "The report".
 """
 import argparse
@@ -52,6 +54,7 @@ RUN_FIELDS = {"features", "data_dir", "seed", "device", "feedback", "reward", "i
               "imagination"}  # config fields that train.sh sets per run: the seeds of one preset may differ in them
 RECORD = "record.json"  # a record's stand-in for the large files it leaves out (write_record, read_large)
 LARGE = {"checkpoints", "numpy_check", "episodes", "diagnostics"}  # its keys
+NUMPY_STATUS = ("equal", "differ", "not run")  # read_large's numpy_check statuses
 KEPT = re.compile(  # the files of a run that its record copies: each stage's log, done.json and metrics, the baselines
     r"^(baseline_\w+\.json|machines\.txt|[\w.-]+/(done\.json|log\.jsonl|wall_s|[\w.-]+\.metrics\.json|log\w*\.txt))$")
 NO_OP = "no-op"  # a pose that does not change in mid-episode: camera up at the top or down at the bottom
@@ -106,6 +109,8 @@ BEHAVIOUR = [("turn_undo_share", "turns undoing the previous action", PCT), ("le
              ("length_median", "median", F1), ("length_p10", "p10", F1), ("length_p90", "p90", F1),
              ("stop_within_2", "stops within 2 actions", PCT), ("SR", "SR", PCT),
              ("SR_shuffled", "SR, instructions shuffled", PCT)]
+FRACTIONS = {key for key, _, f in SHARES + BEHAVIOUR if f is PCT}  # the diagnostics' values from 0 to 1
+NO_PLACEHOLDER = "; no placeholder is written into a record"  # a plot's status ends so when there is no file of it
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -121,6 +126,11 @@ def get(d, *keys):
 
 def number(d, *keys):
     return get(d, *keys) if E.is_number(get(d, *keys)) else None
+
+
+def is_count(x):
+    """An integer >= 0 (not a boolean): an iteration, a number of episodes."""
+    return isinstance(x, int) and not isinstance(x, bool) and x >= 0
 
 
 def is_episode(r):
@@ -233,16 +243,77 @@ def read_large(run, cells):
     return {"checkpoints": ckpts, "numpy_check": numpy, "episodes": episodes, "diagnostics": diagnostics}
 
 
+def check_record(large, path):
+    """A record's RECORD as read_large writes it, each field the report reads of the type and within the bounds it
+    has there (each checkpoint's config as rpa.py checks a checkpoint's, as its flags); else one line naming the file
+    and the field."""
+    import rpa
+    from support import runs
+
+    def need(ok, field, value, what):
+        if not ok:
+            raise E.DataError("%s: %s is %s, not %s" % (path, field, json.dumps(value)[:60], what))
+    need(isinstance(large, dict) and set(large) == LARGE and all(isinstance(large[k], dict) for k in LARGE),
+         "the file", large, "a record's (an object of the objects %s)" % ", ".join(sorted(LARGE)))
+    nc = large["numpy_check"]
+    need(nc.get("status") in NUMPY_STATUS, "numpy_check.status", nc.get("status"), "one of " + ", ".join(NUMPY_STATUS))
+    need(isinstance(nc.get("splits"), dict), "numpy_check.splits", nc.get("splits"), "an object")
+    for name, c in large["checkpoints"].items():
+        field = "checkpoints[%s]" % json.dumps(name)
+        need(isinstance(c, dict) and isinstance(c.get("config"), dict) and "seed" in c["config"], field, c,
+             "an object with a config (holding a seed) and an iteration")
+        need(is_count(c.get("iteration")), field + ".iteration", c.get("iteration"), "an integer >= 0")
+        runs.config_from(c, rpa.Config, "%s: %s" % (path, field))
+    for split, n in large["episodes"].items():
+        need(is_count(n), "episodes.%s" % split, n, "an integer >= 0")
+    for name, d in large["diagnostics"].items():
+        field = "diagnostics[%s]" % json.dumps(name)
+        need(d is None or isinstance(get(d, "values"), dict), field, d, "null or an object with values")
+        if d is None:  # a policy not evaluated
+            continue
+        for key, _, _ in SHARES + BEHAVIOUR:
+            v = d["values"].get(key, "missing")
+            need(v is None or E.is_number(v) and 0 <= v <= (1 if key in FRACTIONS else math.inf),
+                 "%s.values.%s" % (field, key), v, "null or a number from 0%s" % (" to 1" * (key in FRACTIONS)))
+    return large
+
+
+def wrong_type(row):
+    """What keeps a row of log.jsonl (read_log's: its iteration checked there) from being one the report reads, in
+    words (None: nothing): every value a number, but val, {split: {name: number, per_action: {action: {name:
+    number}}}}."""
+    values = [(k, v) for k, v in row.items() if k not in ("iteration", "val")]
+    val = row.get("val", {})
+    if not (isinstance(val, dict) and all(isinstance(m, dict) for m in val.values())):
+        return "val is %s, not {split: {name: number}}" % json.dumps(val)[:40]
+    for s, m in val.items():
+        values += [("val.%s.%s" % (s, k), v) for k, v in m.items() if k != "per_action"]
+        per = m.get("per_action", {})
+        if not (isinstance(per, dict) and all(isinstance(e, dict) for e in per.values())):
+            return "val.%s.per_action is %s, not {action: {name: number}}" % (s, json.dumps(per)[:40])
+        values += [("val.%s.per_action.%s.%s" % (s, a, k), v) for a, e in per.items() for k, v in e.items()]
+    return next(("%s is %s, not a number" % (k, json.dumps(v)[:40]) for k, v in values
+                 if not isinstance(v, (int, float)) or isinstance(v, bool)), None)
+
+
+def read_rows(path):
+    """The rows of a log.jsonl (read_log), each checked by wrong_type; else one line naming the file and the line
+    (counted as read_log counts them, the lines that are not blank)."""
+    rows = read_log(path)
+    for k, row in enumerate(rows):
+        problem = wrong_type(row)
+        if problem:
+            raise E.DataError("%s, line %d: %s" % (path, k + 1, problem))
+    return rows
+
+
 def read_run(run):
     """What one run directory, or a record of one (write_record), measured; its preset, features and seed from its
     checkpoints, else from its name."""
     cells = {(n, w, s): read(os.path.join(run, f % s), "metrics")  # (run, checkpoint, split): its metrics
              for n, files in FILES.items() for w, f in files.items() for s in SPLITS}
     large = read(os.path.join(run, RECORD))
-    if large is None:
-        large = read_large(run, cells)
-    elif not (isinstance(large, dict) and set(large) == LARGE and all(isinstance(large[k], dict) for k in LARGE)):
-        raise E.DataError("%s is not a record's %s (an object of %s)" % (run, RECORD, ", ".join(sorted(LARGE))))
+    large = read_large(run, cells) if large is None else check_record(large, os.path.join(run, RECORD))
     ckpts = large["checkpoints"]
     configs = [c["config"] for c in ckpts.values()]
     main = get(ckpts, "rpa/best.pt", "config") or (configs[0] if configs else {})
@@ -254,7 +325,7 @@ def read_run(run):
             rpa.make_config(p)).items() if k not in RUN_FIELDS)), "custom (no preset of rpa.py matches its config)")
     stages = {}  # wall seconds (done.json, summed over resumes) and iterations (log.jsonl) of each training stage
     for n in STAGES:
-        path, log = os.path.join(run, n, "done.json"), read_log(os.path.join(run, n, "log.jsonl"))
+        path, log = os.path.join(run, n, "done.json"), read_rows(os.path.join(run, n, "log.jsonl"))
         done = read(path)
         seconds = get(done, "seconds")
         if done is not None and not (isinstance(done, dict) and (seconds is None or E.is_number(seconds))):
@@ -262,7 +333,7 @@ def read_run(run):
         if done is not None or log:
             stages[n] = {"seconds": seconds, "iterations": log[-1]["iteration"] if log else 0, "done": done is not None}
     envmodel = None  # the environment model at its last validation on val_unseen, overall and per action
-    rows = [r for r in read_log(os.path.join(run, "envmodel", "log.jsonl"))
+    rows = [r for r in read_rows(os.path.join(run, "envmodel", "log.jsonl"))
             if isinstance(get(r, "val", "val_unseen"), dict)]
     if rows:
         v = rows[-1]["val"]["val_unseen"]
@@ -291,6 +362,7 @@ def write_record(run, dest):
     if os.path.exists(dest):
         raise E.DataError("%s exists: a record goes into a new folder" % dest)
     E.check_output(dest, [run])
+    own_folder(dest, [run])
     large = read_run(run)["large"]  # read and checked before anything is written
     tmp = None
     try:
@@ -312,10 +384,40 @@ def write_record(run, dest):
         raise
 
 
+def run_mark(folder):
+    """What makes a folder a run folder or a record, a file in it (None: nothing does): E.run_mark's (an rpa.py run
+    folder, as each stage of train.sh's is, or a record), or that of a stage folder in it (a train.sh run folder)."""
+    for stage in ("",) + STAGES:
+        mark = E.run_mark(os.path.join(folder, stage))
+        if mark:
+            return os.path.join(stage, mark)
+    return None
+
+
+def own_folder(out, reads, alone=False):
+    """Refuse, before any work, an output folder that is, or lies in, a folder this command reads or any run folder
+    or record (run_mark), compared as real paths (no link or `..` gets round it): a report writes into a folder of
+    its own, or, alone=True, into the one run folder it reads and reports alone (its own report, or a record's)."""
+    real, inputs = os.path.realpath(out), [os.path.realpath(d) for d in reads]
+    if alone and inputs == [real]:
+        return out
+    folder = real
+    while True:
+        mark = run_mark(folder)
+        if folder in inputs or mark:
+            what = "a folder this report reads" if folder in inputs else "a run folder or record (it holds %s)" % mark
+            raise E.DataError("%s %s %s: refusing to write there (a report goes into a folder of its own, or into the "
+                              "one run it reports alone)" % (out, "is" if folder == real else "lies in %s," % folder,
+                                                            what))
+        if folder == os.path.dirname(folder):
+            return out
+        folder = os.path.dirname(folder)
+
+
 def read_runs(dirs, out, outputs):
     """The report's folder, checked before any work (--out, else the one run directory, else the common name of
-    several without -s<seed>) with each file of outputs in it, and read_run of each directory, sorted by seed:
-    several must be the seeds of one."""
+    several without -s<seed>; own_folder) with each file of outputs in it, and read_run of each directory, sorted
+    by seed: several must be the seeds of one."""
     for d in dirs:
         if not os.path.isdir(d):
             raise E.DataError("%s is not a run directory" % d)
@@ -323,9 +425,9 @@ def read_runs(dirs, out, outputs):
     named = len(stems) == 1 and all(re.search(r"-s\d+$", os.path.normpath(d)) for d in dirs)
     if not out and len(dirs) > 1 and not named:
         raise E.DataError("several run directories not all named <name>-s<seed>: give --out")
-    out = out or (dirs[0] if len(dirs) == 1 else stems.pop())
+    out = own_folder(out or (dirs[0] if len(dirs) == 1 else stems.pop()), dirs, alone=len(dirs) == 1)
     for name in outputs:
-        E.check_output(os.path.join(out, name))
+        E.check_output(os.path.join(out, name), own=out)
     runs = [read_run(d) for d in dirs]
     seeds, configs = [r["seed"] for r in runs], [r["config"] for r in runs if r["config"]]
     differ = sorted({k for c in configs for k in set(c) | set(configs[0])
@@ -469,7 +571,7 @@ def series(rows, *keys):
 def plot_envmodel(runs):
     """The paper's Figure 3: l_transition and l_reward, train per iteration, val points, and the val MSE of the two
     trivial predictors (dashed: the mean next state, dotted: a copy of the current state)."""
-    logs = [rows for rows in (read_log(os.path.join(r["run_dir"], "envmodel", "log.jsonl")) for r in runs) if rows]
+    logs = [rows for rows in (read_rows(os.path.join(r["run_dir"], "envmodel", "log.jsonl")) for r in runs) if rows]
     if not logs:
         return "no envmodel/log.jsonl"
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
@@ -490,7 +592,7 @@ def plot_envmodel(runs):
 
 def plot_val_sr(runs, val_max):
     """Validation SR of every policy phase over iterations, a star at the iteration its best.pt holds."""
-    logs = [(n, r["checkpoints"][n]["best_iteration"], read_log(os.path.join(r["run_dir"], n, "log.jsonl")))
+    logs = [(n, r["checkpoints"][n]["best_iteration"], read_rows(os.path.join(r["run_dir"], n, "log.jsonl")))
             for n in POLICY_RUNS for r in runs]
     logs = [x for x in logs if any(series(x[2], "val", s, "SR")[0] for s in SPLITS)]
     if not logs:
@@ -601,16 +703,22 @@ def plot_episode(run, data_dir):
                  else "the first val_unseen episode (the RPA best checkpoint succeeds on none)"}
 
 
-def figures(runs, res, data_dir):
-    """{png name: (status, PNG bytes)} and the episode; a plot without data is a placeholder that says why."""
+def figures(runs, res, data_dir, out_dir):
+    """{png name: (status, PNG bytes or None: none to write)} and the episode. A plot without data is a placeholder
+    that says why, but in a record (out_dir holds record.json): its file, drawn from the run when it had the
+    trajectories that the record leaves out (episode.png), is never replaced by one."""
     episode_fig, episode = plot_episode(runs[0]["run_dir"], data_dir)
     figs = {"envmodel_loss.png": plot_envmodel(runs), "val_sr.png": plot_val_sr(runs, res["val_max"]),
             "episode.png": episode_fig}
     if len(runs) > 1:
         figs[STUDY] = plot_study(res)
-    out = {}
+    out, record = {}, os.path.isfile(os.path.join(out_dir, RECORD))
     for name, fig in figs.items():
         status = "not run: " + fig if isinstance(fig, str) else "ok"
+        if isinstance(fig, str) and record:
+            kept = os.path.isfile(os.path.join(out_dir, name))
+            out[name] = (status + ("; the record's own %s is kept" % name if kept else NO_PLACEHOLDER), None)
+            continue
         if isinstance(fig, str):
             fig = plt.figure(figsize=(6, 2.5))
             fig.text(0.5, 0.5, "%s\n%s" % (name, status), ha="center", va="center", wrap=True)
@@ -741,7 +849,9 @@ def render(res):
         if name == "episode.png" and ep:
             lines += ["  %s%s: %s (scan %s), NE %.2f m, %s." % (ep["why"], " (seed %s)" % res["seeds_of_runs"][0] * (
                 n > 1), ep["instr_id"], ep["scan"], ep["NE"], "success" if ep["SR"] else "failure")]
-        lines += ["", "  ![%s](%s)" % (what, name), ""]
+        if not status.endswith(NO_PLACEHOLDER):  # else there is no file to show
+            lines += ["", "  ![%s](%s)" % (what, name)]
+        lines += [""]
     if res["missing"]:
         lines += ["## Cells without a measurement", "", *("- " + m for m in res["missing"]), ""]
     return "\n".join(lines)
@@ -751,7 +861,8 @@ def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     p = E.ArgParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("runs", nargs="+", metavar="run", help="run directories of train.sh: one, or the seeds of one")
-    p.add_argument("--out", help="the report's folder (default: the run, or the runs' name without -sN)")
+    p.add_argument("--out", help="the report's folder (default: the run, or the runs' name without -sN); neither "
+                   "another run folder or record nor in one")
     p.add_argument("--wall", type=E.bounded(float, 0), help="wall seconds of the train.sh invocation")
     p.add_argument("--commit", help="the commit to name (default: git describe --always --dirty)")
     p.add_argument("--data-dir", help="R2R data for the episode plot (default: $R2R_DATA, else ./data/r2r)")
@@ -770,17 +881,19 @@ def main(argv=None):
         runs, out = read_runs(args.runs, args.out, ("results.md", "results.json", *(
             n for n in PLOTS if n != STUDY or len(args.runs) > 1)))
         res = collect(runs, args.wall, args.commit, "python -m support.report " + shlex.join(argv))
-        pngs, episode = figures(runs, res, args.data_dir)
+        pngs, episode = figures(runs, res, args.data_dir, out)
         res.update(out_dir=os.path.abspath(out), plots={k: status for k, (status, _) in pngs.items()}, episode=episode)
         md = render(res).encode()
         for name, (_, data) in pngs.items():
-            E.atomic_save(os.path.join(out, name), lambda f, data=data: f.write(data))
+            if data is not None:
+                E.atomic_save(os.path.join(out, name), lambda f, data=data: f.write(data))
         E.write_json(os.path.join(out, "results.json"), res)
         E.atomic_save(os.path.join(out, "results.md"), lambda f: f.write(md))
-    except E.DataError as err:
+        print(json.dumps({"results": os.path.join(out, "results.md"), "missing": len(res["missing"]),
+                          "numpy": res["numpy_check"]["status"], "plots": res["plots"]}))
+        sys.stdout.flush()  # here, not at exit: a reader that has gone (| head) is answered by cli_exit
+    except (E.DataError, KeyboardInterrupt, BrokenPipeError) as err:
         return E.cli_exit(err)
-    print(json.dumps({"results": os.path.join(out, "results.md"), "missing": len(res["missing"]),
-                      "numpy": res["numpy_check"]["status"], "plots": res["plots"]}))
     if res["numpy_check"]["status"] == "differ":
         print("FAIL: the NumPy inference of the RPA model does not reproduce the PyTorch metrics: %s"
               % json.dumps([one["splits"] for one in res["numpy_check"]["per_seed"]]), file=sys.stderr)

@@ -118,13 +118,31 @@ def config_overrides(args, config_cls):
 
 
 RUN_FILES = ("log.jsonl", "last.pt", "best.pt")  # what a run writes into its --out, beside .lock and temp files
-TRAIN_SH_FILES = ("done.json", "done.json.tmp", "wall_s", "started")  # what train.sh keeps in a stage's run folder
+TRAIN_SH_FILES = ("done.json", "done.json.tmp", "wall_s", "started", "inputs.json", "inputs.json.tmp")  # train.sh's
+# {Config field: the phases it means something for}; given for another phase it is a mistake (the phase would ignore it,
+# and its checkpoint would say otherwise). The budgets (iters, env_iters) are not here: scripts pass one set of them to
+# every phase of a pipeline (tests/test_device.py, support/gpu_check.py), and a phase reads only its own.
+PHASE_FIELDS = {"feedback": ("xe",), "reward": ("rl", "rpa"),
+                **{k: ("rpa",) for k in ("imagination", "J", "depth", "traj_hidden", "predictor_residual")},
+                **{k: ("envmodel", "rpa") for k in ("env_action_emb", "env_proj", "env_residual", "env_language")},
+                **{k: ("envmodel",) for k in ("env_lr", "env_dropout", "p_human", "reward_loss_weight")}}
+# The config fields that define a checkpoint's computation, which a run that loads it must share: the environment
+# model of --envmodel (with env_language also its language encoder's sizes), the model-free path of --init.
+ENVMODEL_FIELDS = ("features", "env_action_emb", "env_proj", "env_residual", "env_language")
+LANGUAGE_FIELDS = ("word_emb", "enc_hidden", "hidden")
+MODEL_FREE_FIELDS = ("features", "word_emb", "enc_hidden", "hidden", "action_emb")
 
 
 def check_train_args(args, cfg):
     """What `rpa.py train` is given, beside its config: the checkpoints a phase needs; outputs that are none of
     its inputs nor inside them (env_r2r.check_output); and an --out that is new, empty or a run folder: a folder
-    holding anything but the files of a run (RUN_FILES, .lock, temp files) and train.sh's is refused."""
+    holding anything but the files of a run (RUN_FILES, .lock, temp files) and train.sh's is refused. A config flag
+    given for a phase that ignores it (PHASE_FIELDS) is refused, and so is an --init or --envmodel checkpoint whose
+    config defines another computation than this run's (MODEL_FREE_FIELDS, ENVMODEL_FIELDS): shapes alone can agree."""
+    for k, v in config_overrides(args, type(cfg)).items():
+        if args.phase not in PHASE_FIELDS.get(k, PHASES):
+            raise E.DataError("--%s means nothing for --phase %s (it is for --phase %s): leave it out"
+                              % (k.replace("_", "-"), args.phase, " or ".join(PHASE_FIELDS[k])))
     if args.phase == "rpa" and cfg.imagination == "learned" and not args.envmodel:
         raise E.DataError("--phase rpa needs --envmodel CKPT (a trained environment model), or --imagination "
                           "untrained / zeros for the controls")
@@ -132,10 +150,15 @@ def check_train_args(args, cfg):
         raise E.DataError("--envmodel is for --phase rpa with --imagination learned or zeros")
     if args.init and args.phase not in ("rl", "rpa"):
         raise E.DataError("--init is for --phase rl or rpa")
+    if args.init:
+        check_same_config(args.init, "--init", cfg, MODEL_FREE_FIELDS, ("xe", "rl"))
+    if args.envmodel:
+        language = LANGUAGE_FIELDS if cfg.env_language else ()  # env_language must agree: this run's says if they count
+        check_same_config(args.envmodel, "--envmodel", cfg, ENVMODEL_FIELDS + language, ("envmodel",))
     data_dir = E.resolve_data_dir(cfg.data_dir or None)
     reads = [args.init, args.envmodel, *E.inputs_of(data_dir, [cfg.features])]
     for name in (".lock", *RUN_FILES):
-        E.check_output(os.path.join(args.out, name), reads)
+        E.check_output(os.path.join(args.out, name), reads, own=args.out, writes="a checkpoint")
     try:
         names = os.listdir(args.out) if os.path.isdir(args.out) else ()
     except OSError as err:
@@ -146,6 +169,18 @@ def check_train_args(args, cfg):
         shown = ", ".join(foreign[:3]) + (" and %d more" % (len(foreign) - 3) if len(foreign) > 3 else "")
         raise E.DataError("--out %s holds %s, which no run of rpa.py writes: not a run folder; choose a new or "
                           "empty --out" % (args.out, shown))
+
+
+def check_same_config(path, flag, cfg, fields, phases):
+    """The checkpoint at path (of one of phases) was made with this run's value of each of fields; else one line
+    naming each that differs."""
+    theirs = load_checkpoint(path, type(cfg), phases)["config"]
+    show = lambda v: json.dumps(v)  # noqa: E731 (true, "geometry": as a flag or a config file writes them)
+    bad = ["%s %s (here %s)" % (k, show(theirs.get(k)), show(getattr(cfg, k))) for k in fields
+           if theirs.get(k) != getattr(cfg, k)]
+    if bad:
+        raise E.DataError("%s %s was trained with %s: another computation than this run's; give this run its flags, "
+                          "or another %s" % (flag, path, ", ".join(bad), flag))
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -237,7 +272,8 @@ def export(ckpt, path):
 
 class Run:
     """A run directory while one run owns it: its lock; resuming from last.pt (model, optimizer, random states,
-    notes) when asked; log.jsonl (rows past a resumed checkpoint dropped); the progress line; and writing the
+    notes) when asked; log.jsonl (rows past a resumed checkpoint dropped; one whose rows up to it are not those of
+    iterations 1 to its iteration, each once, refused); the progress line; and writing the
     checkpoints that rpa.py builds (rpa.checkpoint). `notes` is the run's bookkeeping kept in its checkpoints
     (best SR so far, the last validation). rng: the phase's NumPy generator (the randomized teacher of
     environment model learning), or None where a phase draws none."""
@@ -257,6 +293,10 @@ class Run:
             self.start, self.notes = self.resume(last) if resume else (0, {})
             self.log_path = os.path.join(out, "log.jsonl")
             rows = read_log(self.log_path, self.start) if self.start else []
+            problem = resume and (log_problem(rows, self.start) if os.path.isfile(self.log_path) else "it is missing")
+            if problem:  # resumed, its log would have gaps or repeats: what the report counts would be wrong
+                raise E.DataError("--resume: %s does not match %s (iteration %d): %s; restore the log, or start "
+                                  "afresh in a new --out" % (self.log_path, last, self.start, problem))
             E.atomic_save(self.log_path, lambda f: f.write("".join(json.dumps(r) + "\n" for r in rows).encode()))
         except BaseException:
             self.lock.close()
@@ -495,7 +535,7 @@ def eval_command(args, config_cls, agent_from_checkpoint, evaluate):
 def export_command(path, out, config_cls, agent_from_checkpoint):
     """rpa.py export: the policy checkpoint at path, checked (its weights fit today's model, keys and shapes, and
     infer_numpy.py implements it), written as the .npz out. Returns what the command prints."""
-    E.check_output(out, [path])
+    E.check_output(out, [path], own=os.path.dirname(os.path.abspath(path)), writes="an export")  # beside its checkpoint
     ckpt = load_checkpoint(path, config_cls, POLICY_PHASES)
     agent_from_checkpoint(ckpt, path)
     if ckpt["phase"] == "rpa" and ckpt["config"].get("env_language"):
@@ -505,9 +545,11 @@ def export_command(path, out, config_cls, agent_from_checkpoint):
 
 
 def read_log(path, upto=None):
-    """The rows of a run's log.jsonl, each a dict with an integer "iteration" ([] when there is no file), those
-    past iteration `upto` left out when it is given. A torn last line (a run killed while writing it, so past
-    its last checkpoint) is dropped; any other line that is not a row is a E.DataError naming it."""
+    """The rows of a run's log.jsonl ([] when there is no file), those past iteration `upto` left out when it is
+    given. A row is a JSON object whose "iteration" is a positive integer (not a bool) and whose numbers, at any
+    depth, are finite (rpa.py logs no other: check_finite stops a run first). A torn last line (not JSON: a run killed
+    while writing it, so past its last checkpoint) is dropped; any other line that is not a row is a E.DataError
+    naming it."""
     if not os.path.isfile(path):
         return []
     E.check_size(path, E.MAX_JSON_BYTES)
@@ -518,11 +560,45 @@ def read_log(path, upto=None):
         try:
             row = json.loads(line)
         except (ValueError, RecursionError):
-            row = None
-        if not (isinstance(row, dict) and isinstance(row.get("iteration"), int)):
             if k == len(lines) - 1:
                 break
-            raise E.DataError("%s, line %d, is not a row of the log; repair or remove it" % (path, k + 1))
+            row = None
+        problem = row_problem(row)
+        if problem:
+            raise E.DataError("%s, line %d, is not a row of the log: %s; repair or remove it" % (path, k + 1, problem))
         if upto is None or row["iteration"] <= upto:
             rows.append(row)
     return rows
+
+
+def row_problem(row):
+    """What keeps a parsed line of log.jsonl from being a row, in words; None when nothing does."""
+    if not isinstance(row, dict):
+        return "not a JSON object"
+    it = row.get("iteration")
+    if type(it) is not int or it < 1:
+        return "its iteration is %s, not a positive integer" % json.dumps(it)
+    return next(("its %s is %s, not a finite number" % (name, x) for name, x in numbers(row)
+                 if not math.isfinite(x)), None)
+
+
+def numbers(x, name=""):
+    """(dotted name, value) of every float in a parsed JSON value (ints are finite, bools are no numbers here)."""
+    if isinstance(x, dict):
+        for k, v in x.items():
+            yield from numbers(v, "%s.%s" % (name, k) if name else str(k))
+    elif isinstance(x, list):
+        for i, v in enumerate(x):
+            yield from numbers(v, "%s[%d]" % (name, i))
+    elif isinstance(x, float):
+        yield name, x
+
+
+def log_problem(rows, last):
+    """What keeps the rows of a log, those up to its last.pt's iteration `last`, from being the rows of iterations
+    1 to last, once each and in order (as a run writes them), in words; None when nothing does."""
+    for i, row in enumerate(rows, 1):
+        it = row["iteration"]
+        if it != i:
+            return ("iteration %d has a second row" % it if it < i else "iteration %d has no row" % i)
+    return None if len(rows) == last else "iteration %d has no row" % (len(rows) + 1)

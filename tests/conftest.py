@@ -187,11 +187,72 @@ def one_torch_thread():
     torch.set_num_threads(saved)
 
 
-@pytest.fixture(scope="module")
-def synth(tmp_path_factory):
-    """The synthetic data, loaded as rpa.py loads it: (data_dir, world, episodes, vocab)."""
+def load_synthetic(d):
+    """The synthetic data directory d, loaded as rpa.py loads it: (data_dir, world, {split: episodes}, vocab)."""
     import rpa
     from support import runs
-    d = write_synthetic(tmp_path_factory.mktemp("r2r"))
     world, eps, vocab = runs.load_splits(rpa.make_config("smoke", data_dir=d), ["train", "val_seen", "val_unseen"])
     return d, world, eps, vocab
+
+
+@pytest.fixture(scope="module")
+def synth(tmp_path_factory):
+    """The synthetic data, loaded as rpa.py loads it: (data_dir, world, {split: episodes}, vocab)."""
+    return load_synthetic(write_synthetic(tmp_path_factory.mktemp("r2r")))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Shared by the tests of the models and the phases (test_policy, test_envmodel, test_lookahead, test_returns,
+# test_training, test_infer_numpy). torch and rpa are imported inside: a pytest run of conftest alone (the
+# probe of test_reliability.py) must not pay for torch.
+
+needs_data = pytest.mark.skipif(
+    not os.path.isfile(os.path.join(os.environ.get("R2R_DATA", ""), "connectivity", "scans.txt")),
+    reason="needs the R2R data ($R2R_DATA)")
+
+
+@pytest.fixture(scope="session")
+def smoke_real():
+    """The real data's val_seen and val_unseen on the smoke preset, (cfg, world, episodes, vocab): the smoke
+    phases train on val_seen to stay fast."""
+    import rpa
+    from support import runs
+    cfg = rpa.make_config("smoke")
+    world, eps, vocab = runs.load_splits(cfg, ["val_seen", "val_unseen"])
+    return cfg, world, eps, vocab
+
+
+def smoke(d, **kw):
+    import rpa
+    return rpa.make_config("smoke", data_dir=d, **kw)
+
+
+def recorded(env, idx):
+    """env.reset(idx), and the list that collects every observation the rollout then sees."""
+    seen = [env.reset(idx)]
+    step = env.step
+
+    def rec(a):
+        seen.append(step(a))
+        return seen[-1]
+
+    env.step = rec
+    return seen[0], seen
+
+
+def agent(vocab, cfg, rpa_=False, seed=0):
+    import torch
+    import env_r2r as E
+    import rpa
+    torch.manual_seed(seed)
+    return rpa.Agent(len(vocab), E.GEOMETRY_DIM, cfg, rpa=rpa_)
+
+
+def forward_loving(model):
+    """The agent's last layer gets +50 on forward: it takes forward wherever it is allowed to."""
+    import torch
+    import env_r2r as E
+    with torch.no_grad():
+        last = model.predictor.fc3 if model.rpa and not model.cfg.predictor_residual else model.policy.head.fc2
+        last.bias[E.FORWARD] += 50.0
+    return model

@@ -1,19 +1,18 @@
-"""Tests of infer_numpy.py: the NumPy agent against rpa.py's PyTorch agent on the same exported weights.
+"""Tests of infer_numpy.py: the NumPy agent against rpa.py's PyTorch agent on the same exported weights
+(the whole agent of Sec. 3: encoder, policy, look-ahead, action predictor; docs/numpy.md).
 
 On the smoke preset, for xe, rl, RPA (with the cpu preset's residual environment model and action predictor),
 RPA as the paper (no residuals) and RPA with imagination zeros, with random weights and with weights trained for
 a few iterations by rpa.py's own phases: per-step logits allclose (rtol = atol = 1e-5, float32) and identical greedy
 actions and trajectories, on the synthetic episodes of conftest.py and (random weights) on 200 real val_unseen
-episodes; other J and M; the CLI without torch, from a folder holding only infer_numpy.py and env_r2r.py,
-equals rpa.evaluate; then every refusal of the loader.
+episodes; other J and M; the forward mask of the NumPy rollout; the CLI without torch, from a folder holding only
+infer_numpy.py and env_r2r.py, equals rpa.evaluate; then every refusal of the loader, and of the export.
 """
 import dataclasses
 import io
 import json
 import os
-import pickle
 import shutil
-import struct
 import subprocess
 import sys
 import zipfile
@@ -22,27 +21,37 @@ import numpy as np
 import pytest
 import torch
 
-from support import bench as bench_infer
+from conftest import agent, forward_loving, recorded, smoke
 import conftest
 import env_r2r as E
 import infer_numpy as N
 import rpa
+from support import bench as bench_infer
 from support import runs
+from support import runs as R
+import pickle
+import struct
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = conftest.ROOT
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
 RESIDUAL = dict(env_residual=True, predictor_residual=True)  # the cpu preset's deviations
+
+
 # name: (phase, config overrides, seed of the random weights). The seeds give random agents that take several
 # different actions and stop some episodes early on the real episodes (test_parity_real checks that).
 VARIANTS = {"xe": ("xe", {}, 0), "rl": ("rl", {}, 0), "rpa": ("rpa", RESIDUAL, 2),
             "rpa_paper": ("rpa", dict(env_residual=False, predictor_residual=False), 2),
             "rpa_zeros": ("rpa", dict(RESIDUAL, imagination="zeros"), 2)}
+
+
 TOL = dict(rtol=1e-5, atol=1e-5)
+
+
 # python -c NO_TORCH SCRIPT ARGS...: runs SCRIPT with `import torch` failing
 NO_TORCH = ("import sys, runpy; sys.modules['torch'] = None; sys.argv = sys.argv[1:]; "
             "runpy.run_path(sys.argv[0], run_name='__main__')")
-
-
-pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def make(variant, vocab, feature_dim, path):
@@ -279,6 +288,8 @@ def _nan(a, key, value=np.nan):
 
 
 LA = "lookahead.traj_encoder.weight_hh"
+
+
 BAD = {  # case: (edit, what the one line says)
     "format": (lambda a, m: _set(m, "format", 2), "export format 2; this infer_numpy.py reads format 3"),
     "no meta": (lambda a, m: a.pop("__meta__"), "no __meta__ JSON, not an export of rpa.py"),
@@ -384,3 +395,48 @@ def test_refusals_from_the_cli(good_export, synth, tmp_path):
         lines = cli.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("error: ") and msg in lines[0], (case, cli.stderr)
         assert not out.exists(), case
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The NumPy rollout's forward mask
+
+
+def test_forward_is_never_taken_where_it_is_not_available_in_numpy(synth, tmp_path):
+    """Planted bug caught: the forward mask removed in infer_numpy.rollout (parity alone would not, when
+    rpa.py loses it too)."""
+    d, world, eps, vocab = conftest.load_synthetic(synth[0])  # by split, as conftest's synth (this file's is not)
+    cfg = smoke(d, max_steps=12)
+    for kind in ("rl", "rpa"):
+        model = forward_loving(agent(vocab, cfg, kind == "rpa"))
+        ckpt = dict(phase=kind, model=model.state_dict(), config=dataclasses.asdict(cfg), vocab=vocab,
+                    feature_dim=E.GEOMETRY_DIM, iteration=0)
+        R.export(ckpt, str(tmp_path / (kind + ".npz")))
+        params, meta = N.load_export(str(tmp_path / (kind + ".npz")))
+        env = E.R2RBatch(world, eps["val_seen"], 9, max_steps=cfg.max_steps)
+        obs, seen = recorded(env, np.arange(len(eps["val_seen"])))
+        logits, actions = N.rollout(params, meta["config"], env, obs)
+        can = np.stack([o["can_forward"] for o in seen[: len(actions)]])
+        live = ~np.stack([o["ended"] for o in seen[: len(actions)]])
+        assert (live & ~can).sum() >= 3
+        assert not ((actions == E.FORWARD) & ~can).any()
+        assert ((actions == E.FORWARD) == (live & can)).all()
+        assert (logits[..., E.FORWARD][~can] < -1e8).all()
+
+
+# ----------------------------------------------------------------------------------------------------------
+# rpa.py export: what infer_numpy.py cannot run is refused
+
+
+def test_export_refuses_a_language_environment_model(tmp_path, capsys):
+    """infer_numpy.py has no language environment model: rpa.py export says so in one line, exit 2, and writes
+    nothing. Planted bug caught: the check removed (an .npz that infer_numpy.py cannot run is written)."""
+    cfg, F = rpa.make_config("smoke", env_language=True), 16
+    vocab = ["<pad>", "<unk>", "<eos>"] + ["w%d" % i for i in range(20)]
+    agent = rpa.Agent(len(vocab), F, cfg, rpa=True)
+    ckpt, out = str(tmp_path / "rpa.pt"), tmp_path / "rpa.npz"
+    R.save_checkpoint(ckpt, phase="rpa", model=agent.state_dict(), config=dataclasses.asdict(cfg), iteration=0,
+                      vocab=vocab, feature_dim=F, notes={})
+    assert rpa.main(["export", ckpt, str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "env_language" in err[0] and err[0].startswith("error:")
+    assert not out.exists() and not list(tmp_path.glob("*.tmp*"))

@@ -1,14 +1,17 @@
-"""report.py on synthetic run directories, then the whole pipeline: `PRESET=smoke bash train.sh`.
+"""train.sh end to end and the report over it (Sec. 4: the experiments' chain XE -> RL -> RPA, its controls,
+Tables 1-2): support/report.py on synthetic run directories laid out as train.sh lays them out, then the whole
+pipeline, `PRESET=smoke bash train.sh` on the real data.
 
-SLOW: the test_train_sh_* tests run train.sh end to end into a temporary RUNS folder (a few minutes on
-two cores, most of it the geometric features of the scans, computed into the session's temporary
-cache), check that every cell of the report comes from a measurement file, then rerun train.sh and
-check that it skips every stage. They need the R2R data ($R2R_DATA). Leave them out with
-`-k "not train_sh"`; run only them with `-k train_sh`.
+SLOW: the test_train_sh_* tests share one train.sh run into a temporary RUNS folder (two minutes or so on two
+cores, most of it the geometric features of the scans, computed into the session's temporary cache), whose rl
+stage is killed once and resumed; they check that every cell of the report comes from a measurement file, that
+the resumed stage ends as an uninterrupted one, that a rerun skips every stage, and that ABLATION=1 adds Table 2.
+They need the R2R data ($R2R_DATA). Leave them out with `-k "not train_sh"`; run only them with `-k train_sh`.
 """
 import json
 import os
 import shutil
+import stat
 import subprocess
 import sys
 import time
@@ -17,11 +20,16 @@ import pytest
 import torch
 
 import conftest
-from support import report
 import rpa
+from support import report
+from support import runs as R
 
 ROOT = conftest.ROOT
+
+
 PNG = b"\x89PNG\r\n\x1a\n"
+
+
 STAGES = ("xe_teacher", "xe_sample", "rl", "rl_cont", "envmodel", "rpa", "rpa_zeros", "rpa_untrained")
 
 
@@ -315,26 +323,69 @@ def test_help():
 
 
 # ----------------------------------------------------------------------------------------------------------
-# The whole pipeline (slow)
+# The whole pipeline (slow): one `PRESET=smoke bash train.sh` on the real data, shared by every test below. Its rl
+# stage is SIGKILLed once, after its checkpoint of iteration 2 of 4, which stops train.sh; the same command again
+# resumes that stage and finishes. The tests read the finished run folder; the last one adds ABLATION=1's stages
+# to it (an ablation on a finished seed, as train.sh allows), so it runs after the others.
+
+WRAPPER = '''#!{python}
+"""PYTHON for train.sh: runs everything with {python}; logs each `rpa.py train`; SIGKILLs the stage
+{kill!r} once, right after its checkpoint of iteration 2 is written."""
+import os, signal, sys
+args = sys.argv[1:]
+if args[:2] == ["rpa.py", "train"]:
+    with open({log!r}, "a") as f:
+        f.write(" ".join(args) + "\\n")
+    out = args[args.index("--out") + 1]
+    if os.path.basename(out) == {kill!r} and not os.path.exists({mark!r}):
+        open({mark!r}, "w").close()
+        sys.path.insert(0, os.getcwd())
+        sys.argv = args
+        import rpa
+        from support import runs
+        save = runs.save_checkpoint
+        def save_then_die(path, **ckpt):
+            save(path, **ckpt)
+            if path.endswith("last.pt") and ckpt["iteration"] >= 2:
+                os.kill(os.getpid(), signal.SIGKILL)
+        runs.save_checkpoint = save_then_die
+        sys.exit(rpa.main(args[1:]))
+os.execv({python!r}, [{python!r}] + args)
+'''
 
 
-def train_sh(runs, data):
-    env = dict(os.environ, RUNS=runs, PRESET="smoke", R2R_DATA=data, PYTHON=sys.executable)
-    env.pop("ABLATION", None)
+def train_sh(runs, data, python=sys.executable, check=True, **settings):
+    env = dict(os.environ, RUNS=runs, PRESET="smoke", R2R_DATA=data, PYTHON=python, **settings)
+    if "ABLATION" not in settings:
+        env.pop("ABLATION", None)
+    env.pop("SEED", None)
+    env.pop("SEEDS", None)
     t0 = time.time()
     out = subprocess.run(["bash", os.path.join(ROOT, "train.sh")], cwd=ROOT, env=env, capture_output=True, text=True,
                          timeout=1800)
-    assert out.returncode == 0, out.stderr[-3000:]
+    assert not check or out.returncode == 0, out.stderr[-3000:]
     return out, time.time() - t0
 
 
 @pytest.fixture(scope="module")
 def pipeline(real_dir, tmp_path_factory):
+    """PRESET=smoke bash train.sh on the real data, its rl stage killed by SIGKILL after iteration 2 of 4 (the
+    first run), then the same command again, which must resume that stage and finish (out, the second)."""
     if subprocess.run([sys.executable, "-c", "import numpy, scipy, torch, pytest, hypothesis, matplotlib"]).returncode:
         pytest.skip("this Python lacks a package train.sh needs; it would set up a .venv")
-    runs = str(tmp_path_factory.mktemp("runs"))
-    out, seconds = train_sh(runs, real_dir)
-    return {"runs": runs, "run": os.path.join(runs, "smoke-geometry-s0"), "data": real_dir, "out": out, "seconds": seconds}
+    tmp = tmp_path_factory.mktemp("train_sh")
+    runs, log, mark = str(tmp / "runs"), str(tmp / "train_calls.txt"), str(tmp / "killed")
+    wrapper = tmp / "python"
+    wrapper.write_text(WRAPPER.format(python=sys.executable, kill="rl", log=log, mark=mark))
+    wrapper.chmod(wrapper.stat().st_mode | stat.S_IEXEC)
+    first, first_seconds = train_sh(runs, real_dir, python=str(wrapper), check=False)
+    rl = os.path.join(runs, "smoke-geometry-s0", "rl")
+    state = {"rc": first.returncode, "iteration": R.load_checkpoint(os.path.join(rl, "last.pt"), rpa.Config)["iteration"]
+             if os.path.exists(os.path.join(rl, "last.pt")) else None, "done": os.path.exists(os.path.join(rl, "done.json"))}
+    out, seconds = train_sh(runs, real_dir, python=str(wrapper))
+    return {"runs": runs, "run": os.path.join(runs, "smoke-geometry-s0"), "data": real_dir, "out": out,
+            "seconds": first_seconds + seconds, "first": first, "first_state": state, "wrapper": str(wrapper),
+            "log": log, "calls": open(log).read().splitlines()}
 
 
 def test_train_sh_report_has_every_cell_measured(pipeline):
@@ -395,3 +446,70 @@ def test_train_sh_rerun_skips_every_stage(pipeline):
     assert metrics_files == {p: os.path.getmtime(os.path.join(run, "eval", p)) for p in metrics_files}
     assert seconds < min(120, pipeline["seconds"]), seconds
     assert read(os.path.join(run, "results.json"))["missing"] == []
+
+
+@pytest.mark.slow
+def test_train_sh_resumes_a_killed_stage(pipeline, tmp_path):
+    """Planted bug caught: train.sh not passing --resume to a stage whose last.pt exists (the rerun then
+    stops with 'exists; pass --resume'), or marking a killed stage done."""
+    k = pipeline
+    assert k["first"].returncode != 0 and k["first_state"] == {"rc": k["first"].returncode, "iteration": 2,
+                                                               "done": False}, k["first"].stderr[-2000:]
+    assert k["out"].returncode == 0, k["out"].stderr[-3000:]
+    err = k["out"].stderr
+    assert "xe_sample: done, skipped" in err and "rl: training" in err
+    rl_calls = [c for c in k["calls"] if c.split("--out ")[1].split()[0].endswith("/rl")]
+    assert len(rl_calls) == 2 and "--resume" not in rl_calls[0].split() and "--resume" in rl_calls[1].split()
+    rl = os.path.join(k["run"], "rl")
+    rows = [json.loads(x) for x in open(os.path.join(rl, "log.jsonl"))]
+    assert [r["iteration"] for r in rows] == [1, 2, 3, 4]
+    # the resumed stage ends as the same stage run without a kill
+    args = rl_calls[0].split()[1:]
+    args[args.index("--out") + 1] = str(tmp_path / "rl_whole")
+    threads = os.environ.get("OMP_NUM_THREADS", "1")  # train.sh's one seed trains in lanes, one thread each
+    p = subprocess.run([sys.executable, "rpa.py"] + args, cwd=ROOT,
+                       env=dict(os.environ, R2R_DATA=k["data"], OMP_NUM_THREADS=threads),
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    a = R.load_checkpoint(os.path.join(rl, "last.pt"), rpa.Config)
+    b = R.load_checkpoint(str(tmp_path / "rl_whole" / "last.pt"), rpa.Config)
+    assert a["iteration"] == b["iteration"] == 4 and a["model"].keys() == b["model"].keys()
+    for key in a["model"]:
+        assert torch.equal(a["model"][key], b["model"][key]), (key, float((a["model"][key] - b["model"][key]).abs().max()))
+    assert open(os.path.join(rl, "log.jsonl")).read() == open(tmp_path / "rl_whole" / "log.jsonl").read()
+    assert json.load(open(os.path.join(rl, "done.json")))["final"] == json.loads(p.stdout.splitlines()[-1])
+
+
+@pytest.fixture(scope="module")
+def ablation(pipeline):
+    """ABLATION=1 PRESET=smoke bash train.sh on the pipeline's finished seed: Table 2's stages added to its run
+    folder (the report then has Table 2, which the pipeline's tests above must not see: this runs last)."""
+    out, _ = train_sh(pipeline["runs"], pipeline["data"], python=pipeline["wrapper"], check=False, ABLATION="1")
+    return {"out": out, "run": pipeline["run"], "calls": open(pipeline["log"]).read().splitlines()}
+
+
+@pytest.mark.slow
+def test_train_sh_ablation_on_the_smoke_preset_adds_table_2(ablation):
+    """ABLATION=1: the three other rewards from the same XE model, each evaluated; RPA with the paper's predictor is
+    skipped with one line, the smoke preset's RPA having it already (a copy of rpa, not a row of its own); the
+    report's Table 2 has every cell from a measurement file."""
+    k = ablation
+    assert k["out"].returncode == 0, k["out"].stderr[-3000:]
+    run = k["run"]
+    assert not os.path.exists(os.path.join(run, "rpa_plain")) and "ABLATION=predictor: skipped" in k["out"].stderr
+    for name in ("rl_global", "rl_success", "rl_discounted"):
+        assert os.path.exists(os.path.join(run, name, "done.json")), name
+        for which in ("best", "last"):
+            for split in ("val_seen", "val_unseen"):
+                assert os.path.exists(os.path.join(run, "eval", "%s_%s_%s.metrics.json" % (name, which, split)))
+    calls = {c.split("--out ")[1].split()[0].rsplit("/", 1)[1]: c for c in k["calls"]}
+    for r in ("global", "success", "discounted"):
+        assert "--reward %s " % r in calls["rl_" + r] and "xe_sample/last.pt" in calls["rl_" + r]
+    res = json.load(open(os.path.join(run, "results.json")))
+    assert res["missing"] == [], res["missing"]
+    assert [r["row"] for r in res["table2"]] == ["Global Distance", "Success", "Discounted", "Discounted & Success"]
+    for row in res["table2"]:
+        for variant, splits in row["ours"].items():
+            for split, cell in splits.items():
+                assert cell["metrics"] == json.load(open(os.path.join(run, cell["source"]))), (row["row"], variant, split)
+    assert "Table 2" in open(os.path.join(run, "results.md")).read()

@@ -1,5 +1,6 @@
 """README.md as a reader uses it: every command it shows runs as written, every link leads to a file and heading
-that exist, its results table is the report's over the records, and it stays short (issue 37, item 6).
+that exist, its results table is the report's over the records, and it stays short; and the top level is the design
+card (three Python files, one support folder, no import cycle).
 
 The commands are the lines of its ```sh blocks and its inline code that starts with `python ` or ends in
 `bash train.sh [test]`. A `python X.py ...` or `python -m support.x ...` must name a file or module that exists
@@ -202,3 +203,51 @@ def test_the_results_table_is_the_reports_over_the_records():
         want.append("%s (%s)" % tuple(report.fmt(paper[s]["SR"], "SR") for s in ("val_unseen", "val_seen"))
                     if paper else "–")
         assert cells == want, label
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The top level is the card: three Python files, one support folder, no import cycle, the NumPy path without torch
+
+CARD = ["env_r2r.py", "infer_numpy.py", "rpa.py"]
+
+
+def project_imports():
+    """{module: the project's modules it imports, at its top or inside a function}, read from the source (ast)."""
+    import ast
+    files = {f[:-3]: os.path.join(ROOT, f) for f in CARD}
+    files.update({"support." + f[:-3]: os.path.join(ROOT, "support", f)
+                  for f in os.listdir(os.path.join(ROOT, "support")) if f.endswith(".py") and f != "__init__.py"})
+    graph = {}
+    for name, path in files.items():
+        with open(path) as f:
+            tree = ast.parse(f.read())
+        found = set()
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                found |= {a.name for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                found |= {node.module} | {"%s.%s" % (node.module, a.name) for a in node.names}
+        graph[name] = {m for m in found if m in files} | {m for m in found if m.split(".")[0] == "torch"}
+    return graph
+
+
+def test_the_top_level_is_the_card_and_no_module_imports_one_that_imports_it():
+    """`ls *.py` gives the card's three files; everything else is in support/, each file opening with a one-line
+    docstring; the project's import graph has no cycle; env_r2r.py and infer_numpy.py reach no torch and nothing of
+    support/ or rpa.py. Planted bugs caught: a bench.py at the top; support/runs.py importing rpa (a cycle);
+    infer_numpy.py importing support.runs (torch on the NumPy path)."""
+    assert sorted(f for f in os.listdir(ROOT) if f.endswith(".py")) == CARD
+    for f in sorted(os.listdir(os.path.join(ROOT, "support"))):
+        if f.endswith(".py"):
+            with open(os.path.join(ROOT, "support", f)) as fh:
+                first = fh.readline()
+            assert first.startswith('"""') and len(first.strip()) > 10, "support/%s opens without its line" % f
+    graph = project_imports()
+    modules = [m for m in graph if not m.startswith("torch")]
+
+    def reach(m, seen=()):
+        return set().union(*({n} | (reach(n, seen + (m,)) if n in graph and n not in seen else set())
+                             for n in graph.get(m, ())))
+    assert [m for m in modules if m in reach(m)] == [], "an import cycle"
+    for light in ("env_r2r", "infer_numpy"):
+        assert not {m for m in reach(light) if m.startswith(("torch", "support", "rpa"))}, light

@@ -1,11 +1,13 @@
-"""Reliability: bit-identical reruns, resume after SIGKILL, nothing a user has overwritten or mixed up, and
-every mistake one line and exit 2 (docs/reliability.md lists what each test covers).
+"""Reliability: bit-identical reruns, resume after SIGKILL, nothing a user has overwritten or mixed up, every
+mistake one line and exit 2, no output inside what a command reads, and no silent skip of the real-data tests
+(docs/reliability.md lists what each test covers).
 
 The runs train on the synthetic data directory of conftest.py, so that every phase takes seconds. A check
 that is about a process (a lock, a signal, a closed pipe, what reaches stderr) runs a real one; the others
 call the CLI's main() in this process, which answers the same way without paying for torch's import.
 """
 import base64
+import hashlib
 import io
 import json
 import os
@@ -25,11 +27,11 @@ from hypothesis import strategies as st
 import conftest
 import env_r2r as E
 import infer_numpy as N
-from support import bench, r2r_tools
 import rpa
+from support import bench, r2r_tools
 from support import runs as R
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = conftest.ROOT
 
 
 def cli(*args, check=None, script="rpa.py", **kw):
@@ -152,14 +154,14 @@ def test_resume_after_sigkill_ends_as_an_uninterrupted_run(synth_dir, tmp_path):
 # Checkpoints: corrupt, untrusted, of another phase
 
 
-def test_a_truncated_checkpoint_is_refused_with_one_line(synth_dir, tmp_path):
+def test_a_truncated_checkpoint_is_refused_with_one_line(synth_dir, tmp_path, capsys):
     run_phase(smoke(synth_dir), "xe", str(tmp_path / "xe"))
     good = tmp_path / "xe" / "last.pt"
     bad = tmp_path / "bad.pt"
     bad.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
     with pytest.raises(E.DataError, match="bad.pt"):
         R.load_checkpoint(str(bad), rpa.Config)
-    assert_one_line_error(cli("eval", str(bad), "--data-dir", synth_dir))
+    main_error(rpa.main, ["eval", bad, "--data-dir", synth_dir], capsys)
 
 
 def test_a_failed_write_keeps_the_previous_checkpoint(tmp_path):
@@ -191,28 +193,25 @@ def test_a_checkpoint_carrying_a_pickled_object_is_refused_not_executed(tmp_path
     assert not mark.exists()
 
 
-def test_checkpoints_of_another_phase_vocabulary_or_feature_dimension_are_refused(synth_dir, tmp_path):
+def test_checkpoints_of_another_phase_vocabulary_or_feature_dimension_are_refused(synth_dir, tmp_path, capsys):
     cfg = smoke(synth_dir)
     run_phase(cfg, "xe", str(tmp_path / "xe"))
     xe = str(tmp_path / "xe" / "last.pt")
     base = ["train", "--preset", "smoke", "--data-dir", synth_dir, "--quiet"]
-    p = cli(*base, "--phase", "rpa", "--init", xe, "--envmodel", xe, "--out", str(tmp_path / "r1"))
-    assert_one_line_error(p)
-    assert "expected envmodel" in p.stderr and not (tmp_path / "r1").exists()
-    p = cli(*base, "--phase", "rpa", "--init", xe, "--out", str(tmp_path / "r2"))
-    assert_one_line_error(p)
-    assert "--envmodel" in p.stderr
+    err = main_error(rpa.main, [*base, "--phase", "rpa", "--init", xe, "--envmodel", xe, "--out", tmp_path / "r1"],
+                     capsys)
+    assert "expected envmodel" in err and not (tmp_path / "r1").exists()
+    err = main_error(rpa.main, [*base, "--phase", "rpa", "--init", xe, "--out", tmp_path / "r2"], capsys)
+    assert "--envmodel" in err
     ckpt = R.load_checkpoint(xe, rpa.Config)
     other = str(tmp_path / "other_vocab.pt")
     R.save_checkpoint(other, **{**ckpt, "vocab": ckpt["vocab"] + ["zebra"]})
-    p = cli(*base, "--phase", "rl", "--init", other, "--out", str(tmp_path / "r3"))
-    assert_one_line_error(p)
-    assert "vocabulary" in p.stderr and not (tmp_path / "r3").exists()
-    p = cli("eval", xe, "--data-dir", synth_dir, "--features", "resnet:" + str(tmp_path / "missing.tsv"))
-    assert_one_line_error(p)
-    assert "ResNet" in p.stderr
-    p = cli("export", str(tmp_path / "xe" / "log.jsonl"), str(tmp_path / "x.npz"))
-    assert_one_line_error(p)
+    err = main_error(rpa.main, [*base, "--phase", "rl", "--init", other, "--out", tmp_path / "r3"], capsys)
+    assert "vocabulary" in err and not (tmp_path / "r3").exists()
+    missing = "resnet:" + str(tmp_path / "missing.tsv")
+    err = main_error(rpa.main, ["eval", xe, "--data-dir", synth_dir, "--features", missing], capsys)
+    assert "ResNet" in err
+    main_error(rpa.main, ["export", tmp_path / "xe" / "log.jsonl", tmp_path / "x.npz"], capsys)
     assert not (tmp_path / "x.npz").exists()
 
 
@@ -237,14 +236,12 @@ def test_bad_config_values_get_one_line_and_exit_2(flags, says, synth_dir, tmp_p
     assert not out.exists()
 
 
-def test_an_empty_split_is_refused(synth_dir, tmp_path):
+def test_an_empty_split_is_refused(synth_dir, tmp_path, capsys):
     with open(os.path.join(synth_dir, "R2R_val_unseen.json"), "w") as f:
         json.dump([], f)
-    p = subprocess.run(conftest.command("support.r2r_tools", "--data-dir", synth_dir, "eval", "--agent", "stop",
-                                        "--split", "val_unseen"), capture_output=True, text=True, cwd=ROOT)
-    assert_one_line_error(p)
+    main_error(r2r_tools.main, ["--data-dir", synth_dir, "eval", "--agent", "stop", "--split", "val_unseen"], capsys)
     out = tmp_path / "run"
-    assert_one_line_error(cli("train", "--phase", "xe", "--preset", "smoke", "--data-dir", synth_dir, "--out", str(out)))
+    main_error(rpa.main, ["train", "--phase", "xe", "--preset", "smoke", "--data-dir", synth_dir, "--out", out], capsys)
     assert not out.exists()
 
 
@@ -354,14 +351,13 @@ def test_an_output_that_is_one_of_the_inputs_is_refused(runs, tmp_path, capsys):
     assert files_of(runs["data"]) == data
 
 
-def test_resume_without_last_pt_is_refused_and_keeps_the_log(runs, tmp_path):
+def test_resume_without_last_pt_is_refused_and_keeps_the_log(runs, tmp_path, capsys):
     out = tmp_path / "run"
     out.mkdir()
     (out / "log.jsonl").write_text('{"iteration": 1, "xe": 2.0}\n')
     before = files_of(out)
-    p = cli("train", "--phase", "xe", "--out", out, "--resume", *runs["flags"])
-    assert_one_line_error(p)
-    assert "no %s" % (out / "last.pt") in p.stderr
+    err = main_error(rpa.main, ["train", "--phase", "xe", "--out", out, "--resume", *runs["flags"]], capsys)
+    assert "no %s" % (out / "last.pt") in err
     assert files_of(out) == before
 
 
@@ -437,13 +433,12 @@ def test_a_second_training_into_a_busy_folder_is_refused_and_ctrl_c_leaves_it_re
     assert rows == list(range(1, len(rows) + 1)) and len(rows) > last + 10
 
 
-def test_resuming_with_another_phase_is_refused(runs, tmp_path):
+def test_resuming_with_another_phase_is_refused(runs, tmp_path, capsys):
     out = str(tmp_path / "xe")
     shutil.copytree(runs["xe"], out)
     before = files_of(out)
-    p = cli("train", "--phase", "rl", "--out", out, "--resume", *runs["flags"])
-    assert_one_line_error(p)
-    assert "--phase xe run" in p.stderr
+    err = main_error(rpa.main, ["train", "--phase", "rl", "--out", out, "--resume", *runs["flags"]], capsys)
+    assert "--phase xe run" in err
     assert files_of(out) == before
 
 
@@ -772,3 +767,291 @@ def test_more_bad_input_gets_one_line_and_exit_2(args, script, says, synth_dir, 
     assert_one_line_error(p)
     assert says.replace("BINARY", str(tmp_path / "BINARY")) in p.stderr, p.stderr
     assert not (tmp_path / "OUT").exists()
+
+
+
+# ----------------------------------------------------------------------------------------------------------
+# No output of any CLI may be, or lie inside, anything the command reads (its checkpoint or export, the data
+# folder, the feature cache, a ResNet file), compared as resolved real paths; and `rpa.py train --out` starts
+# afresh only in a folder that holds no work of a run (no best.pt, no rows in log.jsonl) and nothing else but
+# train.sh's and temporary files. Every case runs the real CLI in a subprocess and compares the hashes of every
+# file before and after: a refusal is one line "error: ...", exit 2, and no file changed.
+
+SMOKE = ["--preset", "smoke", "--batch-size", "4", "--iters", "4", "--ckpt-every", "2", "--val-every", "2", "--quiet"]
+
+
+def run_cli(script, *args):
+    return subprocess.run(conftest.command(script, *args), capture_output=True, text=True, cwd=ROOT, timeout=300)
+
+
+def refused(p, says):
+    """One error line (after any progress lines), naming the cause; exit 2; no traceback."""
+    errors = [x for x in p.stderr.splitlines() if x.startswith("error: ")]
+    assert p.returncode == 2 and len(errors) == 1 and p.stderr.strip().splitlines()[-1] == errors[0], \
+        (p.returncode, p.stderr[-2000:])
+    assert "Traceback" not in p.stderr and says in errors[0], errors[0]
+
+
+def hashes(*folders):
+    """{path: sha256} of every file under the folders (but a run folder's .lock, which names the process that
+    last owned it), symlinks not followed; a symlink counts by its target's name."""
+    out = {}
+    for folder in folders:
+        for root, _, names in os.walk(folder):
+            for n in names:
+                path = os.path.join(root, n)
+                if n == ".lock":
+                    continue
+                if os.path.islink(path):
+                    out[path] = "link:" + os.readlink(path)
+                else:
+                    with open(path, "rb") as f:
+                        out[path] = hashlib.sha256(f.read()).hexdigest()
+    return out
+
+
+@pytest.fixture(scope="module")
+def made(tmp_path_factory):
+    """A synthetic data folder, a finished smoke xe run (trained by rpa.main) and its export; the geometry
+    feature cache ($R2R_CACHE, set by conftest for the session) now holds the features of both scans."""
+    root = tmp_path_factory.mktemp("outputs")
+    data = conftest.write_synthetic(root / "r2r")
+    xe = str(root / "xe")
+    assert rpa.main(["train", "--phase", "xe", "--out", xe, "--data-dir", data, *SMOKE]) == 0
+    assert rpa.main(["export", os.path.join(xe, "last.pt"), str(root / "xe.npz")]) == 0
+    cache = os.environ["R2R_CACHE"]
+    cached = sorted(os.path.join(r, n) for r, _, ns in os.walk(cache) for n in ns if n.endswith(".npy"))
+    assert cached, "no feature cache was written under %s" % cache
+    return {"data": data, "xe": xe, "ckpt": os.path.join(xe, "last.pt"), "npz": str(root / "xe.npz"),
+            "cache": cache, "cached": cached[0]}
+
+
+def assert_refused_untouched(p, says, *folders, before):
+    refused(p, says)
+    assert hashes(*folders) == before
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Outputs into the data folder, the feature cache, onto a ResNet file, through a symlink
+
+
+DATA_CASES = {  # name: (script, args given the data folder D, the checkpoint C and the export M)
+    "rpa eval --out D/R2R_val_unseen.json": (
+        "rpa.py", lambda D, C, M: ["eval", C, "--data-dir", D, "--split", "val_unseen", "--out",
+                                   os.path.join(D, "R2R_val_unseen.json")]),
+    "infer_numpy --out D/connectivity/<scan>_connectivity.json": (
+        "infer_numpy.py", lambda D, C, M: [M, "--data-dir", D, "--split", "val_unseen", "--out",
+                                           os.path.join(D, "connectivity", "synthA_connectivity.json")]),
+    "env_r2r eval --agent stop --out D/connectivity/scans.txt": (
+        "support.r2r_tools", lambda D, C, M: ["--data-dir", D, "eval", "--agent", "stop", "--out",
+                                       os.path.join(D, "connectivity", "scans.txt")]),
+    "rpa eval --out-dir D/connectivity (new files inside the data folder)": (
+        "rpa.py", lambda D, C, M: ["eval", C, "--data-dir", D, "--out-dir", os.path.join(D, "connectivity")]),
+    "rpa train --out D/runs/xe (a new run folder inside the data folder)": (
+        "rpa.py", lambda D, C, M: ["train", "--phase", "xe", "--data-dir", D, *SMOKE, "--out",
+                                   os.path.join(D, "runs", "xe")]),
+}
+
+
+@pytest.mark.parametrize("case", list(DATA_CASES))
+def test_an_output_in_the_data_folder_is_refused(case, made):
+    """Planted bugs caught: check_output without its "lies in" rule (every case; the overwrites went through
+    with exit 0); rpa.py eval's outputs checked against the checkpoints only (the rpa cases); env_r2r.py eval
+    checked against the task files only (scans.txt); infer_numpy.py against its export only (the graph)."""
+    script, args = DATA_CASES[case]
+    before = hashes(made["data"])
+    p = run_cli(script, *args(made["data"], made["ckpt"], made["npz"]))
+    assert_refused_untouched(p, "which this command reads", made["data"], before=before)
+    assert not os.path.exists(os.path.join(made["data"], "runs"))
+
+
+def test_an_output_in_the_feature_cache_is_refused(made, tmp_path):
+    """The default cache ($R2R_CACHE) and an explicit --cache-dir. Planted bug caught: env_r2r.inputs_of without
+    the cache folder (each command overwrote the cached features, exit 0)."""
+    before = hashes(made["cache"], made["data"])
+    D, cached = made["data"], made["cached"]
+    for script, args in (("rpa.py", ["eval", made["ckpt"], "--data-dir", D, "--out", cached]),
+                         ("infer_numpy.py", [made["npz"], "--data-dir", D, "--out", cached]),
+                         ("support.r2r_tools", ["--data-dir", D, "--cache-dir", made["cache"], "eval", "--agent", "stop",
+                                         "--out", cached]),
+                         ("rpa.py", ["train", "--phase", "xe", "--data-dir", D, *SMOKE, "--out",
+                                     os.path.join(made["cache"], "run")])):
+        assert_refused_untouched(run_cli(script, *args), "which this command reads", made["cache"], made["data"],
+                                 before=before)
+    assert not os.path.exists(os.path.join(made["cache"], "run"))
+
+
+def test_an_output_onto_the_resnet_file_is_refused(made, tmp_path):
+    """`--features resnet:PATH --out PATH`. Planted bug caught: env_r2r.inputs_of without the ResNet file."""
+    tsv = tmp_path / "resnet.tsv"
+    tsv.write_text("synthA\ta0\t640\t480\t60\tAAAA\n")
+    before = hashes(str(tmp_path))
+    p = run_cli("rpa.py", "eval", made["ckpt"], "--data-dir", made["data"], "--features", "resnet:%s" % tsv,
+            "--out", tsv)
+    assert_refused_untouched(p, "is an input", str(tmp_path), before=before)
+
+
+def test_a_symlink_or_dotdot_into_the_data_folder_is_refused(made, tmp_path):
+    """An output through a linked folder, a linked file, or `..`; a data folder given through a link. Planted
+    bug caught: check_output comparing os.path.abspath, not os.path.realpath (the linked cases went through
+    and replaced the task file, exit 0)."""
+    D = made["data"]
+    os.symlink(D, str(tmp_path / "data_link"))
+    os.symlink(os.path.join(D, "R2R_val_seen.json"), str(tmp_path / "results.json"))
+    os.makedirs(str(tmp_path / "a"))
+    before = hashes(D, str(tmp_path))
+    link = str(tmp_path / "data_link")
+    for script, args in (
+            ("rpa.py", ["eval", made["ckpt"], "--data-dir", D, "--split", "val_seen", "--out",
+                        os.path.join(link, "R2R_val_seen.json")]),
+            ("support.r2r_tools", ["--data-dir", D, "eval", "--agent", "stop", "--split", "val_seen", "--out",
+                            tmp_path / "results.json"]),
+            ("infer_numpy.py", [made["npz"], "--data-dir", link, "--out",
+                                os.path.join(D, "connectivity", "synthB_connectivity.json")]),
+            ("support.r2r_tools", ["--data-dir", D, "eval", "--agent", "stop", "--out",
+                            os.path.join(str(tmp_path / "a"), "..", "data_link", "connectivity", "scans.txt")])):
+        p = run_cli(script, *args)
+        assert_refused_untouched(p, "this command", D, str(tmp_path), before=before)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# rpa.py train --out: a new, empty or run folder, and no other run's work replaced
+
+
+def train(made, out, *extra):
+    return run_cli("rpa.py", "train", "--phase", "xe", "--data-dir", made["data"], *SMOKE, "--out", out, *extra)
+
+
+def rows(n, first=1):
+    return "".join(json.dumps({"iteration": k, "xe": 1.0}) + "\n" for k in range(first, first + n))
+
+
+HELD = "of another run and no last.pt to resume"
+
+
+TRAIN_CASES = {  # name: (what the folder holds, extra flags, the refusal's words)
+    "best.pt and log.jsonl of a finished run, its last.pt gone": (
+        lambda made, out: [shutil.copy(os.path.join(made["xe"], n), out) for n in ("best.pt", "log.jsonl")],
+        [], "holds log.jsonl and best.pt " + HELD),
+    "best.pt alone": (lambda made, out: shutil.copy(os.path.join(made["xe"], "best.pt"), out), [],
+                      "holds best.pt " + HELD),
+    "a user's own file": (lambda made, out: open(os.path.join(out, "notes.txt"), "w").write("mine\n"), [],
+                          "holds notes.txt, which no run of rpa.py writes"),
+    "a user's own log.jsonl": (lambda made, out: open(os.path.join(out, "log.jsonl"), "w").write(
+        '{"epoch": 1, "loss": 0.5}\n{"epoch": 2, "loss": 0.4}\n'), [], "holds log.jsonl " + HELD),
+    "a killed run's rows, no last.pt": (
+        lambda made, out: open(os.path.join(out, "log.jsonl"), "w").write(rows(3)), [], "holds log.jsonl " + HELD),
+}
+
+
+@pytest.mark.parametrize("case", list(TRAIN_CASES))
+def test_train_into_a_folder_that_is_not_its_own_is_refused(case, made, tmp_path):
+    """Planted bugs caught: the check of foreign files removed (a user's own file); Run.check_restart
+    removed (every log.jsonl / best.pt case: replaced, exit 0)."""
+    plant, extra, says = TRAIN_CASES[case]
+    out = str(tmp_path / "run")
+    os.makedirs(out)
+    plant(made, out)
+    before = hashes(out)
+    assert_refused_untouched(train(made, out, *extra), says, out, before=before)
+    assert not os.path.exists(os.path.join(out, "last.pt"))
+
+
+def test_a_run_killed_before_its_first_checkpoint_is_refused_then_starts_afresh_once_cleared(made, tmp_path):
+    """A run killed before its first checkpoint leaves .lock, log.jsonl with rows, a best.pt of an early
+    validation, perhaps a temp file. The same command again, without --resume (there is no last.pt), is
+    refused and leaves them untouched; once log.jsonl and best.pt are removed (what train.sh does with its own
+    stage folder) it trains afresh, beside train.sh's done.json.tmp, and ends as an uninterrupted run.
+    Planted bugs caught: check_restart removed (the rerun replaced the killed run's files); train.sh's files
+    not allowed in --out (done.json.tmp: refused)."""
+    flags = ["--iters", "40", "--ckpt-every", "40", "--val-every", "3"]
+    out = str(tmp_path / "run")
+    cmd = [sys.executable, os.path.join(ROOT, "rpa.py"), "train", "--phase", "xe", "--data-dir", made["data"],
+           *SMOKE, *flags, "--out", out]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    log, end = os.path.join(out, "log.jsonl"), time.time() + 1800  # a safety net, not a speed asked for
+    try:
+        while time.time() < end and proc.poll() is None:
+            if os.path.isfile(os.path.join(out, "best.pt")) and os.path.isfile(log) and open(log).read().count("\n") >= 4:
+                break
+            time.sleep(0.02)
+        assert proc.poll() is None, "the run ended before it could be killed"
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.kill()
+        proc.wait()
+    assert not os.path.exists(os.path.join(out, "last.pt")), "killed after its first checkpoint: rerun the test"
+    assert 4 <= open(log).read().count("\n") < 40
+    open(os.path.join(out, "done.json.tmp"), "w").close()  # train.sh's stage output, open while it trains
+    open(os.path.join(out, ".tmp-killedwrite"), "w").close()  # a write the kill cut short
+    before = hashes(out)
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=1800)
+    assert_refused_untouched(p, "holds log.jsonl and best.pt " + HELD, out, before=before)
+    os.remove(log)
+    os.remove(os.path.join(out, "best.pt"))
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=1800)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert [json.loads(x)["iteration"] for x in open(log)] == list(range(1, 41))
+    whole = str(tmp_path / "whole")
+    p = subprocess.run(cmd[:-1] + [whole], cwd=ROOT, capture_output=True, text=True, timeout=1800)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert open(log).read() == open(os.path.join(whole, "log.jsonl")).read()  # the same run as one never killed
+
+
+# ----------------------------------------------------------------------------------------------------------
+# No silent skips: conftest.py's real-data fixture and the tests marked as needing $R2R_DATA
+
+
+PROBE = '''
+import os
+import pytest
+
+def test_uses_the_fixture(real_dir):
+    assert os.path.isdir(real_dir)
+
+@pytest.mark.skipif(not os.path.isfile(os.path.join(os.environ.get("R2R_DATA", ""), "connectivity", "scans.txt")),
+                    reason="needs the R2R data ($R2R_DATA)")
+def test_marked():
+    pass
+
+def test_plain():
+    pass
+'''
+
+
+@pytest.mark.parametrize("env, why, fail", [
+    ({}, "R2R_DATA is not set", False),  # a developer without the data: skips, as before
+    ({"CI": "false"}, "R2R_DATA is not set", False),
+    ({"CI": "true"}, "CI is set and R2R_DATA is not", True),
+    ({"R2R_DATA": "/nonexistent/r2r"}, "R2R_DATA=/nonexistent/r2r is not an R2R data folder", True),
+    ({"R2R_DATA": "SYNTH", "CI": "1"}, None, False),  # a folder with connectivity/scans.txt
+])
+def test_when_the_real_data_tests_skip_fail_or_run(env, why, fail, synth, monkeypatch):
+    """Planted bug caught: conftest.py's real_dir skipping (as it did) when CI is set or R2R_DATA is wrong."""
+    monkeypatch.delenv("R2R_DATA", raising=False)
+    monkeypatch.delenv("CI", raising=False)
+    for k, v in env.items():
+        monkeypatch.setenv(k, synth[0] if v == "SYNTH" else v)
+    got_why, got_fail = conftest.real_data_problem()
+    assert (got_why is None) == (why is None) and got_fail == fail
+    assert why is None or why in got_why
+
+
+def test_real_data_tests_fail_with_one_line_in_ci(tmp_path):
+    """A test using real_dir and one marked skipif(... reason="needs the R2R data ($R2R_DATA)"), in a pytest
+    run of their own with CI set and R2R_DATA wrong: both fail, each with one line saying why."""
+    (tmp_path / "test_probe.py").write_text(PROBE)
+    e = {k: v for k, v in os.environ.items() if k not in ("R2R_DATA", "CI")}
+    e.update(CI="true", R2R_DATA="/nonexistent/r2r", PYTHONPATH=os.path.join(ROOT, "tests"), COLUMNS="400")
+    p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "conftest", "-p", "no:cacheprovider", "-rfEs",
+                        str(tmp_path / "test_probe.py")], cwd=str(tmp_path), env=e, capture_output=True, text=True,
+                       timeout=600)
+    out, says = p.stdout + p.stderr, "R2R_DATA=/nonexistent/r2r is not an R2R data folder (no connectivity/scans.txt)"
+    assert p.returncode == 1, out
+    assert "1 passed, 2 errors" in out and "skipped" not in out, out
+    for test in ("test_uses_the_fixture", "test_marked"):  # the summary line, and a report of one line
+        assert "ERROR test_probe.py::%s - Failed: %s" % (test, says) in out, out
+        body = out.split("ERROR at setup of %s _" % test)[1].splitlines()[1:]
+        body = body[: next(i for i, x in enumerate(body) if x.startswith(("_", "=")))]
+        assert len(body) == 1 and says in body[0], out
+    assert "Traceback" not in out and "def test_" not in out, out

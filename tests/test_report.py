@@ -1,7 +1,9 @@
 """report.py on hand-made run directories (a few tiny JSON files, no checkpoints, no R2R data): means and
 standard deviations over seeds, the actions read from poses, the paper's cells, "Is it the look-ahead?" (paired t
 over seeds), and the refusals of bad input by the real CLI: exit 2, one line, no file written or changed."""
+import contextlib
 import hashlib
+import io
 import json
 import math
 import os
@@ -371,7 +373,8 @@ def test_the_study_plot_draws_each_seeds_cell(tmp_path):
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Bad input through the real CLI: one line "error: ...", exit 2, and no file created or changed
+# Bad input: one line "error: ...", exit 2, and no file created or changed; through report.main in this process
+# (what `python -m support.report` answers, without a process's imports), the torn log through the real CLI
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 NUMBER = re.compile(r"\b(nan|inf|infinity)\b", re.I)
@@ -391,6 +394,17 @@ def cli(*args):
     p = subprocess.run(conftest.command("support.report", *args), capture_output=True,
                        text=True, cwd=ROOT)
     return p.returncode, p.stdout, p.stderr
+
+
+def main_cli(*args):
+    """report.main(argv) in this process, answering as cli does: (exit status, stdout, stderr)."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            rc = report.main([str(a) for a in args])
+        except SystemExit as e:  # argparse's usage errors
+            rc = e.code
+    return rc, out.getvalue(), err.getvalue()
 
 
 def unwritable(tmp_path):
@@ -451,7 +465,7 @@ def test_bad_input_is_refused_and_writes_nothing(tmp_path, case):
         plant(run, *planted)
     fill = {"tmp": str(tmp_path), "unwritable": unwritable(tmp_path) if "{unwritable}" in args else ""}
     before = hashes(tmp_path)
-    rc, out, err = cli(run, *[a.format(**fill) for a in args])
+    rc, out, err = main_cli(run, *[a.format(**fill) for a in args])
     assert rc == 2 and err.startswith("error: ") and err.count("\n") == 1 and out == "", (rc, out, err)
     for w in words:
         assert w.format(**fill) in err, err
@@ -461,18 +475,20 @@ def test_bad_input_is_refused_and_writes_nothing(tmp_path, case):
 
 def test_a_torn_only_line_is_dropped_and_no_table_holds_nan(tmp_path):
     """A log whose only line is cut short (100,000 "[": a run killed while writing it) is a run with no rows, not
-    an error; a diverged environment model's NaN loss is no number ("–"), never "nan" in a table."""
-    run = make_seed(tmp_path, 0, sr=0.3, tl=9.0, episodes=[LRFS], rpa_seconds=5,
-                    envmodel=envmodel_log(float("nan")))
+    an error, and no table holds "nan"; a log row holding NaN (which rpa.py never writes: check_finite stops a run
+    first) is refused with one line naming its file and line, as every value read from a file is bounded."""
+    run = make_seed(tmp_path, 0, sr=0.3, tl=9.0, episodes=[LRFS], rpa_seconds=5, envmodel=envmodel_log(0.02))
     plant(run, "rl/log.jsonl", "[" * 100000)
     rc, out, err = cli(run, "--wall", "12.5")
     assert rc == 0 and "Traceback" not in err, err
     md = open(os.path.join(run, "results.md")).read()
-    assert md_row(md, "all", "–") == ["0.0500", "0.0400", "–", "–", "–"]  # the model's MSE is NaN: no ratio
     assert md_row(md, "stop", "0.0010")[2] == "– (a baseline is exact)"
     assert [line for line in md.splitlines() if line.startswith("|") and NUMBER.search(line)] == []
     assert "\ntrain.sh: 12 s.\n" in md
     with open(os.path.join(run, "results.json")) as f:  # strict JSON: no NaN or Infinity there either
         res = json.loads(f.read(), parse_constant=lambda c: pytest.fail("results.json holds %s" % c))
-    assert res["envmodel"]["per_seed"][0]["overall"]["model"] is None and res["envmodel"]["per_seed"][0]["stop"]["model"] == 0.001
+    assert res["envmodel"]["per_seed"][0]["overall"]["model"] == 0.02 and res["envmodel"]["per_seed"][0]["stop"]["model"] == 0.001
     assert "rl" not in res["wall"]["stages"]  # no row and no done.json: not run
+    nan = make_seed(tmp_path / "nan", 0, sr=0.3, tl=9.0, episodes=[LRFS], envmodel=envmodel_log(float("nan")))
+    rc, out, err = cli(nan, "--wall", "12.5")
+    assert rc == 2 and err.strip().splitlines()[-1].startswith("error: ") and "envmodel/log.jsonl, line 2" in err, err

@@ -414,15 +414,15 @@ def test_a_rerun_that_makes_nothing_new_keeps_the_reports(fake, synth_dir, tmp_p
     ABLATION=predictor then trains rpa_plain and redoes all three; a seed's report cut short (no results.md) is
     redone, and only it. Planted bugs caught: `fresh` removed (the reports redone, each seed's with the rerun's
     --wall); `fresh` true whenever results.md exists (the reports without rpa_plain)."""
-    runs = tmp_path / "runs"
-    env = {"RUNS": str(runs), "R2R_DATA": synth_dir, "PYTHON": fake[0], "FAKE_LOG": str(fake[1]), "PRESET": "smoke",
+    runs = tmp_path / "runs"  # the cpu preset: the smoke preset's predictor is stand-alone already (no rpa_plain)
+    env = {"RUNS": str(runs), "R2R_DATA": synth_dir, "PYTHON": fake[0], "FAKE_LOG": str(fake[1]), "PRESET": "cpu",
            "SEEDS": "0 1"}
-    seed = [str(runs / ("smoke-geometry-s%d" % i)) for i in (0, 1)]
+    seed = [str(runs / ("cpu-geometry-s%d" % i)) for i in (0, 1)]
     def reports(n):  # (first run folder, over the seeds?) of each report made after call n
         return sorted((c[1], "--out" in c) for c in calls(fake[1])[n:] if c[0] == "support.report")
     assert train_sh(env).returncode == 0 and reports(0) == sorted([(seed[0], False), (seed[1], False), (seed[0], True)])
     kept = {f: snapshot(f) for f in (seed[0] + "/results.md", seed[1] + "/results.md",
-                                     runs / "smoke-geometry" / "results.md")}
+                                     runs / "cpu-geometry" / "results.md")}
     n = len(calls(fake[1]))
     again = train_sh(env)
     assert again.returncode == 0, again.stderr[-3000:]
@@ -498,15 +498,15 @@ def test_settings_at_their_limits_are_accepted(fake, synth_dir, tmp_path):
     Planted bug caught: SEED and SEEDS compared as strings (refused)."""
     (tmp_path / "my feat.tsv").write_text("x")
     env = {"RUNS": str(tmp_path / "runs"), "R2R_DATA": synth_dir, "PYTHON": fake[0], "FAKE_LOG": str(fake[1]),
-           "PRESET": "smoke", "SEEDS": " 007\t999999999 ", "SEED": "007  999999999", "CONT_ITERS": "10000000",
+           "PRESET": "cpu", "SEEDS": " 007\t999999999 ", "SEED": "007  999999999", "CONT_ITERS": "10000000",
            "EVAL_LIMIT": "0", "ABLATION": "rewards predictor", "FEATURES": "resnet:%s" % (tmp_path / "my feat.tsv")}
     p = train_sh(env)
     assert p.returncode == 0, p.stderr[-3000:]
-    runs = ["smoke-resnet-my_feat-s7", "smoke-resnet-my_feat-s999999999"]
-    assert sorted(os.listdir(tmp_path / "runs")) == sorted(runs + ["smoke-resnet-my_feat", ".train.sh.lock"])
+    runs = ["cpu-resnet-my_feat-s7", "cpu-resnet-my_feat-s999999999"]  # cpu: its predictor_residual, so rpa_plain
+    assert sorted(os.listdir(tmp_path / "runs")) == sorted(runs + ["cpu-resnet-my_feat", ".train.sh.lock"])
     c = calls(fake[1])
     assert c[-1] == (["support.report"] + [str(tmp_path / "runs" / r) for r in runs]
-                     + ["--out", str(tmp_path / "runs" / "smoke-resnet-my_feat")])
+                     + ["--out", str(tmp_path / "runs" / "cpu-resnet-my_feat")])
     t = trainings(fake[1])
     assert {"rl_global", "rl_success", "rl_discounted", "rpa_plain"} <= set(t)
     for name in ("rpa", "rpa_zeros", "rpa_untrained", "rl_cont", "rpa_plain"):
@@ -548,7 +548,7 @@ def test_one_seed_trains_in_two_lanes_at_one_thread_each(jobs, fake, synth_dir, 
     three rewards in one lane (rl_success waited in vain for rl_discounted); the lanes' statuses not collected
     (RPA trained after the failure); the two evaluations one after the other (eval waited in vain for shuffled)."""
     env = {"RUNS": str(tmp_path / "runs"), "R2R_DATA": synth_dir, "PYTHON": fake[0], "FAKE_LOG": str(fake[1]),
-           "PRESET": "smoke", "SEED": "5", "JOBS": jobs, "FAKE_OMP_LOG": str(tmp_path / "omp.txt"), "ABLATION": "1"}
+           "PRESET": "cpu", "SEED": "5", "JOBS": jobs, "FAKE_OMP_LOG": str(tmp_path / "omp.txt"), "ABLATION": "1"}
     p = train_sh(env, FAKE_WAIT="rl:xe_teacher,rl_success:rl_discounted,eval:shuffled" if jobs == "2" else "")
     assert p.returncode == 0, p.stderr[-3000:]
     order, everything = list(trainings(fake[1])), TRAINED + ["rl_global", "rl_success", "rl_discounted", "rpa_plain"]
@@ -564,7 +564,7 @@ def test_one_seed_trains_in_two_lanes_at_one_thread_each(jobs, fake, synth_dir, 
         assert max(map(order.index, step)) < min(map(order.index, after)), order
     again = {**env, "RUNS": str(tmp_path / "runs2"), "FAKE_LOG": str(tmp_path / "calls2.jsonl")}
     p = train_sh(again, FAKE_FAIL=r"^rpa.py train .*/rl( |$)")
-    run = tmp_path / "runs2" / "smoke-geometry-s5"
+    run = tmp_path / "runs2" / "cpu-geometry-s5"
     assert p.returncode == 7, (p.returncode, p.stderr[-3000:])
     assert (run / "xe_teacher" / "done.json").exists() and not (run / "rl" / "done.json").exists()
     assert [c for c in calls(tmp_path / "calls2.jsonl") if "rpa" in c or c[0] == "support.report"] == []

@@ -1,8 +1,13 @@
-"""Tests of env_r2r.py: hand cases on the synthetic graph of conftest.py, then the real R2R data.
+"""The simulator, env_r2r.py (the task of Sec. 3.1; Sec. 4.1's dataset and metrics): the graph and shortest paths,
+poses and the six actions, navigable locations, the shortest-path teacher, the state features, tokenizer and
+vocabulary, episodes, the metrics (NE, SR, OSR, SPL, nDTW, CLS) and the official evaluator's agreement, the
+baselines (stop, random, shortest), the loading checks, and support/r2r_tools.py's command line and download.
 
-The real-data tests check the simulator against numbers that do not come from it: an independent
-re-implementation of the official R2R evaluator, the figures of ../shared/r2r/README.md, and the paper.
-"""
+Hand cases run on the synthetic graph of conftest.py; the real-data tests check the simulator against numbers
+that do not come from it: an independent re-implementation of the official R2R evaluator (an oracle for
+`score`), the figures of ../shared/r2r/README.md and docs/simulator.md, and the paper. The vectorised step and
+the teacher's table are checked against their definitions (env_r2r.teacher_action, the teacher's plain form,
+and the rules of the actions) on every scan."""
 import base64
 import functools
 import hashlib
@@ -24,7 +29,9 @@ import conftest
 import env_r2r as E
 from support import r2r_tools
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = conftest.ROOT
+
+
 SIMULATOR_DOC = os.path.join(ROOT, "docs", "simulator.md")  # its tables are checked against the code
 
 
@@ -338,6 +345,40 @@ def test_teacher_rollouts_reach_every_synthetic_goal(synth_dir):
 
 
 # ----------------------------------------------------------------------------------------------------------
+# The teacher's thresholds, by hand
+
+
+class OneHop:
+    """A stand-in World for teacher_action: viewpoint 0 at the origin, each goal adjacent to it."""
+
+    def __init__(self, *targets):
+        self.pos = np.array([[0.0, 0.0, 0.0]] + [list(t) for t in targets])
+
+    def next_hop(self, vp, goal):
+        return goal
+
+
+def test_teacher_thresholds_by_hand():
+    """Turn while the next hop is more than 30 degrees off, tilt while it is more than 30 degrees up or down
+    (unless the camera is already at the top or the bottom), elevations from the horizontal distance.
+    Planted bugs caught: thresholds of 25.7 degrees (pi / 7); tilting up at the top or down at the bottom;
+    the elevation from the wrong coordinates; actions not int64."""
+    def at(h, dxy, elev):
+        r = math.radians(h)
+        return (dxy * math.sin(r), dxy * math.cos(r), dxy * math.tan(math.radians(elev)))
+    w = OneHop(at(28, 2, 0), at(-28, 2, 0), at(0, 2, 28), at(0, 2, -28), at(0, 2, 65), at(0, 2, -65), at(0, 2, 35),
+               (1.97, 0.35, 0.9), (0.35, 1.97, 1.0))
+    level, up, down = 12, 24, 0  # heading 0 at the three camera elevations; view 15 looks at heading 90
+    cases = [(1, level, E.FORWARD), (2, level, E.FORWARD), (3, level, E.FORWARD), (4, level, E.FORWARD),
+             (5, up, E.FORWARD), (6, down, E.FORWARD), (7, level, E.UP), (7, up, E.FORWARD), (6, level, E.DOWN),
+             (8, 15, E.FORWARD),  # 10 degrees right of heading 90, 24 degrees up (0.9 m over 2 m)
+             (9, level, E.FORWARD)]  # 10 degrees right of heading 0, 26.6 degrees up (1 m over 2 m)
+    got = E.teacher_action(w, np.zeros(len(cases), np.int64), np.array([v for _, v, _ in cases]),
+                           np.array([g for g, _, _ in cases]))
+    assert got.dtype == np.int64 and got.tolist() == [a for _, _, a in cases]
+
+
+# ----------------------------------------------------------------------------------------------------------
 # Features
 
 
@@ -367,6 +408,105 @@ def test_geometry_features_shape_range_determinism_and_cache(synth_dir, tmp_path
 def test_none_features_are_zeros(synth_dir):
     w, _, _ = synth_world(synth_dir, features="none")
     assert w.feats.shape == (11, 36, E.GEOMETRY_DIM) and not w.feats.any()
+
+
+def test_the_view_feature_holds_nothing_from_outside_the_frustum(synth_dir):
+    """features=view: a viewpoint behind the camera, moved further away, changes no dimension of that view's
+    feature, though it changes the full geometric one (what is beside and behind the agent). Planted bug
+    caught: VIEW_DIMS taking the sector histograms (dims 0-23, 32-63) as well."""
+    world = E.World(synth_dir, [conftest.SCAN_A], features="none")
+    pos, adj, vis = (np.array(a) for a in world.graph[conftest.SCAN_A])
+    i, hk = 0, E.view_angles()[0]  # view headings (V,)
+    d = pos - pos[i]
+    heading = np.arctan2(d[:, 0], d[:, 1])  # (N,) of every viewpoint seen from i
+    moved = 0
+    for j in range(1, len(pos)):
+        behind = np.abs(E.wrap(heading[j] - hk)) > 2.2  # (V,) views whose camera faces away from j (> 126 deg)
+        if not behind.any():
+            continue
+        far = pos.copy()
+        far[j] = pos[i] + 2 * d[j]  # the same direction, twice as far: still behind those views
+        before, after = E.geometry_features(pos, adj, vis)[i], E.geometry_features(far, adj, vis)[i]  # (V, F)
+        np.testing.assert_array_equal(before[behind][:, E.VIEW_DIMS], after[behind][:, E.VIEW_DIMS])
+        moved += not np.array_equal(before[behind], after[behind])
+    assert moved > 0  # the test saw a change that the view feature leaves out
+    view = E.World(synth_dir, [conftest.SCAN_A], features="view").feats
+    assert view.shape[-1] == len(E.VIEW_DIMS) == 35 and np.isfinite(view).all()
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Geometric features checked by hand on a graph of eight viewpoints (heading clockwise from +y, z up)
+#
+#   v0 at the origin; navigable from it: v1 (heading 10, 2.2 m, level), v2 (heading 100, 1 m, 0.3 m up,
+#   a dead end), v3 (heading 200, 4 m, 0.8 m down); visible only: v4 (heading 35, 9 m, 1 m up), v5
+#   (heading 300, 5 m, 0.3 m down); v6 beyond v1 and v7 beyond v3 (neither visible from v0).
+
+
+def polar(h, dxy, z, origin=(0.0, 0.0)):
+    r = math.radians(h)
+    return [origin[0] + dxy * math.sin(r), origin[1] + dxy * math.cos(r), z]
+
+
+def feature_graph():
+    pos = np.array([[0, 0, 0], polar(10, 2.2, 0), polar(100, 1, 0.3), polar(200, 4, -0.8), polar(35, 9, 1.0),
+                    polar(300, 5, -0.3), polar(10, 5.2, 0), polar(200, 7, -0.8)])
+    adj = np.zeros((8, 8), bool)
+    for i, j in ((0, 1), (0, 2), (0, 3), (1, 6), (3, 7)):
+        adj[i, j] = adj[j, i] = True
+    vis = adj.copy()
+    vis[0, [4, 5]] = vis[[4, 5], 0] = True
+    vis[1, 6] = vis[6, 1] = True
+    return pos, adj, vis
+
+
+def test_geometric_feature_blocks_by_hand():
+    """Planted bugs caught: headings not relative to the view; sectors or distance bins shifted; counts
+    or caps wrong; the forward target's block of another neighbour; elevation one-hot reversed."""
+    pos, adj, vis = feature_graph()
+    f = E.geometry_features(pos, adj, vis)
+    assert f.shape == (8, 36, 128) and f.dtype == np.float32
+    d = {j: float(np.linalg.norm(pos[j])) for j in range(1, 6)}  # 2.2, 1.044, 4.079, 9.055, 5.009 m from v0
+
+    def want(view, blocks):
+        got = f[0, view]
+        for (lo, hi), values in blocks.items():
+            w = np.zeros(hi - lo)
+            for k, v in values.items():
+                w[k - lo] = v
+            np.testing.assert_allclose(got[lo:hi], w, rtol=0, atol=1e-6, err_msg="view %d, dims %d-%d" % (view, lo, hi - 1))
+
+    # view 12: heading 0, level. Sectors of 45 degrees: v1 (10) 0, v4 (35) 1, v2 (100) 2, v3 (-160) 4, v5 (-60) 7
+    want(12, {
+        (0, 24): {0 * 3 + 1: 1 / 2, 2 * 3 + 0: 1 / 2, 4 * 3 + 2: 1 / 2},  # v1 < 3 m, v2 < 1.5 m, v3 >= 3 m
+        (24, 32): {24: 1, 25: 2.2 / 5, 26: (10 / 40 + 1) / 2, 27: 0.5, 28: 0.5, 29: 1 / 4, 30: 2 / 8, 31: 2 / 40},
+        (32, 64): {32 + 0 * 4 + 1: 1 / 4, 32 + 2 * 4 + 0: 1 / 4, 32 + 4 * 4 + 2: 1 / 4, 32 + 1 * 4 + 3: 1 / 4,
+                   32 + 7 * 4 + 2: 1 / 4},  # v1 < 4, v2 < 2, v3 < 8, v4 >= 8, v5 < 8 m
+        (64, 72): {64: d[1] / 15, 65: d[4] / 15, 66: d[2] / 15, 68: d[3] / 15, 71: d[5] / 15},
+        # ahead (|heading| < 90): navigable v1 (height step 0: bin [0, 0.5)); visible v1, v4 (+1), v5 (-0.3)
+        (72, 80): {72 + 2: 1 / 3, 76 + 2: 1 / 3, 76 + 3: 1 / 3, 76 + 1: 1 / 3},
+        (80, 84): {81: 1, 83: 0.8 / 10},  # level; v0 is 0.8 m above the lowest viewpoint
+        # frustum (40 degrees either side): v1 in column 2 (< 3 m, navigable), v4 in column 3 (>= 6 m, visible)
+        (84, 108): {84 + 2 * 3 + 0: 1 / 2, 96 + 3 * 3 + 2: 1 / 2},
+        (108, 116): {108: 1 - 2.2 / 5, 110: 1 - d[2] / 5, 112: 1 - d[3] / 5},
+        (116, 124): {116: 2 / 8, 118: 1 / 8, 120: 2 / 8},
+        (124, 128): {124: 3 / 8, 125: 5 / 40, 126: 5 / 7, 127: 0},
+    })
+    # view 15: heading 90. v2 10 off (sector 0), v1 -80 (sector 6), v3 110 (sector 2); forward: v2, a dead end
+    want(15, {
+        (0, 24): {0 * 3 + 0: 1 / 2, 6 * 3 + 1: 1 / 2, 2 * 3 + 2: 1 / 2},
+        (24, 32): {24: 1, 25: d[2] / 5, 26: (10 / 40 + 1) / 2, 27: math.atan2(0.3, 1) / math.pi + 0.5,
+                   28: 0.3 / 2 + 0.5, 29: 1 / 4, 30: 1 / 8, 31: 1 / 40},
+        (80, 84): {81: 1, 83: 0.08},
+        (124, 128): {124: 3 / 8, 125: 5 / 40, 126: 5 / 7, 127: 1},
+    })
+    # view 24: heading 0, camera up: the same forward target, 30 degrees below the camera's centre
+    want(24, {(24, 32): {24: 1, 25: 2.2 / 5, 26: 0.625, 27: -1 / 6 + 0.5, 28: 0.5, 29: 1 / 4, 30: 2 / 8, 31: 2 / 40},
+              (80, 84): {82: 1, 83: 0.08}})
+    want(0, {(80, 84): {80: 1, 83: 0.08}})  # heading 0, camera down
+    # view 18: heading 180: nothing within 40 degrees but v3 (20 off, navigable): forward to v3
+    assert f[0, 18, 24] == 1 and f[0, 18, 25] == pytest.approx(min(d[3] / 5, 1))
+    assert f[0, 18, 26] == pytest.approx((20 / 40 + 1) / 2)
+    assert f[4].sum() > 0 and (f[4, :, 0:32] == 0).all()  # v4 has no neighbour: no navigable, no forward target
 
 
 def _tsv_line(scan, vp, x):
@@ -488,6 +628,35 @@ def test_success_is_strict():
     assert m["NE"] == 2.0 and m["SR"] == 1.0 and m["SPL"] == 1.0
 
 
+def test_dtw_by_hand():
+    """Planted bugs caught: the horizontal move left out or taken from two columns back; the recursion
+    starting at row or column 0; the start cell moved."""
+    assert E.dtw(np.array([[1.0, 2.0, 3.0]])) == 6.0  # one predicted point against three: every cell
+    assert E.dtw(np.array([[1.0, 2.0, 3.0], [4.0, 1.0, 1.0]])) == 3.0  # (0,0) (1,1) (1,2): 1 + 1 + 1
+    assert E.dtw(np.array([[9.0, 0.0], [0.0, 9.0]])) == 18.0  # both corners are forced
+
+
+def test_score_and_path_metrics_by_hand(synth):
+    """Planted bugs caught: the oracle error measured to another viewpoint than the goal; turns in place
+    not removed for nDTW; SPL and CLS wrong on paths of at most 1 m; the per-episode list without
+    instr_id; a two-viewpoint path refused."""
+    d, world, eps, vocab = synth
+    g = {v: world.vp(conftest.SCAN_A, v) for v in ("a0", "a1", "a2", "a3", "a7")}
+    m = E.path_metrics([g["a7"], g["a3"], g["a7"]], [g["a7"], g["a3"], g["a0"], g["a1"]], world.distance)
+    assert m["OSR"] == 0.0 and m["NE"] == pytest.approx(7.0)  # a3 is on the path, but 5 m from the goal a1
+    turned = E.path_metrics([g["a0"], g["a1"], g["a1"], g["a2"]], [g["a0"], g["a2"]], world.distance)
+    assert turned == E.path_metrics([g["a0"], g["a1"], g["a2"]], [g["a0"], g["a2"]], world.distance)
+    line = lambda a, b: np.abs(np.asarray(a) - np.asarray(b)) * 0.5  # noqa: E731  (points 0.5 m apart)
+    m = E.path_metrics([0, 1, 2], [0, 1], line)  # TL 1 m, shortest 0.5 m, success
+    assert m["SR"] == 1.0 and m["SPL"] == pytest.approx(0.5) and m["CLS"] == pytest.approx(0.5 * 1.0)
+    env = E.R2RBatch(world, eps["train"], len(eps["train"]))
+    results = r2r_tools.run_agent(env, "stop", np.arange(len(eps["train"])))
+    assert min(len(p) for p in eps["train"].paths) == 2  # train holds a path of two viewpoints
+    means, per = E.score(world, eps["train"], results)
+    assert [x["instr_id"] for x in per] == [r["instr_id"] for r in results]
+    assert means["SR"] == pytest.approx(3 / 12)  # stopping at once succeeds on a0 -> a2 (2 m) only
+
+
 def test_score_rejects_bad_results(synth_dir):
     w, ep, _ = synth_world(synth_dir)
     env = E.R2RBatch(w, ep, batch_size=4)
@@ -590,7 +759,8 @@ class OfficialEvaluator:
     included viewpoints with unobstructed edges weighted by the Euclidean distance of pose[3], pose[7],
     pose[11]; shortest distances by Dijkstra; NE from the final position, the oracle error from the position
     of the path nearest the goal, TL summed over consecutive viewpoints, SR and OSR as error < 3 m, and
-    SPL = SR * shortest / max(TL, shortest, 0.01)."""
+    SPL = SR * shortest / max(TL, shortest, 0.01). It is a copy of the official evaluator's logic, an independent
+    check of env_r2r.score (an oracle, not a second implementation of ours): it shares no code with env_r2r."""
 
     def __init__(self, data_dir, split):
         with open(os.path.join(data_dir, "R2R_%s.json" % split)) as f:
@@ -689,6 +859,25 @@ def test_real_shortest_paths_scipy_and_fallback_agree(real_dir):
         _same_paths(E.shortest_paths(_weights(pos, adj)), E.shortest_paths(_weights(pos, adj), use_scipy=False))
 
 
+# ----------------------------------------------------------------------------------------------------------
+# README's claim that needs the data: shortest paths on all 90 scans
+
+
+def test_scipy_and_numpy_shortest_paths_agree_on_all_90_scans(real_dir):
+    """README: SciPy's Dijkstra and the NumPy Floyd-Warshall fallback agree on next hops and distances for
+    all 90 scans (about 2 s)."""
+    pytest.importorskip("scipy")
+    scans = E.all_scans(real_dir)
+    assert len(scans) == 90
+    for scan in scans:
+        _, pos, adj, _ = E.read_connectivity(real_dir, scan)
+        w = np.where(adj, np.linalg.norm(pos[:, None] - pos[None], axis=-1), np.inf)
+        (d1, x1), (d2, x2) = E.shortest_paths(w), E.shortest_paths(w, use_scipy=False)
+        assert np.array_equal(np.isfinite(d1), np.isfinite(d2)), scan
+        np.testing.assert_allclose(d1[np.isfinite(d1)], d2[np.isfinite(d2)], rtol=0, atol=1e-9, err_msg=scan)
+        assert np.array_equal(x1, x2), scan
+
+
 def test_real_data_counts(real_dir, real_world, real_episodes):
     assert len(E.all_scans(real_dir)) == 90
     assert [len(real_episodes(s)) for s in ("train", "val_seen", "val_unseen")] == [14039, 1021, 2349]
@@ -696,90 +885,20 @@ def test_real_data_counts(real_dir, real_world, real_episodes):
 
 
 # ----------------------------------------------------------------------------------------------------------
-# The vectorised simulator against the reference: the batched logic of commit 1de99a5, before the tables
+# The vectorised simulator against its definitions: the step is one gather in World.transition and the teacher
+# one in World.teacher_by_hop; env_r2r.teacher_action is the teacher's plain form, and the transitions are
+# checked against the rules of the actions (docs/simulator.md) at every state of the 72 scans.
 
 
-class ReferenceBatch:
-    """R2RBatch's reset, observe, step and trajectories as they were before the step was a table lookup:
-    heading and elevation arithmetic, the forward target, the teacher's geometry and the distance computed
-    from the world's graph (positions, next hops, distances, forward targets) at every step."""
-
-    def __init__(self, world, episodes, max_steps):
-        self.world, self.episodes, self.max_steps = world, episodes, max_steps
-
-    def pair(self, a, b):
-        w, s = self.world, self.world.scan_of[a]
-        return w.pair_off[s] + w.local[a] * w.n_of[s] + w.local[b]
-
-    def teacher_action(self, vp, view, goal):
-        w = self.world
-        heading = (view % 12) * E.HEADING_STEP
-        level = view // 12
-        nh = w.next_flat[self.pair(vp, goal)]
-        d = w.pos[nh] - w.pos[vp]
-        target = np.arctan2(d[:, 0], d[:, 1])
-        rh = E.wrap(target - heading)
-        re_ = np.arctan2(d[:, 2], np.hypot(d[:, 0], d[:, 1])) - (level - 1) * E.HEADING_STEP
-        in_view = np.abs(rh) <= E.HALF_HFOV
-        seen = np.select(
-            [rh > np.pi / 6, rh < -np.pi / 6, (re_ > np.pi / 6) & (level < 2), (re_ < -np.pi / 6) & (level > 0)],
-            [E.RIGHT, E.LEFT, E.UP, E.DOWN], E.FORWARD)
-        dh = target % (2 * np.pi) - heading
-        turn = np.where(((dh < 0) & (dh > -np.pi)) | (dh > np.pi), E.LEFT, E.RIGHT)
-        unseen = np.select([level == 0, level == 2], [E.UP, E.DOWN], turn)
-        return np.where(vp == goal, E.STOP, np.where(in_view, seen, unseen)).astype(np.int64)
-
-    def reset(self, idx):
-        ep = self.episodes
-        self.idx = np.asarray(idx)
-        self.vp = ep.start[self.idx].copy()
-        self.view = np.round(ep.heading[self.idx] / E.HEADING_STEP).astype(np.int64) % 12 + 12
-        self.goal = ep.goal[self.idx]
-        self.ended = np.zeros(len(self.idx), dtype=bool)
-        self.t = 0
-        self.history, self.active = [(self.vp, self.view)], []
-        return self.observe()
-
-    def observe(self):
-        w, ep, i = self.world, self.episodes, self.idx
-        return {
-            "feature": w.feats[self.vp, self.view],
-            "teacher": np.where(self.ended, E.STOP, self.teacher_action(self.vp, self.view, self.goal)),
-            "can_forward": w.fwd[self.vp, self.view] >= 0,
-            "ended": self.ended.copy(),
-            "distance": w.dist_flat[self.pair(self.vp, self.goal)],
-            "instr": ep.instr[i][:, : ep.instr_len[i].max()],
-            "instr_len": ep.instr_len[i],
-            "view": self.view.copy(), "vp": self.vp.copy(),
-        }
-
-    def move(self, vp, view, a, live):
-        heading, level = view % 12, view // 12
-        heading = np.where(live & (a == E.LEFT), (heading - 1) % 12,
-                           np.where(live & (a == E.RIGHT), (heading + 1) % 12, heading))
-        level = np.where(live & (a == E.UP), np.minimum(level + 1, 2),
-                         np.where(live & (a == E.DOWN), np.maximum(level - 1, 0), level))
-        fwd = self.world.fwd[vp, view]
-        return np.where(live & (a == E.FORWARD) & (fwd >= 0), fwd, vp), heading + 12 * level
-
-    def step(self, actions):
-        a, live = np.asarray(actions), ~self.ended
-        self.vp, self.view = self.move(self.vp, self.view, a, live)
-        self.t += 1
-        self.ended = self.ended | (a == E.STOP) | (self.t >= self.max_steps)
-        self.history.append((self.vp, self.view))
-        self.active.append(live)
-        return self.observe()
-
-    def trajectories(self):
-        w, out = self.world, []
-        pose = lambda vp, view, b: [w.vp_ids[vp[b]], float((view[b] % 12) * E.HEADING_STEP),  # noqa: E731
-                                    float((view[b] // 12 - 1) * E.HEADING_STEP)]
-        for b, e in enumerate(self.idx):
-            traj = [pose(*self.history[0], b)] + [pose(*self.history[t + 1], b)
-                                                  for t, live in enumerate(self.active) if live[b]]
-            out.append({"instr_id": self.episodes.instr_ids[e], "trajectory": traj})
-        return out
+def plain_obs(world, episodes, idx, vp, view, ended):
+    """An observation from its definition, at given viewpoints, views and ends: the teacher by
+    env_r2r.teacher_action (its plain form, not World's table), the distance by World.distance."""
+    goal, n = episodes.goal[idx], episodes.instr_len[idx]
+    return {"feature": world.feats[vp, view],
+            "teacher": np.where(ended, E.STOP, E.teacher_action(world, vp, view, goal)),
+            "can_forward": world.fwd[vp, view] >= 0, "ended": ended,
+            "distance": world.distance(vp, goal),
+            "instr": episodes.instr[idx][:, : n.max()], "instr_len": n, "view": view, "vp": vp}
 
 
 def assert_same_obs(got, want, where):
@@ -791,28 +910,43 @@ def assert_same_obs(got, want, where):
 
 def _same_rollouts(world, episodes, seed, batch=100, max_steps=40):
     """Random batches of episodes under random action sequences, half teacher actions and half uniform
-    over the six (stop rarer, so that episodes run long), compared with the reference at every step.
-    Returns how many steps moved to another viewpoint."""
+    over the six (stop rarer, so that episodes run long). After every step: a live agent is in the state that
+    World.transition gives for its action, an ended one where it was; an episode ends at stop or max_steps;
+    the observation is plain_obs's; the trajectories are the poses of the live steps. Returns how many steps
+    moved to another viewpoint."""
     rng = np.random.default_rng(seed)
-    env, ref = E.R2RBatch(world, episodes, batch, max_steps=max_steps), ReferenceBatch(world, episodes, max_steps)
+    env, V = E.R2RBatch(world, episodes, batch, max_steps=max_steps), E.N_VIEWS
+    pose = lambda o, b: [world.vp_ids[o["vp"][b]], float((o["view"][b] % 12) * E.HEADING_STEP),  # noqa: E731
+                         float((o["view"][b] // 12 - 1) * E.HEADING_STEP)]
     moves = 0
     for k in range(3):
         idx = rng.choice(len(episodes), batch, replace=False)
-        obs, want = env.reset(idx), ref.reset(idx)
-        assert_same_obs(obs, want, (k, 0))
-        while not want["ended"].all():
-            a = np.where(rng.random(batch) < 0.5, want["teacher"],
+        obs = env.reset(idx)
+        view0 = np.round(episodes.heading[idx] / E.HEADING_STEP).astype(np.int64) % 12 + 12  # level, the task's heading
+        assert np.array_equal(obs["vp"], episodes.start[idx]) and np.array_equal(obs["view"], view0)
+        assert_same_obs(obs, plain_obs(world, episodes, idx, obs["vp"], obs["view"], np.zeros(batch, bool)), (k, 0))
+        trajs = [[pose(obs, b)] for b in range(batch)]
+        t = 0
+        while not obs["ended"].all():
+            a = np.where(rng.random(batch) < 0.5, obs["teacher"],
                          rng.choice(E.N_ACTIONS, batch, p=[0.24, 0.24, 0.12, 0.12, 0.26, 0.02]))
-            vp = want["vp"]
-            obs, want = env.step(a), ref.step(a)
-            assert_same_obs(obs, want, (k, ref.t))
-            assert env.t == ref.t
-            moves += int((want["vp"] != vp).sum())
-        assert env.trajectories() == ref.trajectories()
+            prev, obs, t = obs, env.step(a), t + 1
+            live, s = ~prev["ended"], prev["vp"] * V + prev["view"]
+            np.testing.assert_array_equal(obs["vp"] * V + obs["view"], np.where(live, world.transition[s, a], s))
+            np.testing.assert_array_equal(obs["ended"], prev["ended"] | (a == E.STOP) | (t >= max_steps))
+            assert_same_obs(obs, plain_obs(world, episodes, idx, obs["vp"], obs["view"], obs["ended"]), (k, t))
+            assert env.t == t
+            for b in np.flatnonzero(live):
+                trajs[b].append(pose(obs, b))
+            moves += int((obs["vp"] != prev["vp"]).sum())
+        assert env.trajectories() == [{"instr_id": episodes.instr_ids[e], "trajectory": tr} for e, tr in zip(idx, trajs)]
     return moves
 
 
 def test_vectorised_simulator_matches_the_reference(real_dir, real_world, real_episodes, real_vocab):
+    """Planted bugs caught: ended episodes still moving; the teacher table's rows shifted by one edge. (The
+    reference was once a second copy of the step, commit 1de99a5's batched logic; it is now the definitions
+    above.)"""
     # real geometric features on four small val_unseen scans: every feature row looked up must match
     scans = ["8194nk5LbLH", "EU6Fwq7SyZv", "Z6MFQCViBuw", "x8F5xyUWy9e"]
     geo = E.World(real_dir, scans)
@@ -824,26 +958,41 @@ def test_vectorised_simulator_matches_the_reference(real_dir, real_world, real_e
 
 
 def test_teacher_and_transition_tables_match_the_reference_everywhere(real_world):
+    """The teacher's table against teacher_action (its plain form) at 200,000 random states; the distances
+    against Bellman's equation over the next hops; every (state, action) transition of the 72 scans against
+    the rules of the actions. Planted bugs caught: tilting up wrapping round to the bottom instead of
+    stopping at +30 degrees; the teacher table's rows shifted by one edge."""
     # agents placed at random states toward random goals of their scan, all goals reachable
     w, rng, n = real_world, np.random.default_rng(0), 200_000
     vp = rng.integers(len(w.vp_ids), size=n)
     goal = w.off[w.scan_of[vp]] + rng.integers(w.n_of[w.scan_of[vp]])
     goal[::50] = vp[::50]  # some at the goal
     view = rng.integers(E.N_VIEWS, size=n)
-    ref = ReferenceBatch(w, None, 20)
-    reach = w.next_flat[ref.pair(vp, goal)] >= 0
+    hop = w.next_hop(vp, goal)
+    reach = (hop >= 0) | (vp == goal)
     assert 0.99 < reach.mean() < 1  # real scans have a few viewpoints apart from the rest
-    want = ref.teacher_action(vp[reach], view[reach], goal[reach])
-    for got in (w.teacher(vp, view, goal), E.teacher_action(w, vp, view, goal)):  # the table, the definition
-        assert got.dtype == np.int64
-        np.testing.assert_array_equal(got[reach], want)
-        assert (got[~reach] == E.STOP).all()  # no path to the goal: stop (the reference's answer is meaningless)
-    np.testing.assert_array_equal(w.distance(vp, goal), w.dist_flat[ref.pair(vp, goal)])
-    # every (state, action) transition against the reference's arithmetic, for one agent each
+    want = E.teacher_action(w, vp, view, goal)  # the definition
+    got = w.teacher(vp, view, goal)  # the table
+    assert got.dtype == want.dtype == np.int64
+    np.testing.assert_array_equal(got, want)
+    assert (got[~reach] == E.STOP).all() and (got[vp == goal] == E.STOP).all()  # no path, or there: stop
+    # d(vp, goal) = |pos[hop] - pos[vp]| + d(hop, goal) on the way; 0 at the goal; inf without a path
+    d, on = w.distance(vp, goal), reach & (vp != goal)
+    np.testing.assert_allclose(d[on], np.linalg.norm(w.pos[hop[on]] - w.pos[vp[on]], axis=1) + w.distance(hop[on], goal[on]))
+    assert (d[vp == goal] == 0).all() and not np.isfinite(d[~reach]).any()
+    # every (state, action) transition: turns by one of 12 headings, tilts within the 3 levels (at the limit:
+    # no move), forward to navigable location 1 keeping the view (none: no move), stop stays
     s = np.arange(len(w.vp_ids) * E.N_VIEWS)
-    for a in range(E.N_ACTIONS):
-        vp_ref, view_ref = ref.move(s // E.N_VIEWS, s % E.N_VIEWS, a, np.ones(len(s), bool))
-        np.testing.assert_array_equal(w.transition[s, a], vp_ref * E.N_VIEWS + view_ref)
+    g, v = np.divmod(s, E.N_VIEWS)
+    heading, level, T = v % 12, v // 12, w.transition
+    state = lambda g_, heading_, level_: g_ * E.N_VIEWS + heading_ + 12 * level_  # noqa: E731
+    np.testing.assert_array_equal(T[:, E.LEFT], state(g, (heading + 11) % 12, level))
+    np.testing.assert_array_equal(T[:, E.RIGHT], state(g, (heading + 1) % 12, level))
+    np.testing.assert_array_equal(T[:, E.UP], np.where(level == 2, s, state(g, heading, level + 1)))
+    np.testing.assert_array_equal(T[:, E.DOWN], np.where(level == 0, s, state(g, heading, level - 1)))
+    f = w.fwd[g, v]
+    np.testing.assert_array_equal(T[:, E.FORWARD], np.where(f >= 0, f * E.N_VIEWS + v, s))
+    np.testing.assert_array_equal(T[:, E.STOP], s)
 
 
 def simulator_doc():
@@ -1069,53 +1218,35 @@ def test_cli_teacher_and_features(synth_dir, tmp_path):
     assert [n.split("-")[0] for n in names] == ["synthA", "synthB"] and all(n.endswith(".npy") for n in names)
 
 
-def bench_cli(*args, cwd=ROOT):
-    return subprocess.run(conftest.command("support.bench", *args), capture_output=True, text=True, timeout=120, cwd=cwd)
+def bench_cli(capsys, *args):
+    """support.bench's main(argv) in this process, as a finished process: its exit status and what it printed (the
+    runs of each tree that --against times are processes of their own)."""
+    from support import bench
+    capsys.readouterr()
+    rc = bench.main([str(a) for a in args])
+    out = capsys.readouterr()
+    return subprocess.CompletedProcess(args, rc, out.out, out.err)
 
 
-def test_cli_bench_against_another_checkout(synth_dir, tmp_path):
+def test_cli_bench_against_another_checkout(synth_dir, tmp_path, capsys):
     # this checkout against itself, alternating runs: both medians and their ratio (bench train --against runs the
-    # same bench_against)
-    r = bench_cli("--data-dir", synth_dir, "sim", "--seconds", "0.2", "--against", ROOT, "--rounds", "2")
+    # same bench_against); one round: the figures, not the timing, are what this checks
+    r = bench_cli(capsys, "--data-dir", synth_dir, "sim", "--seconds", "0.2", "--against", ROOT, "--rounds", "1")
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout.splitlines()[-1])["steps_per_s"]
     assert out["this"] > 1000 and out["against"] > 1000
     assert out["ratio"] == pytest.approx(out["this"] / out["against"])
     assert "| steps_per_s | %.3f | %.3f | %.2fx |" % (out["against"], out["this"], out["ratio"]) in r.stdout
-    r = bench_cli("--data-dir", synth_dir, "sim", "--seconds", "0.2")
+    r = bench_cli(capsys, "--data-dir", synth_dir, "sim", "--seconds", "0.2")
     assert r.returncode == 0 and list(json.loads(r.stdout.splitlines()[-1])) == ["steps_per_s"]
-    assert_user_error(bench_cli("--data-dir", synth_dir, "sim", "--against", tmp_path), "not a checkout of this project")
+    assert_user_error(bench_cli(capsys, "--data-dir", synth_dir, "sim", "--against", tmp_path), "not a checkout of this project")
     (tmp_path / "support").mkdir()
     for text, why in (("raise RuntimeError('broken checkout')", "RuntimeError: broken checkout"),
                       ("x = 1", "no figures printed"),  # a checkout that fails or prints nothing: its last word
                       ("import json, sys; print(json.dumps({'steps_per_s': 5})); sys.exit('boom')", "boom")):
         (tmp_path / "support" / "bench.py").write_text(text + "\n")
-        r = bench_cli("--data-dir", synth_dir, "sim", "--seconds", "0.2", "--against", tmp_path)
+        r = bench_cli(capsys, "--data-dir", synth_dir, "sim", "--seconds", "0.2", "--against", tmp_path)
         last = r.stderr.strip().splitlines()[-1]  # after the progress line of the round that failed
         assert r.returncode == 2 and "Traceback" not in r.stderr and r.stdout == "", r.stderr
         assert re.fullmatch(r"error: --against: -m support.bench --data-dir .* sim --seconds 0.2 in .* failed: " + why,
                             last)
-
-
-def test_the_view_feature_holds_nothing_from_outside_the_frustum(synth_dir):
-    """features=view: a viewpoint behind the camera, moved further away, changes no dimension of that view's
-    feature, though it changes the full geometric one (what is beside and behind the agent). Planted bug
-    caught: VIEW_DIMS taking the sector histograms (dims 0-23, 32-63) as well."""
-    world = E.World(synth_dir, [conftest.SCAN_A], features="none")
-    pos, adj, vis = (np.array(a) for a in world.graph[conftest.SCAN_A])
-    i, hk = 0, E.view_angles()[0]  # view headings (V,)
-    d = pos - pos[i]
-    heading = np.arctan2(d[:, 0], d[:, 1])  # (N,) of every viewpoint seen from i
-    moved = 0
-    for j in range(1, len(pos)):
-        behind = np.abs(E.wrap(heading[j] - hk)) > 2.2  # (V,) views whose camera faces away from j (> 126 deg)
-        if not behind.any():
-            continue
-        far = pos.copy()
-        far[j] = pos[i] + 2 * d[j]  # the same direction, twice as far: still behind those views
-        before, after = E.geometry_features(pos, adj, vis)[i], E.geometry_features(far, adj, vis)[i]  # (V, F)
-        np.testing.assert_array_equal(before[behind][:, E.VIEW_DIMS], after[behind][:, E.VIEW_DIMS])
-        moved += not np.array_equal(before[behind], after[behind])
-    assert moved > 0  # the test saw a change that the view feature leaves out
-    view = E.World(synth_dir, [conftest.SCAN_A], features="view").feats
-    assert view.shape[-1] == len(E.VIEW_DIMS) == 35 and np.isfinite(view).all()

@@ -1,6 +1,10 @@
-"""imagine.py on the smoke preset and the synthetic data: the oracle look-ahead against the simulator stepped by
-hand, the learned look-ahead with a perfect environment model against the oracle, the per-depth figures by
-hand, and the command line. Each test names, in its docstring, the planted bugs it was seen to catch."""
+"""The look-ahead module (Sec. 3.3, Fig. 2b, Alg. 1 lines 12-13): J rollouts of depth M in imagination, each
+starting with action j and going on with the policy's greedy actions, encoded by the trajectory encoder into
+tau'_j, which the action predictor reads beside [h_t; c_t] (Sec. 3.4, App. B); the control tau' = 0
+(--imagination zeros; the untrained control is a train.sh stage, test_train_sh.py); and support/imagine.py:
+the oracle look-ahead against the simulator stepped by hand, a perfect environment model against the oracle,
+the per-depth figures by hand, and the command line. Each test names, in its docstring, the planted bugs it
+was seen to catch."""
 import copy
 import dataclasses
 import json
@@ -11,13 +15,20 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import smoke
+import conftest
 import env_r2r as E
-from support import imagine
 import rpa
+from support import imagine
 from support import runs as R
 
 CPU = torch.device("cpu")
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# support/imagine.py: the oracle look-ahead against the simulator, a perfect environment model against the
+# oracle, the per-depth figures, the command line
 
 
 def spread_agent(vocab, cfg, feature_dim, seed=0, tau_scale=1.0):
@@ -314,3 +325,123 @@ def test_envmodel_swaps_in_another_environment_model_and_keeps_the_rest(synth, t
         assert json.load(f)["envmodel"] == em_path
     assert imagine.main([ckpt_path, "--envmodel", ckpt_path, "--data-dir", d, "--out-dir", out]) == 2
     assert "expected envmodel" in capsys.readouterr().err.strip().splitlines()[-1]
+
+
+# ----------------------------------------------------------------------------------------------------------
+# rpa.LookAhead (Sec. 3.3, Alg. 1 lines 12-13): J rollouts of depth M in imagination, the trajectory
+# encoder, and the control tau' = 0
+
+
+def test_batched_look_ahead_equals_one_rollout_at_a_time():
+    """All B x J imagined rollouts in one pass give the same tau as each rollout computed alone."""
+    torch.manual_seed(0)
+    cfg, V, F, B, L = rpa.make_config("smoke"), 50, 128, 4, 6
+    agent = rpa.Agent(V, F, cfg, rpa=True).eval()
+    with torch.no_grad():
+        text = agent.encoder(torch.randint(3, V, (B, L)), torch.tensor([6, 5, 3, 1]))
+        s, h, m = torch.rand(B, F), torch.randn(B, cfg.hidden), torch.randn(B, cfg.hidden)
+        tau = agent.lookahead(agent.policy, *text, s, h, m).view(B, cfg.J, -1)
+        for b in range(B):
+            tb = tuple(x[b: b + 1] for x in text)
+            for j in range(cfg.J):
+                a, s_j, hj, mj, xs = torch.tensor([[j]]), s[b: b + 1, None], h[b: b + 1, None], m[b: b + 1, None], []
+                for d in range(cfg.depth):
+                    s_j, r_j = agent.lookahead.env_model(s_j, a)
+                    xs.append(torch.cat([s_j, r_j[..., None]], -1)[:, 0])
+                    if d + 1 < cfg.depth:
+                        feat, hj, mj = agent.policy.step(*tb, s_j, a, hj, mj)
+                        a = agent.policy.head(feat).argmax(-1)
+                hh = cc = torch.zeros(1, cfg.traj_hidden)
+                for x in xs:
+                    hh, cc = agent.lookahead.traj_encoder(x, (hh, cc))
+                torch.testing.assert_close(tau[b, j], hh[0], atol=1e-5, rtol=1e-5)
+
+
+def test_look_ahead_carries_gradient_only_into_the_trajectory_encoder():
+    """Only the trajectory encoder gets a gradient from tau: the imagined steps reach the policy through an
+    argmax only, and the environment model is frozen. Planted bug caught: the environment model not frozen
+    (requires_grad left on). (Running the imagination without torch.no_grad is no bug: it only costs time.)"""
+    torch.manual_seed(0)
+    cfg = rpa.make_config("smoke")
+    model = rpa.Agent(30, 128, cfg, rpa=True).train()
+    text = model.encoder(torch.randint(3, 30, (2, 5)), torch.tensor([5, 3]))
+    text = tuple(x.detach() for x in text)
+    tau = model.lookahead(model.policy, *text, torch.rand(2, 128), torch.randn(2, cfg.hidden), torch.randn(2, cfg.hidden))
+    tau.sum().backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.lookahead.traj_encoder.parameters())
+    assert all(p.grad is None for p in model.policy.parameters())
+    assert all(p.grad is None and not p.requires_grad for p in model.lookahead.env_model.parameters())
+
+
+def test_look_ahead_imagines_action_j_then_the_policy_s_greedy_actions():
+    """A stand-in environment model whose imagined state spells out the action it was given, and a
+    recording trajectory encoder: rollout j starts with action j, its next action is the look-ahead
+    policy's argmax at the imagined state, and the encoder reads [s'_{t+1}, r'_t] then [s'_{t+2}, r'_{t+1}].
+    Planted bugs caught: every rollout starting with the same action; the encoder reading the steps in
+    reverse; the reward left out; a depth off by one."""
+    torch.manual_seed(0)
+    cfg, F, B = rpa.make_config("smoke", depth=3), 128, 2
+    model = rpa.Agent(30, F, cfg, rpa=True).eval()
+    with torch.no_grad():
+        for name, p in model.policy.named_parameters():  # spread out, so that the greedy actions vary
+            if name.endswith("weight"):
+                p.mul_(4.0)
+
+    class Imagined(torch.nn.Module):
+        def forward(self, s, a, g=None):  # s' = s + a / 10 in every dimension, r' = 100 + a
+            return s + a[..., None].float() / 10, 100 + a.float()
+
+    model.lookahead.env_model = Imagined()
+    reads = []
+
+    class Reading(torch.nn.Module):
+        def __init__(self, cell):
+            super().__init__()
+            self.cell, self.hidden_size = cell, cell.hidden_size
+
+        def forward(self, x, hc):
+            reads.append(x.detach().clone())
+            return self.cell(x, hc)
+
+    model.lookahead.traj_encoder = Reading(model.lookahead.traj_encoder)
+    text = tuple(x.detach() for x in model.encoder(torch.randint(3, 30, (B, 5)), torch.tensor([5, 2])))
+    s, h, m = torch.rand(B, F), torch.randn(B, cfg.hidden), torch.randn(B, cfg.hidden)
+    with torch.no_grad():
+        tau = model.lookahead(model.policy, *text, s, h, m)
+    assert tau.shape == (B, cfg.J * cfg.traj_hidden) and len(reads) == cfg.depth
+    x = [r.view(B, cfg.J, F + 1) for r in reads]  # (B, J, F + 1) per imagined step
+    a = torch.arange(cfg.J).expand(B, cfg.J)  # the first actions: 0 .. J-1
+    s_j, hj, mj = s[:, None].expand(B, cfg.J, F), h[:, None].expand(B, cfg.J, -1), m[:, None].expand(B, cfg.J, -1)
+    taken = []
+    for d in range(cfg.depth):
+        s_j = s_j + a[..., None] / 10
+        torch.testing.assert_close(x[d][..., :F], s_j)
+        torch.testing.assert_close(x[d][..., F], 100 + a.float())
+        taken.append(a)
+        with torch.no_grad():
+            feat, hj, mj = model.policy.step(*text, s_j, a, hj, mj)
+            a = model.policy.head(feat).argmax(-1)
+    assert not torch.equal(taken[1], taken[2])  # the policy acts again at each imagined step
+
+
+def test_the_control_without_imagination_feeds_zeros_as_tau_and_trains_what_rpa_trains(synth):
+    """--imagination zeros: the look-ahead never runs, the predictor reads tau' = 0 beside [h_t; c_t], and the
+    parameters that learn are RPA's (the trajectory encoder, which reads nothing, gets no gradient). Planted
+    bugs caught: the look-ahead still run; tau' left out of the predictor's input instead of zeroed."""
+    d, world, eps, vocab = synth
+    cfg = smoke(d, max_steps=10, imagination="zeros")
+    model, full = conftest.agent(vocab, cfg, rpa_=True).train(), conftest.agent(vocab, smoke(d, max_steps=10), rpa_=True)
+    assert [n for n, p in model.named_parameters() if p.requires_grad] == \
+        [n for n, p in full.named_parameters() if p.requires_grad]  # the same parameters learn as in RPA
+    seen = []
+    model.lookahead.register_forward_hook(lambda *a: seen.append("look-ahead ran"))
+    model.predictor.fc1.register_forward_pre_hook(lambda mod, x: seen.append(x[0].detach().clone()))
+    env = E.R2RBatch(world, eps["train"], 8, seed=0, max_steps=cfg.max_steps)
+    roll = rpa.rollout(model, env, env.reset(), "sample", CPU)
+    rpa.losses(cfg, roll, 0, rl=True)[0].backward()
+    assert seen and all(torch.is_tensor(x) for x in seen)  # the look-ahead never ran
+    tau_width = cfg.J * cfg.traj_hidden
+    assert all(x.shape[1] == tau_width + 2 * cfg.hidden and not x[:, :tau_width].any() and x[:, tau_width:].any()
+               for x in seen)
+    assert all(p.grad is None for p in model.lookahead.parameters())
+    assert all(p.grad is not None for p in model.predictor.parameters())
