@@ -92,7 +92,8 @@ def test_the_gpu_check_runs_on_the_cpu(tmp_path, capsys):
     smoke chain trains and evaluates, the CPU equals itself exactly, and every timing is a positive number."""
     from support import gpu_check
     d = conftest.write_synthetic(tmp_path / "r2r")
-    assert gpu_check.main(["--device", "cpu", "--preset", "smoke", "--iters", "1", "--data-dir", d, "--skip-tests"]) == 0
+    argv = ["--device", "cpu", "--preset", "smoke", "--iters", "1", "--data-dir", d, "--skip-tests"]
+    assert gpu_check.main(argv) == 0
     figures = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert sorted(figures["smoke_sr"]) == ["rl", "rpa", "rpa_untrained", "rpa_zeros", "xe"]
     assert all(0 <= v <= 1 for v in figures["smoke_sr"].values())

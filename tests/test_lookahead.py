@@ -31,6 +31,18 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 # oracle, the per-depth figures, the command line
 
 
+class Reading(torch.nn.Module):
+    """A trajectory encoder's LSTMCell that records each input it reads, the imagined steps, in `reads`."""
+
+    def __init__(self, cell, reads):
+        super().__init__()
+        self.cell, self.hidden_size, self.reads = cell, cell.hidden_size, reads
+
+    def forward(self, x, hc):
+        self.reads.append(x.detach().clone())
+        return self.cell(x, hc)
+
+
 def spread_agent(vocab, cfg, feature_dim, seed=0, tau_scale=1.0):
     """An RPA agent whose greedy actions vary with the state (its policy reads s_t with 20 times its initial
     weights, its head has 4 times its own) and, with tau_scale, with tau' (the action predictor's weights on it)."""
@@ -75,16 +87,7 @@ def test_oracle_imagines_what_the_simulator_gives_for_the_actions_it_takes(synth
     oracle.env = env
     reads, taken = [], [torch.arange(J).expand(B, J)]
 
-    class Reading(torch.nn.Module):
-        def __init__(self, cell):
-            super().__init__()
-            self.cell, self.hidden_size = cell, cell.hidden_size
-
-        def forward(self, x, hc):
-            reads.append(x.detach().clone())
-            return self.cell(x, hc)
-
-    oracle.traj_encoder = Reading(oracle.traj_encoder)
+    oracle.traj_encoder = Reading(oracle.traj_encoder, reads)
     model.policy.head.register_forward_hook(lambda mod, inp, out: taken.append(out.argmax(-1)))
     with torch.no_grad():
         oracle(model.policy, *decision_inputs(model, obs))
@@ -394,16 +397,7 @@ def test_look_ahead_imagines_action_j_then_the_policy_s_greedy_actions():
     model.lookahead.env_model = Imagined()
     reads = []
 
-    class Reading(torch.nn.Module):
-        def __init__(self, cell):
-            super().__init__()
-            self.cell, self.hidden_size = cell, cell.hidden_size
-
-        def forward(self, x, hc):
-            reads.append(x.detach().clone())
-            return self.cell(x, hc)
-
-    model.lookahead.traj_encoder = Reading(model.lookahead.traj_encoder)
+    model.lookahead.traj_encoder = Reading(model.lookahead.traj_encoder, reads)
     text = tuple(x.detach() for x in model.encoder(torch.randint(3, 30, (B, 5)), torch.tensor([5, 2])))
     s, h, m = torch.rand(B, F), torch.randn(B, cfg.hidden), torch.randn(B, cfg.hidden)
     with torch.no_grad():

@@ -890,7 +890,7 @@ def test_real_data_counts(real_dir, real_world, real_episodes):
 # checked against the rules of the actions (docs/simulator.md) at every state of the 72 scans.
 
 
-def plain_obs(world, episodes, idx, vp, view, ended):
+def obs_by_definition(world, episodes, idx, vp, view, ended):
     """An observation from its definition, at given viewpoints, views and ends: the teacher by
     env_r2r.teacher_action (its plain form, not World's table), the distance by World.distance."""
     goal, n = episodes.goal[idx], episodes.instr_len[idx]
@@ -912,7 +912,7 @@ def _same_rollouts(world, episodes, seed, batch=100, max_steps=40):
     """Random batches of episodes under random action sequences, half teacher actions and half uniform
     over the six (stop rarer, so that episodes run long). After every step: a live agent is in the state that
     World.transition gives for its action, an ended one where it was; an episode ends at stop or max_steps;
-    the observation is plain_obs's; the trajectories are the poses of the live steps. Returns how many steps
+    the observation is obs_by_definition's; the trajectories are the poses of the live steps. Returns how many steps
     moved to another viewpoint."""
     rng = np.random.default_rng(seed)
     env, V = E.R2RBatch(world, episodes, batch, max_steps=max_steps), E.N_VIEWS
@@ -924,7 +924,7 @@ def _same_rollouts(world, episodes, seed, batch=100, max_steps=40):
         obs = env.reset(idx)
         view0 = np.round(episodes.heading[idx] / E.HEADING_STEP).astype(np.int64) % 12 + 12  # level, the task's heading
         assert np.array_equal(obs["vp"], episodes.start[idx]) and np.array_equal(obs["view"], view0)
-        assert_same_obs(obs, plain_obs(world, episodes, idx, obs["vp"], obs["view"], np.zeros(batch, bool)), (k, 0))
+        assert_same_obs(obs, obs_by_definition(world, episodes, idx, obs["vp"], obs["view"], np.zeros(batch, bool)), (k, 0))
         trajs = [[pose(obs, b)] for b in range(batch)]
         t = 0
         while not obs["ended"].all():
@@ -934,7 +934,7 @@ def _same_rollouts(world, episodes, seed, batch=100, max_steps=40):
             live, s = ~prev["ended"], prev["vp"] * V + prev["view"]
             np.testing.assert_array_equal(obs["vp"] * V + obs["view"], np.where(live, world.transition[s, a], s))
             np.testing.assert_array_equal(obs["ended"], prev["ended"] | (a == E.STOP) | (t >= max_steps))
-            assert_same_obs(obs, plain_obs(world, episodes, idx, obs["vp"], obs["view"], obs["ended"]), (k, t))
+            assert_same_obs(obs, obs_by_definition(world, episodes, idx, obs["vp"], obs["view"], obs["ended"]), (k, t))
             assert env.t == t
             for b in np.flatnonzero(live):
                 trajs[b].append(pose(obs, b))
