@@ -480,6 +480,8 @@ def eval_jobs(args, config_cls):
     """Every (path, checkpoint, config, split, episodes, world, outputs) that `rpa.py eval` runs, all of its
     inputs and outputs checked before the first: one world per feature source and vocabulary."""
     splits = args.split.split(",")
+    if len(set(splits)) < len(splits):  # as load_tasks refuses it, before any checkpoint is evaluated twice
+        raise E.DataError("--split %s names a split twice" % args.split)
     if args.out and (len(args.ckpt) > 1 or len(splits) > 1):
         raise E.DataError("--out takes one checkpoint and one split; use --out-dir for several")
     outs, seen = [o for c in args.ckpt for s in splits for o in eval_outputs(args, c, s) if o], set()

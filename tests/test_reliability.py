@@ -558,6 +558,7 @@ def test_a_pickled_checkpoint_gets_one_clean_line_and_no_blank_line(tmp_path, mo
 @pytest.mark.parametrize("cmd, says", [
     (["eval", "CKPT", "--batch", "0"], "--batch: 0 is out of range"),
     (["eval", "CKPT", "--limit", "-1"], "--limit: -1 is out of range"),
+    (["eval", "CKPT", "--split", "val_seen,val_seen"], "--split val_seen,val_seen names a split twice"),
     (["train", "--phase", "xe", "--out", "OUT", "--seed", "-1"], "--seed -1 is out of range"),
     (["train", "--phase", "xe", "--out", "OUT", "--seed", str(2 ** 40)], "--seed %d is out of range" % 2 ** 40),
     (["train", "--phase", "xe", "--out", "OUT", "--env-dropout", "1"], "--env-dropout 1.0 is out of range"),
