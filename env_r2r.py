@@ -390,6 +390,13 @@ class R2RBatch:
         self.active.append(live)
         return self.observe()
 
+    def action_rewards(self):
+        """(B, A) the true reward r_t = D(s_t) - D(s_{t+1}) (Eq. 10) of every action from each episode's state, one
+        lookup in World.transition: the progress head's labels (rpa.py, Config.progress); 0 once an episode ended."""
+        w, s = self.world, self.vp * N_VIEWS + self.view  # (B,)
+        d1 = w.distance(w.transition[s] // N_VIEWS, self.goal[:, None])  # (B, A) metres to the goal after each action
+        return np.where(self.ended[:, None], 0.0, w.distance(self.vp, self.goal)[:, None] - d1).astype(np.float32)
+
     def trajectories(self):
         """The batch's episodes in the official results format, start position included."""
         out = []
