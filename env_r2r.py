@@ -1,14 +1,13 @@
 """A compact Room-to-Room simulator on the Matterport3D connectivity graphs (NumPy only; SciPy optional).
 
-The simulator's discretized-view mode, as the RPA paper and the original R2R baseline use it: 12 headings x 3
-elevations per viewpoint, six low-level actions, "forward" to navigable location 1 (the adjacent viewpoint nearest the
-view's centre). What does not change is tabulated once per World, so that a step of the batch is a few gathers. With
-infer_numpy.py it is all that NumPy-only evaluation needs; its command line is support/r2r_tools.py.
-
+The simulator's discretized-view mode, as the paper and the R2R baseline use it: 12 headings x 3 elevations, six
+actions, forward to navigable location 1 (the neighbour nearest the view's centre). What does not change is tabulated
+once per World: a step is a few gathers. All that infer_numpy.py needs; its command line is support/r2r_tools.py.
 Shape legend (as rpa.py and infer_numpy.py): B batch, L instruction tokens, F state features, A = 6 actions, G
 viewpoints of all loaded scans, N of one scan, V = 36 views of a viewpoint, K directed edges, E episodes, T steps.
 """
-import argparse, base64, collections, copy, hashlib, io, json, math, os, re, stat, string, sys, tempfile, time, zipfile
+import argparse, base64, collections, contextlib, copy, functools, hashlib, io, json, math, os, re, stat, string, sys
+import tempfile, time, zipfile
 
 import numpy as np
 
@@ -30,15 +29,9 @@ METRIC_KEYS = ("TL", "NE", "SR", "OSR", "SPL", "nDTW", "SDTW", "CLS")
 
 # ----------------------------------------------------------------------------------------------------------
 # Graph: a scan's included viewpoints, undirected edges, shortest paths; World: all loaded scans in one index space
-def all_scans(data_dir):
-    """The scan ids that connectivity/scans.txt lists (90 for the full data): World(d, all_scans(d))."""
-    with open(os.path.join(data_dir, "connectivity", "scans.txt")) as f:
-        return f.read().split()
-
 def read_connectivity(data_dir, scan):
     path = os.path.join(data_dir, "connectivity", "%s_connectivity.json" % scan)
-    if not os.path.isfile(path):
-        raise DataError("unknown scan %r: no %s" % (scan, path))
+    need(os.path.isfile(path), "unknown scan %r: no %s" % (scan, path))
     data = read_json(path)
     check_connectivity(data, path)
     inc = np.array([x["included"] for x in data], dtype=bool)
@@ -74,13 +67,11 @@ def shortest_paths(weights, use_scipy=True):
     return dist, nxt.astype(np.int64)
 
 class World:
-    """The graphs, shortest paths, forward targets, state features and step tables of a set of scans. Viewpoints of
-    all scans share one global index g, a state (viewpoint, view) one index s = g * V + view; per-scan (N, N) matrices
-    are stored flat, so that a distance or next hop of a batch is one gather: flat[pair_off[scan] + i * n + j]."""
+    """The graphs, shortest paths, forward targets, features and step tables of a set of scans. All viewpoints share
+    one index g, a state one index s = g * V + view; each scan's (N, N) is flat: flat[pair_off[scan] + i * n + j]."""
 
     def __init__(self, data_dir, scans, features="geometry", use_scipy=True, cache_dir=None, log=None):
         self.data_dir, self.features, self.scans = data_dir, features, sorted(set(scans))
-        self.scan_index = {s: k for k, s in enumerate(self.scans)}
         self.graph, self.vp_ids, parts = {}, [], []  # graph: scan -> (pos (N, 3), adj (N, N), vis (N, N))
         g = p = e = 0  # the scan's first viewpoint, pair and edge in the global numbering
         for k, scan in enumerate(self.scans):
@@ -105,8 +96,7 @@ class World:
          self.adj_flat, self.hop_flat, self.fwd, src, dst) = map(np.concatenate, zip(*parts))
         self.index = {(self.scans[s], v): i for i, (s, v) in enumerate(zip(self.scan_of, self.vp_ids))}
         self.row_start = self.pair_off[self.scan_of] + self.local * self.n_of[self.scan_of]  # (G,) flat row of g
-        # The tables that make a step and the teacher one gather each; the teacher's action depends only on the edge
-        # to the next hop and the view, so it is tabulated once per directed edge and view.
+        # A step and the teacher are one gather each: the teacher's action depends only on the next edge and the view
         self.transition = transitions(self.fwd)  # (G * V, A) the state after each action
         toward = teacher_toward(self.pos[dst] - self.pos[src], np.arange(N_VIEWS)[:, None])  # (V, K)
         self.teacher_by_hop = np.concatenate([np.full((1, N_VIEWS), STOP), toward.T])  # (1 + K, V)
@@ -127,7 +117,7 @@ class World:
         return self.adj_flat[self.pair(a, b)]
 
     def teacher(self, vp, view, goal):
-        """teacher_action of a batch, looked up by the edge to the next hop and the view: (B,)."""
+        """The teacher's action of a batch, looked up by the edge to the next hop and the view (stop at hop 0): (B,)."""
         return self.teacher_by_hop[self.hop_flat[self.pair(vp, goal)], view]
 
     def vp(self, scan, viewpoint, where="results"):
@@ -149,9 +139,8 @@ def view_angles():
     return (k % 12) * HEADING_STEP, (k // 12 - 1) * HEADING_STEP
 
 def forward_targets(pos, adj):
-    """Navigable location 1 of every view, fwd (N, V) (-1 where none), and the neighbours in view, (N, V, N). As the
-    simulator: a neighbour is navigable from a view when its horizontal direction lies within the camera's half
-    horizontal field of view, sorted by sqrt(rel_heading^2 + rel_elevation^2) after the current viewpoint."""
+    """Navigable location 1 of every view, fwd (N, V) (-1 where none), and the neighbours in view (N, V, N). As the
+    simulator: the neighbour within half the hfov nearest by sqrt(rel_heading^2 + rel_elevation^2)."""
     hk, ek = view_angles()
     deg = adj.sum(1)
     nbr = np.argsort(~adj, axis=1, kind="stable")[:, : max(deg.max(), 1)]  # (N, D) neighbours first
@@ -168,9 +157,8 @@ def forward_targets(pos, adj):
     return fwd, in_view
 
 def transitions(fwd):
-    """The state after each action from every state s = g * V + view: (G * V, A). Left and right turn by 30 degrees,
-    up and down tilt by 30 within [-30, +30], forward moves to navigable location 1 keeping the view, stop stays; a
-    move that is not possible (a tilt at the limit, forward without a navigable location) leaves the state as it is."""
+    """The state after each action from every state s = g * V + view: (G * V, A). Turns by 30 degrees, tilts by 30
+    within [-30, +30], forward to navigable location 1 keeping the view; stop, and a move not possible, stay put."""
     s = np.arange(fwd.size)  # (G * V,)
     g, view = np.divmod(s, N_VIEWS)
     heading, level, f = view % 12, view // 12, fwd.ravel()
@@ -184,8 +172,7 @@ def transitions(fwd):
     return out
 
 def teacher_toward(d, view):
-    """The shortest-path teacher of the original R2R baseline: the action toward a next hop that lies at d (..., 3)
-    from the agent, seen from view (...). World tabulates it for every edge and view."""
+    """The R2R baseline's shortest-path teacher: the action toward a next hop at d (..., 3) from the view (...)."""
     heading, level = (view % 12) * HEADING_STEP, view // 12  # level 0 looks down, 1 level, 2 up
     target = np.arctan2(d[..., 0], d[..., 1])  # heading of the next hop, clockwise from +y
     rh = wrap(target - heading)
@@ -199,17 +186,9 @@ def teacher_toward(d, view):
     unseen = np.select([level == 0, level == 2], [UP, DOWN], turn)
     return np.where(np.abs(rh) <= HALF_HFOV, seen, unseen).astype(np.int64)
 
-def teacher_action(world, vp, view, goal):
-    """The teacher's action of a batch: (B,). Stop at the goal, and where no path leads to it. Any world with pos and
-    next_hop will do; World.teacher looks the same actions up in a table built with teacher_toward."""
-    hop = world.next_hop(vp, goal)  # (B,)
-    toward = teacher_toward(world.pos[hop] - world.pos[vp], view)  # (B,)
-    return np.where((vp == goal) | (hop < 0), STOP, toward)
-
 def geometry_features(pos, adj, vis):
-    """The offline state s_t of every view of one scan: (N, V, F) in [0, 1], F = 128, from pos (N, 3) viewpoint
-    positions, adj (N, N) navigable edges and vis (N, N) visible viewpoints. Headings are relative to the view's, in
-    8 sectors of 45 degrees (sector 0 straight ahead); the blocks, at their lines, are docs/simulator.md's table."""
+    """The offline state s_t of every view of one scan, (N, V, F = 128) in [0, 1], from positions pos (N, 3), edges adj
+    and visibility vis (N, N). Headings relative to the view's, in 8 sectors of 45 degrees (docs/simulator.md)."""
     n = len(pos)
     hk, ek = view_angles()
     d = pos[None, :, :] - pos[:, None, :]  # (N, N, 3) from i to j
@@ -217,10 +196,8 @@ def geometry_features(pos, adj, vis):
     rh = wrap(np.arctan2(d[..., 0], d[..., 1])[:, None, :] - hk[None, :, None])  # (N, V, N)
     re_ = np.arctan2(d[..., 2], np.hypot(d[..., 0], d[..., 1]))[:, None, :] - ek[None, :, None]  # (N, V, N)
     sector = np.round(rh / (np.pi / 4)).astype(np.int64) % 8  # (N, V, N)
-    adj3 = np.broadcast_to(adj[:, None, :], rh.shape)  # (N, V, N), as vis3, dist3, dz3
-    vis3 = np.broadcast_to((vis & ~np.eye(n, dtype=bool))[:, None, :], rh.shape)
-    dist3 = np.broadcast_to(dist[:, None, :], rh.shape)
-    dz3 = np.broadcast_to(d[:, None, :, 2], rh.shape)  # the height step from i to j
+    adj3, vis3, dist3, dz3 = (np.broadcast_to(x[:, None], rh.shape)  # (N, V, N) each; dz3: the height step i -> j
+                              for x in (adj, vis & ~np.eye(n, dtype=bool), dist, d[..., 2]))
 
     def hist(mask, bins, nbins, cap):  # count of j with mask per bin -> (N, V, nbins) / cap
         onehot = (bins[..., None] == np.arange(nbins)) & mask[..., None]  # (N, V, N, nbins)
@@ -268,15 +245,11 @@ BASE_VOCAB = ("<PAD>", "<UNK>", "<EOS>")
 PAD, UNK, EOS = range(3)
 
 def tokenize(sentence):
-    """The original R2R tokenizer: split on non-alphanumerics, lowercase, punctuation as tokens. As the original, a
-    run of punctuation is split into characters ("!?" -> "!", "?") unless it is only full stops ("..." stays one
-    token) or holds other characters, such as the space in ". ,"."""
+    """The original R2R tokenizer: split on non-alphanumerics, lowercase, punctuation as tokens; a run of punctuation
+    is split into characters ("!?" -> "!", "?") unless only full stops ("...") or holding others (a space: ". ,")."""
     toks = []
     for word in [s.strip().lower() for s in _SPLIT_RE.split(sentence.strip()) if len(s.strip()) > 0]:
-        if all(c in string.punctuation for c in word) and not all(c == "." for c in word):
-            toks += list(word)
-        else:
-            toks.append(word)
+        toks += list(word) if all(c in string.punctuation for c in word) and not all(c == "." for c in word) else [word]
     return toks
 
 def build_vocab(tasks, min_count=5):
@@ -285,10 +258,8 @@ def build_vocab(tasks, min_count=5):
     return list(BASE_VOCAB) + [w for w, n in count.most_common() if n >= min_count]
 
 def encode(sentence, word_to_index, max_len=MAX_INSTR_LEN):
-    """Token ids of the reversed sentence, cut to max_len - 1, then <EOS>: at most max_len ids. Reversed as the
-    original R2R baseline (a seq2seq trick our attention decoder does not need, kept as the paper builds on that code);
-    the cut keeps the instruction's end. The original appends <EOS> before cutting, so its longest instructions (80 or
-    more tokens, 0.6 % of train) lose it; here every instruction ends with one."""
+    """Token ids of the reversed sentence (as the R2R baseline the paper builds on), cut to max_len - 1 (keeping the
+    instruction's end), then <EOS>. The original cuts after appending <EOS>, so 0.6 % of train instructions lose it."""
     ids = [word_to_index.get(w, UNK) for w in tokenize(sentence)[::-1]][: max_len - 1]
     return ids + [EOS]
 
@@ -298,18 +269,15 @@ class Episodes:
     def __init__(self, world, tasks, vocab):
         w2i = {w: i for i, w in enumerate(vocab)}
         items = [(t, k, s) for t in tasks for k, s in enumerate(t["instructions"])]  # one per instruction
-        if not items:
-            raise DataError("the split has no instructions")
+        need(items, "the split has no instructions")
         self.instr_ids = ["%s_%d" % (t["path_id"], k) for t, k, _ in items]
         self.scans, self.instructions = [t["scan"] for t, _, _ in items], [s for _, _, s in items]
         self.paths = [[world.vp(t["scan"], v, "task %s" % t["path_id"]) for v in t["path"]] for t, _, _ in items]
         self.start, self.goal = np.array([p[0] for p in self.paths]), np.array([p[-1] for p in self.paths])
         self.heading = np.array([t["heading"] for t, _, _ in items])
         tokens = [encode(s, w2i) for s in self.instructions]
-        self.instr_len = np.array([len(x) for x in tokens])  # (E,)
-        self.instr = np.zeros((len(tokens), self.instr_len.max()), dtype=np.int64)  # (E, L)
-        for i, x in enumerate(tokens):
-            self.instr[i, : len(x)] = x
+        self.instr_len, L = np.array([len(x) for x in tokens]), max(map(len, tokens))  # (E,), the longest
+        self.instr = np.array([x + [PAD] * (L - len(x)) for x in tokens], dtype=np.int64)  # (E, L)
         self.by_id = {iid: i for i, iid in enumerate(self.instr_ids)}
 
     def __len__(self):
@@ -332,9 +300,8 @@ class Episodes:
         return sub
 
 class R2RBatch:
-    """A batch of R2R episodes: reset() and step(actions) return a dict of (B, ...) arrays (see observe). A step is
-    one gather in World.transition; an episode that has ended stays where it is. Training batches come from a seeded
-    permutation of the episodes (state_dict() records the position); reset(idx) runs given episodes, as evaluation."""
+    """A batch of episodes: reset() and step(actions) return (B, ...) arrays (observe); a step is one gather in
+    World.transition, an ended episode stays. reset() walks a seeded permutation (state_dict), reset(idx) given ones."""
 
     def __init__(self, world, episodes, batch_size=100, seed=0, max_steps=20):
         self.world, self.episodes, self.batch_size, self.max_steps = world, episodes, batch_size, max_steps
@@ -401,14 +368,11 @@ class R2RBatch:
         """The batch's episodes in the official results format, start position included."""
         out = []
         for b, e in enumerate(self.idx):
-            traj = [self._pose(*self.history[0], b)]
-            traj += [self._pose(*self.history[t + 1], b) for t, live in enumerate(self.active) if live[b]]
+            steps = [self.history[0]] + [self.history[t + 1] for t, live in enumerate(self.active) if live[b]]
+            traj = [[self.world.vp_ids[vp[b]], float((view[b] % 12) * HEADING_STEP),
+                     float((view[b] // 12 - 1) * HEADING_STEP)] for vp, view in steps]  # viewpoint, heading, elevation
             out.append({"instr_id": self.episodes.instr_ids[e], "trajectory": traj})
         return out
-
-    def _pose(self, vp, view, b):
-        return [self.world.vp_ids[vp[b]], float((view[b] % 12) * HEADING_STEP),
-                float((view[b] // 12 - 1) * HEADING_STEP)]
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -424,9 +388,8 @@ def dtw(dist_matrix):
     return cost[P, R]
 
 def path_metrics(pred, ref, dist, threshold=SUCCESS_M):
-    """Metrics of one episode. pred, ref: viewpoint sequences; dist(a, b): shortest distance of arrays. TL, NE, SR,
-    OSR, SPL as the official R2R evaluator; nDTW and SDTW (Ilharco et al. 2019) and CLS (Jain et al. 2019) on the
-    predicted path with consecutive repeats (turns in place) removed."""
+    """Metrics of one episode from viewpoints pred, ref and dist(a, b) of arrays: TL, NE, SR, OSR, SPL as the official
+    evaluator; nDTW, SDTW (Ilharco et al. 2019), CLS (Jain et al. 2019) on pred without repeats (turns in place)."""
     pred, ref = np.asarray(pred), np.asarray(ref)
     tl = float(dist(pred[:-1], pred[1:]).sum())
     ne = float(dist(pred[-1:], ref[-1:])[0])
@@ -445,43 +408,38 @@ def path_metrics(pred, ref, dist, threshold=SUCCESS_M):
             "nDTW": ndtw, "SDTW": sr * ndtw, "CLS": pc * ls}
 
 def score(world, episodes, results):
-    """Mean metrics of a results list [{"instr_id", "trajectory": [[vp, heading, elevation], ...]}], checked as the
-    official evaluator checks them: every instruction of the split once, the start position first, and moves only
-    along graph edges. Returns (means, per-episode list)."""
-    if any(len(p) < 2 for p in episodes.paths):
-        raise DataError("results: the split has no goals to score against (test is scored by the leaderboard server)")
+    """(means, per-episode list) of results [{"instr_id", "trajectory": [[vp, heading, elevation], ...]}], checked as
+    the official evaluator: each instruction of the split once, from its start position, moving only along edges."""
+    need(all(len(p) >= 2 for p in episodes.paths),
+         "results: the split has no goals to score against (test is scored by the leaderboard server)")
     seen, per = set(), []
     for r in results:
         iid = r.get("instr_id") if isinstance(r, dict) else None
-        if not isinstance(iid, str) or iid not in episodes.by_id:
-            raise DataError("results: unknown instruction id %r" % (iid,))
-        if iid in seen:
-            raise DataError("results: instruction id %r appears twice" % iid)
+        need(isinstance(iid, str) and iid in episodes.by_id, "results: unknown instruction id %r" % (iid,))
+        need(iid not in seen, "results: instruction id %r appears twice" % iid)
         seen.add(iid)
         e = episodes.by_id[iid]
         try:
             pred = np.array([world.vp(episodes.scans[e], p[0], "results %s" % iid) for p in r["trajectory"]])
         except (KeyError, TypeError, IndexError):
             raise DataError("results %s: trajectory is not a list of [viewpoint, heading, elevation]" % iid) from None
-        if len(pred) == 0 or pred[0] != episodes.start[e]:
-            raise DataError("results %s: the trajectory must start at the episode's start position" % iid)
+        need(len(pred) > 0 and pred[0] == episodes.start[e],
+             "results %s: the trajectory must start at the episode's start position" % iid)
         bad = (pred[1:] != pred[:-1]) & ~world.is_edge(pred[:-1], pred[1:])  # (T,) a move along no edge
         if bad.any():
             t = int(np.flatnonzero(bad)[0])
             raise DataError("results %s: step %d jumps from %s to %s, which is no edge of the graph"
                             % (iid, t + 1, world.vp_ids[pred[t]], world.vp_ids[pred[t + 1]]))
         per.append(dict(path_metrics(pred, episodes.paths[e], world.distance), instr_id=iid))
-    if len(seen) < len(episodes):
-        raise DataError("results: %d instruction ids of the split are missing, e.g. %s" % (
-            len(episodes) - len(seen), next(i for i in episodes.instr_ids if i not in seen)))
+    need(len(seen) == len(episodes), "results: %d instruction ids of the split are missing, e.g. %s"
+         % (len(episodes) - len(seen), next((i for i in episodes.instr_ids if i not in seen), None)))
     return {k: float(np.mean([m[k] for m in per])) for k in METRIC_KEYS}, per
 
 def metrics_table(rows):
     """A small human-readable table of {name: metrics}."""
     lines = ["%-22s" % "" + "".join("%8s" % k for k in METRIC_KEYS)]
-    for name, m in rows.items():
-        lines.append("%-22s" % name + "".join("%8.2f" % m[k] if k in ("TL", "NE") else "%8.3f" % m[k]
-                                              for k in METRIC_KEYS))
+    lines += ["%-22s" % name + "".join(("%8.2f" if k in ("TL", "NE") else "%8.3f") % m[k] for k in METRIC_KEYS)
+              for name, m in rows.items()]
     return "\n".join(lines)
 
 
@@ -510,17 +468,13 @@ def load_tasks(data_dir, splits):
     """The task items of one or more splits ("train" or "train,val_seen"), one per path."""
     items, splits = [], splits.split(",") if isinstance(splits, str) else list(splits)
     for k, split in enumerate(splits):
-        if split in splits[:k]:
-            raise DataError("split %s is named twice" % split)
-        if split not in SPLITS:
-            raise DataError("unknown split %r; choose from %s" % (split, ", ".join(SPLITS)))
+        need(split not in splits[:k], "split %s is named twice" % split)
+        need(split in SPLITS, "unknown split %r; choose from %s" % (split, ", ".join(SPLITS)))
         path = os.path.join(data_dir, "R2R_%s.json" % split)
-        if not os.path.isfile(path):
-            raise DataError("missing %s; fetch it with: python -m support.r2r_tools download" % path)
+        need(os.path.isfile(path), "missing %s; fetch it with: python -m support.r2r_tools download" % path)
         split_items = read_json(path)
         check_tasks(split_items, path)
-        if not split_items:
-            raise DataError("%s holds no tasks: the split %s is empty" % (path, split))
+        need(split_items, "%s holds no tasks: the split %s is empty" % (path, split))
         items += split_items
     return items
 
@@ -531,55 +485,46 @@ def is_task(t):
             and is_number(t["heading"]) and is_list_of(t["instructions"], str))
 
 def check_tasks(items, where):
-    """Raise DataError unless items is a list of R2R task items: scan (string), path_id, path (viewpoint ids),
-    heading (a number), instructions (strings)."""
+    """Raise DataError unless items is a list of R2R task items (the fields its message names)."""
     bad = next((k for k, t in enumerate(items) if not is_task(t)), None) if isinstance(items, list) else 0
-    if bad is not None:
-        raise DataError("%s: item %d is not an R2R task (needs scan, path_id, path: a list of viewpoint ids, "
-                        "heading: a number, instructions: a list of strings)" % (where, bad))
+    need(bad is None, "%s: item %s is not an R2R task (needs scan, path_id, path: a list of viewpoint ids, "
+         "heading: a number, instructions: a list of strings)" % (where, bad))
 
 def check_connectivity(data, where):
-    """Raise DataError unless data is a connectivity graph: a list of viewpoints with a 4x4 pose (16 numbers) and
-    included / visible / unobstructed flags (booleans) over all viewpoints of the scan."""
+    """Raise DataError unless data is a connectivity graph: viewpoints with a 4x4 pose and flags over all of them."""
     ok = isinstance(data, list) and len(data) > 0 and all(
         isinstance(x, dict) and isinstance(x.get("image_id"), str) and isinstance(x.get("included"), bool)
         and isinstance(x.get("pose"), list) and len(x["pose"]) == 16 and all(map(is_number, x["pose"]))
         and all(is_list_of(x.get(k), bool) and len(x[k]) == len(data) for k in ("visible", "unobstructed"))
         for x in data)
-    if not ok:
-        raise DataError("%s is not a connectivity graph (a list of viewpoints with image_id, pose: 16 numbers, "
-                        "included, visible, unobstructed: booleans)" % where)
+    need(ok, "%s is not a connectivity graph (a list of viewpoints with image_id, pose: 16 numbers, "
+         "included, visible, unobstructed: booleans)" % where)
 
 def _cache_dir(data_dir):
     """$R2R_CACHE, else <data_dir>/features when writable, else $XDG_CACHE_HOME (~/.cache)/rpa_r2r/features."""
     if os.environ.get("R2R_CACHE"):
         return os.environ["R2R_CACHE"]
-    # the permission bits, not os.access (root may write anywhere): a data folder laid read-only stays untouched
-    if os.stat(data_dir).st_mode & stat.S_IWUSR:
+    if os.stat(data_dir).st_mode & stat.S_IWUSR:  # mode bits, not os.access: root may write to a read-only folder
         return os.path.join(data_dir, "features")
     return os.path.join(os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "rpa_r2r", "features")
 
 def inputs_of(data_dir, features=(), cache_dir=None):
-    """What a command reads beside its checkpoints, for check_output: the data folder (task files, graphs,
-    scans.txt), the feature cache (cache_dir, else its default) and the file of each `resnet:PATH` in features."""
+    """What a command reads beside its checkpoints (for check_output): the data, its feature cache, resnet files."""
     resnet = [f[len("resnet:"):] for f in features if f and f.startswith("resnet:")]
     return [data_dir, cache_dir or _cache_dir(data_dir)] + resnet
 
 def geometry_cache_path(cache_dir, scan, graph):
-    """The cache file of a scan's geometric features, named by a digest of its graph (positions, navigable and
-    visible viewpoints), so that an edited graph never reuses the features of the old one."""
+    """The cache file of a scan's geometric features, named by a digest of its graph: an edited one never reuses it."""
     digest = hashlib.sha256(b"".join(np.ascontiguousarray(a).tobytes() for a in graph)).hexdigest()[:16]
     return os.path.join(cache_dir, "geometry-v%d" % GEOMETRY_VERSION, "%s-%s.npy" % (scan, digest))
 
 def load_features(world, features, cache_dir=None, log=None):
-    """State features of every view: (G, V, F). features: geometry | view | none | resnet:PATH; view keeps VIEW_DIMS
-    (F = 35), nothing from beside or behind the agent, as the paper's state is the current view's image."""
+    """State features of every view (G, V, F): geometry, view (VIEW_DIMS: what the camera sees), none or resnet:PATH."""
     if features == "none":
         return np.broadcast_to(np.zeros(GEOMETRY_DIM, np.float32), (len(world.vp_ids), N_VIEWS, GEOMETRY_DIM))
     if features.startswith("resnet:"):
         return read_resnet_tsv(features[len("resnet:"):], world)
-    if features not in ("geometry", "view"):
-        raise DataError("unknown features %r; use geometry, view, none or resnet:PATH" % features)
+    need(features in ("geometry", "view"), "unknown features %r; use geometry, view, none or resnet:PATH" % features)
     cache_dir, out, computed, t0 = cache_dir or _cache_dir(world.data_dir), [], 0, time.time()
     for k, scan in enumerate(world.scans):
         path = geometry_cache_path(cache_dir, scan, world.graph[scan])
@@ -593,10 +538,8 @@ def load_features(world, features, cache_dir=None, log=None):
             f = None  # no cache file yet, or an unreadable one
         if f is None:
             f = geometry_features(*world.graph[scan])
-            try:
+            with contextlib.suppress(DataError):  # a read-only cache costs time, not correctness
                 atomic_save(path, lambda fh: np.save(fh, f))
-            except DataError:
-                pass  # a read-only cache costs time, not correctness
             computed += 1
             if log:
                 log("\rgeometry features: %d/%d scans, %.0f s" % (k + 1, len(world.scans), time.time() - t0))
@@ -608,14 +551,12 @@ def load_features(world, features, cache_dir=None, log=None):
 
 def read_resnet_tsv(path, world):
     """The standard R2R ResNet-152 TSV: scanId, viewpointId, image_w, image_h, vfov, features (base64 f32 36x2048)."""
-    if not os.path.isfile(path):
-        raise DataError("no ResNet feature file at %s" % path)
+    need(os.path.isfile(path), "no ResNet feature file at %s" % path)
     feats, seen = None, np.zeros(len(world.vp_ids), dtype=bool)
     with open(path, encoding="ascii", errors="replace") as f:  # a binary file fails the field checks below
         for lineno, line in enumerate(f, 1):
             cols, where = line.rstrip("\n").split("\t"), "%s:%d:" % (path, lineno)
-            if len(cols) != 6:
-                raise DataError("%s expected 6 tab-separated fields, got %d" % (where, len(cols)))
+            need(len(cols) == 6, "%s expected 6 tab-separated fields, got %d" % (where, len(cols)))
             g = world.index.get((cols[0], cols[1]))
             if g is None:
                 continue  # a viewpoint of a scan we did not load
@@ -623,20 +564,17 @@ def read_resnet_tsv(path, world):
                 x = np.frombuffer(base64.b64decode(cols[5], validate=True), dtype=np.float32)
             except (ValueError, TypeError):
                 raise DataError("%s features are not base64 float32" % where) from None
-            if x.size == 0 or x.size % N_VIEWS:
-                raise DataError("%s %d floats is not 36 views" % (where, x.size))
-            if not np.isfinite(x).all():
-                raise DataError("%s features that are not finite (NaN or infinite)" % where)
+            need(x.size > 0 and x.size % N_VIEWS == 0, "%s %d floats is not 36 views" % (where, x.size))
+            need(np.isfinite(x).all(), "%s features that are not finite (NaN or infinite)" % where)
             x = x.reshape(N_VIEWS, -1)
             if feats is None:
                 feats = np.zeros((len(world.vp_ids), N_VIEWS, x.shape[1]), np.float32)
-            elif x.shape[1] != feats.shape[2]:
-                raise DataError("%s feature dimension %d, earlier lines %d" % (where, x.shape[1], feats.shape[2]))
+            need(x.shape[1] == feats.shape[2], "%s feature dimension %d, earlier lines %d"
+                 % (where, x.shape[1], feats.shape[2]))
             feats[g], seen[g] = x, True
-    if not seen.all():
-        g = int(np.flatnonzero(~seen)[0])
-        raise DataError("%s has no features for viewpoint %s of scan %s (%d missing)"
-                        % (path, world.vp_ids[g], world.scans[world.scan_of[g]], (~seen).sum()))
+    g = int(np.argmax(~seen))  # the first viewpoint without features, if any
+    need(seen.all(), "%s has no features for viewpoint %s of scan %s (%d missing)"
+         % (path, world.vp_ids[g], world.scans[world.scan_of[g]], (~seen).sum()))
     return feats
 
 
@@ -646,16 +584,21 @@ MAX_JSON_BYTES = 256 << 20  # refused unread: the largest real file (R2R_train.j
 MAX_MODEL_BYTES = 4 << 30  # checkpoints and exports: a resumable paper-preset last.pt is about 0.2 GB
 TMP_PREFIX = ".tmp-"  # atomic_save's temp files: one left by a killed write is never a file of the user's
 NPY_HEADERS = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
+STREAMS = ("/dev/null", "/dev/stdout", "/dev/stderr")  # the outputs that are no regular file: written in place
 
 class DataError(Exception):
     """A user's mistake (missing data, bad file, bad argument): the CLIs print it on one line, exit 2."""
 
+def need(ok, msg):
+    """The one check of the edges: a DataError saying msg unless ok."""
+    if not ok:
+        raise DataError(msg)
+
 def check_size(path, limit):
     """Refuse a file far larger than any real one before reading it whole."""
     size = os.path.getsize(path)
-    if size > limit:
-        raise DataError("%s is %.1f GB, far larger than any file of this kind (at most %.2f GB); refused unread"
-                        % (path, size / 1e9, limit / 1e9))
+    need(size <= limit, "%s is %.1f GB, far larger than any file of this kind (at most %.2f GB); refused unread"
+         % (path, size / 1e9, limit / 1e9))
 
 def read_json(path):
     """A JSON file's content; a file that is too large, unreadable or not JSON is a DataError naming it."""
@@ -670,27 +613,43 @@ def read_json(path):
     except RecursionError:
         raise DataError("%s is nested too deeply to be a file of this project; refused" % path) from None
 
-def read_npz(path, what):
-    """The arrays of an .npz file, read without pickles and only once every .npy header claims no more than the zip
-    holds (no array is allocated that the file does not hold); anything else is `path: not <what> (why)`."""
-    if not os.path.isfile(path):
-        raise DataError("%s: no such file" % path)
+def read_npz(path, what, meta=None):
+    """The arrays of an .npz file, read without pickles once every .npy header claims no more than the zip holds (no
+    array allocated that the file lacks), else `path: not <what> (why)`; given meta, (the rest, that key's JSON)."""
+    need(os.path.isfile(path), "%s: no such file" % path)
     check_size(path, MAX_MODEL_BYTES)
     try:
         with zipfile.ZipFile(path) as z:
             claimed = sum(i.file_size for i in z.infolist())
-            if claimed > MAX_MODEL_BYTES:
-                raise DataError("%s claims %.1f GB of arrays, more than any file of this kind" % (path, claimed / 1e9))
+            need(claimed <= MAX_MODEL_BYTES, "%s claims %.1f GB of arrays, more than any file of this kind"
+                 % (path, claimed / 1e9))
             for info in z.infolist():
                 with z.open(info) as fh:
                     shape, _, dtype = NPY_HEADERS[np.lib.format.read_magic(fh)](fh)
-                if math.prod(shape) * dtype.itemsize > info.file_size:
-                    raise DataError("%s: %s claims shape %s, more than the file holds; refused"
-                                    % (path, info.filename, shape))
+                need(math.prod(shape) * dtype.itemsize <= info.file_size, "%s: %s claims shape %s, more than the "
+                     "file holds; refused" % (path, info.filename, shape))
         with np.load(path, allow_pickle=False) as f:
-            return {k: f[k] for k in f.files}
+            arrays = {k: f[k] for k in f.files}
     except (KeyError, ValueError, OSError, EOFError, zipfile.BadZipFile) as err:
         raise DataError("%s: not %s (%s)" % (path, what, str(err).splitlines()[0][:150])) from None
+    try:
+        return arrays if meta is None else (arrays, json.loads(str(arrays.pop(meta)[()])))
+    except (KeyError, ValueError) as err:
+        raise DataError("%s: no %s JSON, not %s (%s)" % (path, meta, what, err)) from None
+
+def checked_arrays(path, arrays, want, whose, why):
+    """float32 copies nested by key ("a.b": out["a"]["b"]), once exactly want's keys {key: shape}, float and finite."""
+    missing, unexpected = sorted(set(want) - set(arrays)), sorted(set(arrays) - set(want))
+    need(not missing + unexpected, "%s: %d missing and %d unexpected key(s) for %s, e.g. %s"
+         % (path, len(missing), len(unexpected), whose, (missing + unexpected + [""])[0]))
+    out = {}
+    for key, v in arrays.items():
+        need(v.shape == want[key] and v.dtype.kind == "f", "%s: %s is %s %s; %s need float %s"
+             % (path, key, v.dtype, v.shape, why, want[key]))
+        need(np.isfinite(v).all(), "%s: %s holds NaN or infinite values" % (path, key))
+        *parents, leaf = key.split(".")
+        functools.reduce(lambda node, k: node.setdefault(k, {}), parents, out)[leaf] = v.astype(np.float32)
+    return out
 
 def is_number(x):
     """A finite JSON number (not a boolean)."""
@@ -700,9 +659,8 @@ def is_list_of(x, kind):
     return isinstance(x, list) and all(isinstance(v, kind) for v in x)
 
 def atomic_save(path, write):
-    """Write a file through a temp file in the same folder, fsync and rename: never a half file, and with the
-    permissions of any new file (0666 less the umask, not a temp file's 0600); a failed write: a DataError naming it.
-    A stream (STREAMS) is written into in place: renaming over /dev/null would replace the device with a file."""
+    """Write through a temp file in the same folder, fsync, rename: never a half file, a new file's mode (not 0600); a
+    stream (STREAMS) in place (renaming over /dev/null would replace the device). A failed write is a DataError."""
     folder, tmp = os.path.dirname(os.path.abspath(path)), None
     try:
         if is_stream(path):  # written whole from memory: a zip writer seeks, which a stream cannot
@@ -730,8 +688,6 @@ def atomic_save(path, write):
 def write_json(path, obj):
     atomic_save(path, lambda f: f.write(json.dumps(obj).encode()))
 
-STREAMS = ("/dev/null", "/dev/stdout", "/dev/stderr")  # the outputs that are no regular file: written in place
-
 def is_stream(path):
     return os.path.abspath(path) in STREAMS or os.path.realpath(path) == os.devnull
 
@@ -749,34 +705,29 @@ def run_mark(folder):
     return next((n for n in ("log.jsonl", "last.pt", "record.json") if os.path.isfile(os.path.join(folder, n))), None)
 
 def check_output(path, inputs=(), own=None, writes=None):
-    """Refuse, before any work and without opening it, an output path (None or "": none) that is, or lies in, one of
-    `inputs` (what the command reads: see inputs_of) or the project's data folder and feature cache, read or not (as
-    real paths, so that no link or `..` gets round it, and as files: no hard link); that exists and is not a regular
-    file (a FIFO, a device), but for a stream (STREAMS); that is a checkpoint or an export of rpa.py, unless the command
-    `writes` that kind in its own folder `own`; that lies in a run folder or a record (run_mark) other than `own` (a
-    run's --out, an export's checkpoint folder, the report's folder, the data folder a download fills); or that cannot
-    be written (a directory, under a file, a read-only place)."""
+    """Refuse, before any work and unopened, an output path (None or "": none) that is or lies in one of `inputs` (see
+    inputs_of) or the project's data and feature cache (as real paths and files: no link, `..` or hard link gets round
+    it); that is no regular file, but for a stream (STREAMS); that is a checkpoint or export of rpa.py, unless the
+    command `writes` that kind in its own folder `own`; that lies in a run folder or record (run_mark) not `own`; or
+    that cannot be written (a directory, under a file, a read-only place)."""
     if not path or is_stream(path):
         return
     real, own = os.path.realpath(path), own and os.path.realpath(own)
-    try:
-        data = inputs_of(resolve_data_dir())  # the project's data is never an output, whether this command reads it
-    except DataError:
-        data = []
+    data = []  # the project's data is never an output, whether this command reads it or not
+    with contextlib.suppress(DataError):
+        data = inputs_of(resolve_data_dir())
     for inp in (i for i in [*inputs, *data] if i and os.path.realpath(i) != own):
         where = os.path.realpath(inp)
-        if real == where or (os.path.exists(path) and os.path.exists(inp) and os.path.samefile(path, inp)):
-            raise DataError("%s is an input of this command or the project's data; refusing to overwrite it" % path)
-        if real.startswith(where.rstrip(os.sep) + os.sep):
-            raise DataError("%s lies in %s, which this command reads or the project's data; refusing to write there "
-                            "(choose an output outside it)" % (path, inp))
-    if os.path.isdir(path):
-        raise DataError("cannot write %s: it is a directory" % path)
-    if os.path.exists(path) and not os.path.isfile(path):  # os.stat, not open: opening a FIFO would block
-        raise DataError("%s is not a regular file (a FIFO, a device or a socket); refusing to replace it" % path)
+        need(real != where and not (os.path.exists(path) and os.path.exists(inp) and os.path.samefile(path, inp)),
+             "%s is an input of this command or the project's data; refusing to overwrite it" % path)
+        need(not real.startswith(where.rstrip(os.sep) + os.sep), "%s lies in %s, which this command reads or the "
+             "project's data; refusing to write there (choose an output outside it)" % (path, inp))
+    need(not os.path.isdir(path), "cannot write %s: it is a directory" % path)
+    need(os.path.isfile(path) or not os.path.exists(path),  # os.stat, not open: opening a FIFO would block
+         "%s is not a regular file (a FIFO, a device or a socket); refusing to replace it" % path)
     kind = os.path.isfile(path) and model_kind(path)
-    if kind and (kind != writes or os.path.dirname(real) != own):
-        raise DataError("%s is %s of rpa.py; refusing to replace it" % (path, kind))
+    need(not kind or (kind == writes and os.path.dirname(real) == own),
+         "%s is %s of rpa.py; refusing to replace it" % (path, kind))
     folder = os.path.dirname(real)
     while folder != os.path.dirname(folder):  # the folders above it, up to the root
         if folder != own and run_mark(folder):
@@ -786,8 +737,7 @@ def check_output(path, inputs=(), own=None, writes=None):
     folder = os.path.dirname(os.path.abspath(path))
     while not os.path.exists(folder):  # the nearest folder that exists: the rest will be created in it
         folder = os.path.dirname(folder)
-    if not os.path.isdir(folder):
-        raise DataError("cannot write %s: %s is a file" % (path, folder))
+    need(os.path.isdir(folder), "cannot write %s: %s is a file" % (path, folder))
     try:  # a nameless file, gone when closed: the only test of writing that holds for root too
         tempfile.TemporaryFile(dir=folder).close()
     except OSError as err:
@@ -817,9 +767,8 @@ PLAIN_EVERY_S = 30.0  # off a terminal, one plain progress line at most this oft
 _progress = {"open": False, "last": -PLAIN_EVERY_S}  # a line on a terminal waits for its newline; last plain line
 
 def progress(msg):
-    """A progress message on stderr: on a terminal as it is (a line starting with \\r rewrites itself; the last
-    message ends with a newline), elsewhere (a file, a pipe, nohup) each \\r line a plain line, at most one per
-    PLAIN_EVERY_S seconds. Remembers an open terminal line, so that an error starts on a line of its own."""
+    """A progress message on stderr: on a terminal as it is (a \\r line rewrites itself; end the last with \\n), else
+    each \\r line a plain line, one per PLAIN_EVERY_S at most. An open terminal line is remembered for cli_exit."""
     if not msg:
         return
     if not sys.stderr.isatty():
@@ -835,8 +784,7 @@ def progress(msg):
     _progress["open"] = not msg.endswith("\n")
 
 def cli_exit(err):
-    """How every CLI stops on err: one line on stderr and an exit code. A user's mistake (DataError) exits 2, Ctrl-C
-    130; output piped into a reader that has gone (| head) ends quietly with 141, as on SIGPIPE."""
+    """How a CLI stops on err: one line on stderr, exit 2 (DataError) or 130 (Ctrl-C); quietly 141 for a reader gone."""
     if isinstance(err, BrokenPipeError):
         devnull = os.open(os.devnull, os.O_WRONLY)
         for fd in (1, 2):  # Python flushes both at exit: a closed pipe must not raise again there

@@ -1,13 +1,9 @@
 """Greedy RPA inference in pure NumPy from `python rpa.py export CKPT OUT.npz`: it needs only env_r2r.py beside it.
 
-rpa.py's agent (Wang et al., ECCV 2018), one pure function per module over the exported arrays nested by state_dict key
-(`p["policy"]["head"]["fc1"]["weight"]` is policy.head.fc1.weight), in torch's layout (`x @ W.T + b`, LSTM gates i, f,
-g, o). Shape legend (as rpa.py): B batch, L words, H hidden, F state features, J look-ahead rollouts, M depth, A actions
-(6), T steps, K rows per episode (1 or J). No torch anywhere in its import chain.
-
-    python infer_numpy.py MODEL.npz --split val_unseen [--out results.json] [--batch 100] [--limit N] [--data-dir D]
-"""
-import functools, json, os, sys, time
+rpa.py's agent (Wang et al., ECCV 2018), a pure function per module over the export nested by state_dict key, in
+torch's layout (x @ W.T + b, LSTM gates i, f, g, o): docs/numpy.md. Shape legend (as rpa.py): B batch, L words, H
+hidden, F state features, J look-ahead rollouts, M depth, A actions, T steps, K rows per episode (1 or J)."""
+import json, os, sys, time
 
 import numpy as np
 
@@ -45,86 +41,77 @@ def lstm_cell(xw, h, cell, weight_hh, bias_hh):
     return sigmoid(o) * np.tanh(cell), cell
 
 def language_encoder(p, instr, lengths):
-    """LanguageEncoder, Sec. 3.2, Appendix B: w_i = tanh(W_proj LSTM(embed(x))_i). instr (B, L), lengths (B,) -> the
-    word features w (B, L, H), their mask (B, L). The LSTM reads the padding too, as nn.LSTM: it follows the words."""
+    """LanguageEncoder, Sec. 3.2, App. B: w_i = tanh(W_proj LSTM(embed(x))_i). instr (B, L), lengths (B,) -> w, mask."""
     lstm, out = p["lstm"], []
     # W_ih embed(x) + b_ih is a row of W_ih E + b_ih: one matmul over the vocabulary, then a lookup per word
     table = linear(p["embedding"]["weight"], lstm["weight_ih_l0"], lstm["bias_ih_l0"])  # (V, 4 enc_hidden)
     h = cell = np.zeros((len(instr), lstm["weight_hh_l0"].shape[1]), np.float32)  # (B, enc_hidden)
-    for t in range(instr.shape[1]):
+    for t in range(instr.shape[1]):  # the padding too, as nn.LSTM: it follows the words
         h, cell = lstm_cell(table[instr[:, t]], h, cell, lstm["weight_hh_l0"], lstm["bias_hh_l0"])  # (B, enc_hidden)
         out.append(h)
     return np.tanh(linear(np.stack(out, 1), **p["proj"])), np.arange(instr.shape[1]) < lengths[:, None]  # w, mask
 
 def attend(h, words, mask):
-    """Sec. 3.4, Eqs. 4-5: e_{t,i} = h_{t-1}^T w_i, alpha_t = softmax(e_t), c_t = sum_i alpha_{t,i} w_i.
-    h (B, K, H), the K rows of an episode attending over its words (B, L, H) -> c (B, K, H)."""
+    """Sec. 3.4, Eqs. 4-5: c_t = sum_i softmax_i(h_{t-1}^T w_i) w_i. h (B, K, H) over words (B, L, H) -> c (B, K, H)."""
     e = np.where(mask[:, None], h @ words.transpose(0, 2, 1), np.float32(-np.inf))  # (B, K, L) Eq. 5
     alpha = np.exp(e - e.max(-1, keepdims=True))  # (B, K, L)
     return (alpha / alpha.sum(-1, keepdims=True)) @ words  # (B, K, H) Eq. 4
 
 def policy_step(p, words, mask, s, a_prev, h, cell):
-    """RecurrentPolicy.step, Sec. 3.4, Eq. 6: h_t = LSTM(h_{t-1}, [c_t, s_t, a_{t-1}]). s (B, K, F), a_prev (B, K),
-    h and cell (B, K, H) -> [h_t; c_t] (B, K, 2H), h, cell (B, K, H). Its head: mlp(p["head"], feat, np.tanh)."""
-    c, lstm = attend(h, words, mask), p["lstm"]  # (B, K, H) Eqs. 4-5 on h_{t-1}
-    x = np.concatenate([c, s, p["action_embedding"]["weight"][a_prev]], -1)  # (B, K, H + F + action_emb)
+    """RecurrentPolicy.step, Sec. 3.4, Eq. 6: h_t = LSTM(h_{t-1}, [c_t, s_t, a_{t-1}]), for K rows per episode."""
+    c, lstm = attend(h, words, mask), p["lstm"]  # (B, K, H) Eqs. 4-5 on h_{t-1} (B, K, H)
+    x = np.concatenate([c, s, p["action_embedding"]["weight"][a_prev]], -1)  # (B, K, H + F + action_emb); s (B, K, F)
     h, cell = lstm_cell(linear(x, lstm["weight_ih"], lstm["bias_ih"]), h, cell, lstm["weight_hh"], lstm["bias_hh"])
-    return np.concatenate([h, c], -1), h, cell  # (B, K, 2H)
+    return np.concatenate([h, c], -1), h, cell  # (B, K, 2H) [h_t; c_t], the head's input; h, cell (B, K, H)
 
 def environment_model(p, cfg, s, a):
-    """EnvironmentModel, Sec. 3.4 (Eqs. 2-3), Appendix B: s'_{t+1} = f_transition(f_proj(s_t, a_t)) (with env_residual
-    s_t + f_transition(...)), r'_t = f_reward(f_proj(s_t, a_t)). s (B, K or 1, F), a (B, K) -> (B, K, F), (B, K)."""
-    s = np.broadcast_to(s, (*a.shape, s.shape[-1]))  # (B, K, F)
+    """EnvironmentModel, Sec. 3.4, Appendix B: s (B, K, F), a (B, K) -> s'_{t+1} (B, K, F), r'_t (B, K)."""
     z = relu(linear(np.concatenate([s, p["action_embedding"]["weight"][a]], -1), **p["proj"]))  # (B, K, env_proj)
-    out = mlp(p["transition"], z, relu)  # (B, K, F)
-    return s + out if cfg["env_residual"] else sigmoid(out), mlp(p["reward"], z, relu)[..., 0]  # Eqs. 2, 3
+    out = mlp(p["transition"], z, relu)  # (B, K, F) f_transition(f_proj(s_t, a_t)), Eq. 2 (+ s_t with env_residual)
+    return s + out if cfg["env_residual"] else sigmoid(out), mlp(p["reward"], z, relu)[..., 0]  # Eq. 3: f_reward
 
-def look_ahead(p, cfg, policy, words, mask, s, h, cell):
-    """LookAhead.forward, Sec. 3.3, Figure 2(b), Algorithm 1 lines 12-13: J imagined rollouts of depth M, the j-th
-    from action j, then the greedy look-ahead policy. s (B, F), h, cell (B, H) after s_t -> tau' (B, J traj_hidden)."""
+def look_ahead(p, cfg, policy, words, mask, s, h, cell, feat, progress=None):
+    """LookAhead.forward, Sec. 3.3, Fig. 2(b), Alg. 1 lines 12-13: J rollouts of depth M; h, cell, feat after s_t."""
     B, J, M, enc = len(s), cfg["J"], cfg["depth"], p["traj_encoder"]
-    a, s_j, steps = np.broadcast_to(np.arange(J), (B, J)), s[:, None], []  # (B, J) a'_t = the j-th action, (B, 1, F)
-    h, cell = (np.broadcast_to(x[:, None], (B, J, x.shape[1])) for x in (h, cell))  # (B, J, H): all start alike
+    a, steps = np.broadcast_to(np.arange(J), (B, J)), []  # (B, J) a'_t = the j-th action
+    s_j, h, cell, feat = (np.broadcast_to(x[:, None], (B, J, x.shape[1])) for x in (s, h, cell, feat))  # (B, J, *)
     for d in range(M):
+        if progress is not None:  # beyond the paper: rpa.progress_rewards, r'_{t+d} (B, J) of a'_{t+d} at feat, s_j
+            r_p = np.take_along_axis(mlp(progress, np.concatenate([feat, s_j], -1), relu), a[..., None], -1)[..., 0]
         s_j, r_j = environment_model(p["env_model"], cfg, s_j, a)  # (B, J, F), (B, J): s'_{t+d+1}, r'_{t+d}
-        steps.append(np.concatenate([s_j, r_j[..., None]], -1))  # (B, J, F + 1)
+        steps.append(np.concatenate([s_j, (r_j if progress is None else r_p)[..., None]], -1))  # (B, J, F + 1)
         if d + 1 < M:
             feat, h, cell = policy_step(policy, words, mask, s_j, a, h, cell)  # (B, J, 2H)
-            a = mlp(policy["head"], feat, np.tanh).argmax(-1)  # (B, J) a'_{t+d+1}
+            a = mlp(policy["head"], feat, np.tanh).argmax(-1)  # (B, J) a'_{t+d+1}, the look-ahead policy's greedy one
     tau = c = np.zeros((B, J, enc["weight_hh"].shape[1]), np.float32)  # (B, J, traj_hidden)
     for x in steps:  # the trajectory encoder reads the imagined steps in time order
         tau, c = lstm_cell(linear(x, enc["weight_ih"], enc["bias_ih"]), tau, c, enc["weight_hh"], enc["bias_hh"])
     return tau.reshape(B, -1)  # (B, J traj_hidden): [tau'_1 .. tau'_J], concatenated
 
 def act(params, cfg, words, mask, s, a_prev, h, cell):
-    """Agent.act, Figure 2(a): the model-free agent, or RPA's action predictor over [tau'_1 .. tau'_J, h_t, c_t]
-    (Sec. 3.4, Appendix B). s (B, F), a_prev (B,), h and cell (B, H) -> logits (B, A), h, cell (B, H)."""
+    """Agent.act, Fig. 2(a): the model-free agent, or RPA. s (B, F), a_prev (B,), h, cell (B, H) -> logits, h, cell."""
     policy = params["policy"]
     feat, h, cell = (x[:, 0] for x in policy_step(policy, words, mask, s[:, None], a_prev[:, None], h[:, None],
                                                cell[:, None]))  # (B, 2H), (B, H), (B, H)
     head = mlp(policy["head"], feat, np.tanh)  # (B, A) the model-free logits
     if "predictor" not in params:
         return head, h, cell
-    if cfg["imagination"] == "zeros":  # the control without imagination: tau' = 0, all else as RPA
-        tau = np.zeros((len(s), cfg["J"] * cfg["traj_hidden"]), np.float32)  # (B, J traj_hidden)
-    else:
-        tau = look_ahead(params["lookahead"], cfg, policy, words, mask, s, h, cell)  # (B, J traj_hidden)
-    logits = mlp(params["predictor"], np.concatenate([tau, feat], -1), relu)  # (B, A) the action predictor
+    zeros = cfg["imagination"] == "zeros"  # the control without imagination: tau' = 0, all else as RPA
+    tau = (np.zeros((len(s), cfg["J"] * cfg["traj_hidden"]), np.float32) if zeros  # (B, J traj_hidden)
+           else look_ahead(params["lookahead"], cfg, policy, words, mask, s, h, cell, feat, params.get("progress")))
+    logits = mlp(params["predictor"], np.concatenate([tau, feat], -1), relu)  # (B, A) over [tau'_1 .. tau'_J, h_t, c_t]
     return logits + head if cfg["predictor_residual"] else logits, h, cell
 
 def rollout(params, cfg, env, obs):
-    """rpa.rollout, greedy -> logits (T, B, A), actions (T, B). Only the episodes still running are computed: without
-    dropout a row does not depend on the others (an ended episode's logits are 0, its action stop)."""
+    """rpa.rollout, greedy -> logits (T, B, A), actions (T, B), computing only the episodes still running."""
     words, mask = language_encoder(params["encoder"], obs["instr"], obs["instr_len"])  # (B, L, H), (B, L)
     B, text, out = len(words), (words, mask), []
     h, cell, a_prev = *np.zeros((2, B, words.shape[-1]), np.float32), np.full(B, START)  # (B, H), (B, H), (B,)
-    for t in range(cfg["max_steps"]):
-        live = np.flatnonzero(~obs["ended"])  # (n,) the episodes still running
-        if len(live) == 0:
-            break
+    while len(out) < cfg["max_steps"] and not obs["ended"].all():  # at most max_steps actions
+        live = np.flatnonzero(~obs["ended"])  # (n,) without dropout a row does not depend on the others
         if len(live) < len(text[0]):  # episodes ended: their words leave the batch
             text = words[live], mask[live]
-        logits = np.zeros((B, A), np.float32)  # (B, A)
+        logits = np.zeros((B, A), np.float32)  # (B, A): 0 for an ended episode, its action stop
         logits[live], h[live], cell[live] = act(params, cfg, *text, obs["feature"][live], a_prev[live], h[live],
                                                 cell[live])
         logits[~obs["can_forward"], E.FORWARD] = -1e9  # forward is masked where it is not available
@@ -144,21 +131,21 @@ def evaluate(params, cfg, world, episodes, batch_size, limit=0):
 
 
 # ----------------------------------------------------------------------------------------------------------
-# The export, checked whole before any array is used: every weight under its state_dict key, and __meta__ (a JSON
-# string: format, phase, config, vocab, feature_dim, iteration); then the command line
+# The export, checked whole first (state_dict keys, and __meta__: format, phase, config, vocab...), and the CLI
 def shapes(phase, c, V, F):
     """{state_dict key: shape} of the agent that rpa.py builds for this phase, config c, V words and F features."""
-    H, T, P, e = c["hidden"], c["traj_hidden"], c["env_proj"], "lookahead.env_model."
+    H, T, P, Q, e = c["hidden"], c["traj_hidden"], c["env_proj"], c["env_action_emb"], "lookahead.env_model."
     want = {"encoder.embedding.weight": (V, c["word_emb"]), "policy.action_embedding.weight": (A + 1, c["action_emb"])}
     lstms = [("encoder.lstm", c["word_emb"], c["enc_hidden"], "_l0"), ("policy.lstm", H + F + c["action_emb"], H, "")]
     linears = [("encoder.proj", c["enc_hidden"], H), ("policy.head.fc1", 2 * H, H), ("policy.head.fc2", H, A)]
     if phase == "rpa":  # Appendix B's sizes, as rpa.py
-        want[e + "action_embedding.weight"] = (A, c["env_action_emb"])
+        want[e + "action_embedding.weight"] = (A, Q)
         lstms.append(("lookahead.traj_encoder", F + 1, T, ""))
-        linears += [(e + "proj", F + c["env_action_emb"], P), (e + "transition.fc1", P, 256),
-                    (e + "transition.fc2", 256, 512), (e + "transition.fc3", 512, F), (e + "reward.fc1", P, 256),
-                    (e + "reward.fc2", 256, 1), ("predictor.fc1", c["J"] * T + 2 * H, 512), ("predictor.fc2", 512, 256),
-                    ("predictor.fc3", 256, A)]
+        linears += [(e + "proj", F + Q, P), (e + "transition.fc1", P, 256), (e + "transition.fc2", 256, 512),
+                    (e + "transition.fc3", 512, F), (e + "reward.fc1", P, 256), (e + "reward.fc2", 256, 1),
+                    ("predictor.fc1", c["J"] * T + 2 * H, 512), ("predictor.fc2", 512, 256), ("predictor.fc3", 256, A)]
+    if c["progress"]:  # beyond the paper (Config.progress), in any phase, as Agent builds it
+        linears += [("progress.fc1", 2 * H + F, 256), ("progress.fc2", 256, A)]
     for k, n_in, n, x in lstms:  # (key, input, hidden, suffix): nn.LSTM's layer 0, or an nn.LSTMCell
         want.update({k + ".weight_ih" + x: (4 * n, n_in), k + ".weight_hh" + x: (4 * n, n),
                      k + ".bias_ih" + x: (4 * n,), k + ".bias_hh" + x: (4 * n,)})
@@ -167,39 +154,20 @@ def shapes(phase, c, V, F):
     return want
 
 def load_export(path):
-    """(params, meta) of an export: its float32 arrays nested by state_dict key, each checked against the shape rpa.py
-    gives it and for finite values. A bad file is one line naming it, and the array at fault."""
-    def need(ok, why):
-        if not ok:
-            raise E.DataError("%s: %s" % (path, why))
-    flat = E.read_npz(path, "an export of rpa.py")
-    try:
-        meta = json.loads(str(flat.pop("__meta__")[()]))
-    except (KeyError, ValueError) as err:
-        raise E.DataError("%s: no __meta__ JSON, not an export of rpa.py (%s)" % (path, err)) from None
+    """(params, meta) of an export: float32 arrays nested by state_dict key, checked for rpa.py's shapes, finite."""
+    flat, meta = E.read_npz(path, "an export of rpa.py", "__meta__")
     fmt = meta.get("format") if isinstance(meta, dict) else None
-    need(fmt == EXPORT_FORMAT, "export format %r; this infer_numpy.py reads format %d (re-export it with the "
-         "matching rpa.py)" % (fmt, EXPORT_FORMAT))
-    c = meta["config"] if isinstance(meta.get("config"), dict) else {}
-    config_ok = (bool(c) and all(type(c.get(k)) is int and 0 < c[k] <= hi for k, hi in SIZES.items())
-                 and all(type(c.get(k)) is bool for k in ("env_residual", "predictor_residual"))
+    E.need(fmt == EXPORT_FORMAT, "%s: export format %r; this infer_numpy.py reads format %d (re-export it with the "
+           "matching rpa.py)" % (path, fmt, EXPORT_FORMAT))
+    c = {"progress": False, **meta["config"]} if isinstance(meta.get("config"), dict) else {}  # no progress: older
+    config_ok = (all(type(c.get(k)) is int and 0 < c[k] <= hi for k, hi in SIZES.items())
+                 and all(type(c.get(k)) is bool for k in ("env_residual", "predictor_residual", "progress"))
                  and c.get("imagination") in ("learned", "untrained", "zeros") and isinstance(c.get("features"), str))
-    bad = [k for k, ok in {"phase": meta.get("phase") in ("xe", "rl", "rpa"),
-                           "vocab": E.is_list_of(meta.get("vocab"), str),
-                           "feature_dim": type(meta.get("feature_dim")) is int, "config": config_ok}.items() if not ok]
-    need(not bad, "__meta__ lacks or has a bad %s" % ", ".join(bad))
-    want = shapes(meta["phase"], c, len(meta["vocab"]), meta["feature_dim"])
-    missing, unexpected = sorted(set(want) - set(flat)), sorted(set(flat) - set(want))
-    need(not missing + unexpected, "%d missing and %d unexpected key(s) for a %s model, e.g. %s"
-         % (len(missing), len(unexpected), meta["phase"], (missing + unexpected + [""])[0]))
-    params = {}
-    for key, v in flat.items():  # "policy.lstm.weight_ih" -> params["policy"]["lstm"]["weight_ih"]
-        need(v.shape == want[key] and v.dtype.kind == "f", "%s is %s %s; its config, vocabulary and feature_dim "
-             "need float %s" % (key, v.dtype, v.shape, want[key]))
-        need(np.isfinite(v).all(), "%s holds NaN or infinite values" % key)
-        *parents, leaf = key.split(".")
-        functools.reduce(lambda node, k: node.setdefault(k, {}), parents, params)[leaf] = v.astype(np.float32)
-    return params, meta
+    ok = {"phase": meta.get("phase") in ("xe", "rl", "rpa"), "vocab": E.is_list_of(meta.get("vocab"), str),
+          "feature_dim": type(meta.get("feature_dim")) is int, "config": config_ok}
+    E.need(all(ok.values()), "%s: __meta__ lacks or has a bad %s" % (path, ", ".join(k for k in ok if not ok[k])))
+    return E.checked_arrays(path, flat, shapes(meta["phase"], c, len(meta["vocab"]), meta["feature_dim"]),
+                            "a %s model" % meta["phase"], "its config, vocabulary and feature_dim"), meta
 
 def main(argv=None):
     p = E.ArgParser(description=__doc__.split("\n\n")[0])
@@ -212,12 +180,10 @@ def main(argv=None):
     args = p.parse_args(argv)
     try:
         params, meta = load_export(args.model)
-        cfg, data_dir = meta["config"], E.resolve_data_dir(args.data_dir or None)
+        cfg, F, data_dir = meta["config"], meta["feature_dim"], E.resolve_data_dir(args.data_dir or None)
         E.check_output(args.out, [args.model, *E.inputs_of(data_dir, [cfg["features"]])])
         world, episodes, _ = E.load(data_dir, args.split, cfg["features"], meta["vocab"], E.progress)
-        if world.feature_dim != meta["feature_dim"]:
-            raise E.DataError("%s: feature dimension %d; the data gives %d"
-                              % (args.model, meta["feature_dim"], world.feature_dim))
+        E.need(world.feature_dim == F, "%s: feature dimension %d; the data has %d" % (args.model, F, world.feature_dim))
         t0 = time.time()
         metrics, results = evaluate(params, cfg, world, episodes, args.batch, args.limit)
         dt, name = time.time() - t0, "%s %s" % (os.path.basename(args.model), args.split)

@@ -3,12 +3,8 @@
 One file, in the paper's order: Config and presets; the modules of Figure 2; returns and the mixed loss; rollouts;
 the two phases of Algorithm 1; a thin command line. Its plumbing is support/runs.py, its benchmarks support/bench.py.
 
-    python rpa.py train --phase xe --feedback sample --preset cpu --out runs/cpu/xe_sample
-    python rpa.py train --phase rl --preset cpu --init runs/cpu/xe_sample/last.pt --out runs/cpu/rl
-    python rpa.py train --phase envmodel --preset cpu --out runs/cpu/envmodel
-    python rpa.py train --phase rpa --preset cpu --envmodel runs/cpu/envmodel/last.pt --init runs/cpu/rl/last.pt \
-        --out runs/cpu/rpa
-    python rpa.py eval runs/cpu/rpa/best.pt --split val_unseen
+    python rpa.py train --phase xe --preset cpu --out runs/cpu/xe    # then rl --init, envmodel, rpa --envmodel --init
+    python rpa.py eval runs/cpu/rpa/best.pt --split val_unseen        # train.sh runs the whole chain
     python rpa.py export runs/cpu/rpa/best.pt rpa.npz
 
 Shape legend: B batch, L words, H hidden, F state features, J look-ahead rollouts, M look-ahead depth,
@@ -19,12 +15,18 @@ import json
 import math
 import sys
 
-import numpy as np
-import torch
-import torch.nn as nn
+try:  # torch takes seconds to import: a Ctrl-C meanwhile is one line and exit 130, as in main()
+    import numpy as np
+    import torch
+    import torch.nn as nn
 
-import env_r2r
-from support import runs
+    import env_r2r
+    from support import runs
+except KeyboardInterrupt as interrupted:
+    if __name__ != "__main__":
+        raise
+    import env_r2r
+    sys.exit(env_r2r.cli_exit(interrupted))
 
 A = env_r2r.N_ACTIONS
 START = A  # the <start> token of the previous-action embedding
@@ -110,8 +112,17 @@ class Config:
     imagination: str = "learned"
     """the model-based path's input: learned (the environment model of phase 1, the paper's); the controls that
     remove one thing: untrained (an environment model at its initial weights) or zeros (tau' = 0: no imagination)"""
+    progress: bool = False
+    """beyond the paper (deviation 16): the imagined reward from a progress head over the look-ahead policy's [h; c]
+    and the state, learnt online (rl, rpa) from the visited states with the true reward of every action as labels"""
+    progress_weight: float = 1.0
+    """weight of the progress head's loss l_progress, which reaches the language encoder and the recurrent policy"""
     val_every: int = 1000
     """validate on val_seen and val_unseen every this many iterations (and at the end)"""
+    val_last_k: int = 0
+    """also validate at iterations iters - j * val_last_every, j < K: the study's measure, a mean of the last K"""
+    val_last_every: int = 50
+    """the spacing of the last val_last_k validations"""
     val_max: int = 0
     """instructions per split in the periodic validations (0: all; the final evaluation always uses all)"""
     ckpt_every: int = 200
@@ -120,16 +131,14 @@ class Config:
 
 PRESETS = {
     "paper": {},
-    # cpu: an hour on 2 cores (README gives the measured time per stage). No weight decay: at lr 1e-3 Adam's
-    # coupled L2 outweighs the data gradient of the word embedding and wipes out the instruction within a few
-    # hundred iterations (README, deviations). The environment model learns without dropout, at lr 1e-3,
-    # predicting the change of the state.
+    # cpu: 1,000-2,000 iterations a phase. No weight decay: at lr 1e-3 Adam's coupled L2 wipes out the word embedding
+    # in a few hundred iterations (deviation 3). The environment model: no dropout, lr 1e-3, the change of the state.
     "cpu": dict(hidden=256, enc_hidden=256, traj_hidden=128, lr=1e-3, weight_decay=0.0, iters=2000, w_sl_T=660.0,
                 env_iters=3000, env_lr=1e-3, env_dropout=0.0, env_residual=True, predictor_residual=True,
-                val_every=250, val_max=0, ckpt_every=100),
+                val_every=250, val_max=0, ckpt_every=100, val_last_k=4, val_last_every=50),
     "smoke": dict(batch_size=8, max_steps=8, word_emb=16, enc_hidden=16, hidden=16, action_emb=8, env_action_emb=16,
                   env_proj=32, traj_hidden=16, lr=1e-3, env_lr=1e-3, iters=4, env_iters=4, w_sl_T=2.0,
-                  val_every=2, val_max=16, ckpt_every=2),
+                  val_every=2, val_max=16, ckpt_every=2, val_last_k=2, val_last_every=1),
 }
 
 
@@ -185,10 +194,9 @@ def attend(h, words, mask):
 
 
 class FastAttend(torch.autograd.Function):
-    """Speed only, beside attend (RecurrentPolicy.fast): the same forward, its backward written out. Autograd
-    gives the word features their gradient as two outer products (bmm of inner size K = 1, slow on the CPU),
-    each transposed into place; here it is one bmm of inner size 2K. Equal to attend to float rounding; 0.88x of
-    an rl iteration of the cpu preset at one thread (docs/speed.md)."""
+    """Speed only, beside attend (RecurrentPolicy.fast): its backward written out, the word features' gradient one
+    bmm of inner size 2K instead of autograd's two of size K = 1 (slow on the CPU). Equal to attend to float
+    rounding; 0.88x of an rl iteration of the cpu preset at one thread (docs/speed.md)."""
 
     @staticmethod
     def forward(ctx, h, words, mask):
@@ -229,15 +237,10 @@ class RecurrentPolicy(nn.Module):
 
 class EnvironmentModel(nn.Module):
     """Sec. 3.4 (Eqs. 2-3) and Appendix B: from (s_t, a_t), the next state s'_{t+1} = f_transition(f_proj(s_t, a_t))
-    and the reward r'_t = f_reward(f_proj(s_t, a_t)).
-
-    Sec. 3.5 gives the environment model a language encoder of its own, but Appendix B lists no language input for
-    f_proj, f_transition or f_reward. By default we build what the appendix specifies (a model of the environment,
-    which does not depend on the instruction); with env_language, f_proj also reads g, the mean of the word features
-    of the model's own language encoder, so that r'_t can depend on the goal (our reading of Sec. 3.5; the paper
-    gives no form). With env_residual (our deviation, off in the paper preset) f_transition's last layer is linear
-    and predicts the change of the state, so that "nothing changes" (stop, up at the top) is the easy prediction
-    rather than a sigmoid's to learn."""
+    and the reward r'_t = f_reward(f_proj(s_t, a_t)). Sec. 3.5 gives it a language encoder of its own, but Appendix B
+    lists no language input: by default we build the appendix's; with env_language f_proj also reads g, the mean of
+    its own encoder's word features (our reading of Sec. 3.5). With env_residual (deviation 8) f_transition's last
+    layer is linear and predicts the change of the state: "nothing changes" (stop, up at the top) is then easy."""
 
     def __init__(self, feature_dim, cfg, vocab_size):
         super().__init__()
@@ -267,13 +270,11 @@ class EnvironmentModel(nn.Module):
 
 
 class LookAhead(nn.Module):
-    """Sec. 3.3, Figure 2(b), Algorithm 1 lines 12-13: the look-ahead module. J imagined rollouts of depth M from the
-    state s_t, encoded by the trajectory encoder into [tau'_1 .. tau'_J]. The j-th rollout starts with action j
-    (Sec. 4.1); the look-ahead policy picks the following actions greedily (the model-free path's recurrent policy, as
-    in all the paper's experiments, passed in); the frozen environment model imagines (s'_{t+1}, r'_t), (s'_{t+2},
-    r'_{t+1}), ... All B x J rollouts run as one batch, the J rows of an episode sharing its word features. Discrete
-    actions and a frozen model carry no gradient, so the rollouts run without autograd; of this module only the
-    trajectory encoder learns."""
+    """Sec. 3.3, Figure 2(b), Algorithm 1 lines 12-13: J imagined rollouts of depth M from s_t, encoded by the
+    trajectory encoder into [tau'_1 .. tau'_J]. Rollout j starts with action j (Sec. 4.1); the look-ahead policy (the
+    model-free path's recurrent policy, passed in) then acts greedily; the frozen environment model imagines (s'_{t+1},
+    r'_t), (s'_{t+2}, r'_{t+1}), ... The B x J rollouts run as one batch, without autograd (discrete actions, a frozen
+    model): of this module only the trajectory encoder learns."""
 
     def __init__(self, feature_dim, cfg, vocab_size):
         super().__init__()
@@ -286,16 +287,18 @@ class LookAhead(nn.Module):
         self.env_model.eval()  # frozen: it never drops out
         return self
 
-    def forward(self, policy, words, mask, s, h, cell, g=None):
+    def forward(self, policy, words, mask, s, h, cell, g=None, feat=None, progress=None):
         """s (B, F), h and cell (B, H) the recurrent policy's state after reading s_t, with env_language the
-        environment model's goal encoding g (B, H) -> tau' (B, J traj_hidden)."""
-        states, rewards, _ = self.imagine(policy, words, mask, s, h, cell, g)
+        environment model's goal encoding g (B, H), with Config.progress its feature feat [h_t; c_t] (B, 2H) and
+        the progress head -> tau' (B, J traj_hidden)."""
+        states, rewards, _ = self.imagine(policy, words, mask, s, h, cell, g, feat=feat, progress=progress)
         return self.encode(states, rewards)
 
     @torch.no_grad()
-    def imagine(self, policy, words, mask, s, h, cell, g=None, step=None):
-        """Algorithm 1 line 12: the J rollouts of depth M from s_t. step(s, a) -> (s', r') is one imagined step:
-        the frozen environment model unless given (support/imagine.py passes the simulator's, an analysis).
+    def imagine(self, policy, words, mask, s, h, cell, g=None, step=None, feat=None, progress=None):
+        """Algorithm 1 line 12: the J rollouts of depth M from s_t. step(s, a) -> (s', r'): the frozen environment
+        model unless given (support/imagine.py's oracles). Given the progress head (deviation 16), r'_{t+d} is its
+        reward of a'_{t+d} from the look-ahead policy's [h; c] and s'_{t+d} (at d = 0 the agent's feat (B, 2H), s_t).
         -> states s' (B, J, M, F), rewards r' (B, J, M), actions a' (B, J, M)."""
         B, J = s.shape[0], self.J
         g = None if g is None else g[:, None]  # (B, 1, H)
@@ -303,10 +306,14 @@ class LookAhead(nn.Module):
         a = torch.arange(J, device=s.device).expand(B, J)  # (B, J) a'_t = the j-th action
         s_j = s[:, None]  # (B, 1, F): the J rollouts start alike
         h, cell = (x[:, None].expand(B, J, -1) for x in (h, cell))  # (B, J, H)
+        feat = None if feat is None else feat[:, None].expand(B, J, -1)  # (B, J, 2H)
         states, rewards, actions = [], [], []
         for d in range(self.M):
             actions.append(a)
-            s_j, r_j = step(s_j, a)  # (B, J, F), (B, J): s'_{t+d+1}, r'_{t+d}
+            s_next, r_j = step(s_j, a)  # (B, J, F), (B, J): s'_{t+d+1}, r'_{t+d}
+            if progress is not None:
+                r_j = progress_rewards(progress, feat, s_j, a)  # (B, J) the progress head's r'_{t+d}
+            s_j = s_next
             states.append(s_j)
             rewards.append(r_j)
             if d + 1 < self.M:
@@ -325,10 +332,18 @@ class LookAhead(nn.Module):
         return tau.reshape(B, -1)  # (B, J traj_hidden)
 
 
+def progress_rewards(head, feat, s, a=None):
+    """Beyond the paper (Config.progress): the progress head's reward of every action (..., A) from the policy's
+    feature [h; c] (..., 2H) and the state s (..., F), which broadcasts against it; given actions a (...), theirs."""
+    r = head(torch.cat([feat, s.expand(*feat.shape[:-1], s.shape[-1])], -1))  # (..., A)
+    return r if a is None else r.gather(-1, a[..., None])[..., 0]
+
+
 class Agent(nn.Module):
     """The model-free agent (language encoder + recurrent policy); with rpa=True the full RPA agent of Figure 2(a),
     adding the look-ahead module (model-based path) and the action predictor over [tau'_1 .. tau'_J, h_t, c_t]
-    (Sec. 3.4, Appendix B). g, in act: the environment model's goal encoding (env_language) or None."""
+    (Sec. 3.4, Appendix B); with cfg.progress its progress head (deviation 16). g, in act: the environment model's goal
+    encoding (env_language) or None."""
 
     def __init__(self, vocab_size, feature_dim, cfg, rpa=False):
         super().__init__()
@@ -342,6 +357,7 @@ class Agent(nn.Module):
             if cfg.predictor_residual:  # RPA starts as the model-free policy; the look-ahead learns what to add
                 nn.init.zeros_(self.predictor.fc3.weight)
                 nn.init.zeros_(self.predictor.fc3.bias)
+        self.progress = mlp(2 * cfg.hidden + feature_dim, 256, A) if cfg.progress else None  # no goal input
 
     def act(self, words, mask, s, a_prev, h, cell, g=None):
         """s (B, F), a_prev (B,), h and cell (B, H), g (B, H) or None -> logits (B, A), h, cell, feat (B, 2H)."""
@@ -352,7 +368,7 @@ class Agent(nn.Module):
         if self.cfg.imagination == "zeros":  # the control without imagination: tau' = 0, all else as RPA
             tau = feat.new_zeros(len(s), self.cfg.J * self.cfg.traj_hidden)  # (B, J traj_hidden)
         else:
-            tau = self.lookahead(self.policy, words, mask, s, h, cell, g)  # (B, J traj_hidden)
+            tau = self.lookahead(self.policy, words, mask, s, h, cell, g, feat, self.progress)  # (B, J traj_hidden)
         logits = self.predictor(torch.cat([tau, feat], -1))  # (B, A) the action predictor
         if self.cfg.predictor_residual:
             logits = logits + self.policy.head(feat)
@@ -403,10 +419,9 @@ def losses(cfg, roll, iteration, rl, model=None):
     """Algorithm 1: l_policy = - w_SL J_sl - (1 - w_SL) J_rl.
 
     J_sl = sum_t mean_b log pi(a_h | s_t) (Eq. 9), over the running episodes of each step, and J_rl (Eq. 12) by its
-    REINFORCE surrogate sum_t mean_b log pi(a_t | s_t) (R_t - b_t) (Eq. 13). Summing the per-step means over the steps
-    is the original R2R code's normalisation; it sets how strongly Adam's coupled L2 decay pulls against the data (a
-    mean over all steps would make the decay ten to twenty times stronger). The baseline b_t (our deviation, for
-    variance) is the mean return of the batch's running episodes at step t. model: the agent that made roll, for
+    REINFORCE surrogate sum_t mean_b log pi(a_t | s_t) (R_t - b_t) (Eq. 13), summed over steps as the R2R code does
+    (deviation 3: a mean over all steps would make Adam's coupled L2 ten to twenty times stronger). The baseline b_t
+    (deviation 6) is the mean return of the batch's running episodes at step t. model: the agent that made roll, for
     its model-free head's own term (deviation 10, below; a roll made by hand has none)."""
     active = roll["active"]  # (T, B)
     n_t = active.sum(1).clamp(min=1)  # (T,) running episodes per step
@@ -426,6 +441,10 @@ def losses(cfg, roll, iteration, rl, model=None):
     w = w_sl(cfg, iteration)
     loss, terms = w * xe + (1 - w) * pg, {"xe": xe.item(), "rl": pg.item(), "w_sl": w,
                                           "reward": (ret[0] * active[0]).sum().item() / max(active[0].sum().item(), 1)}
+    if cfg.progress:  # beyond the paper: l_progress, the squared error of every action's reward, normalised as J_sl
+        err = ((roll["progress"] - roll["progress_label"]) ** 2).mean(-1)  # (T, B)
+        l_progress = ((err * active).sum(1) / n_t).sum()
+        loss, terms["progress"] = loss + cfg.progress_weight * l_progress, l_progress.item()
     # Deviation 10: with the stand-alone predictor no term reaches the model-free head, which the look-ahead policy
     # acts by; it learns by -J_sl of its own logits over the detached [h_t; c_t], to follow the LSTM beneath it.
     if model is not None and model.rpa and not cfg.predictor_residual:
@@ -455,11 +474,16 @@ def rollout(model, env, obs, mode, device):
     B = len(obs["ended"])
     h = cell = torch.zeros(B, model.cfg.hidden, device=device)  # (B, H)
     a_prev = torch.full((B,), START, dtype=torch.long, device=device)  # (B,)
-    out = {k: [] for k in ("logits", "actions", "teacher", "active", "dist", "feat", "no_fwd")}
+    out = {k: [] for k in ("logits", "actions", "teacher", "active", "dist", "feat", "no_fwd", "progress",
+                           "progress_label")}  # the last two with cfg.progress: the head's rewards and their labels
     for t in range(model.cfg.max_steps):
         if obs["ended"].all():
             break
-        logits, h, cell, feat = model.act(words, mask, tensor(obs["feature"]), a_prev, h, cell, g)  # (B, A)
+        s = tensor(obs["feature"])  # (B, F)
+        logits, h, cell, feat = model.act(words, mask, s, a_prev, h, cell, g)  # (B, A)
+        if model.cfg.progress:
+            out["progress"].append(progress_rewards(model.progress, feat, s))  # (B, A), its gradient kept
+            out["progress_label"].append(tensor(env.action_rewards()))  # (B, A) r_t of each action, Eq. 10
         no_fwd = tensor(~obs["can_forward"], torch.bool)[:, None] & (torch.arange(A, device=device) == env_r2r.FORWARD)
         logits = logits.masked_fill(no_fwd, -1e9)  # (B, A) forward is masked where it is not available
         teacher, ended = tensor(obs["teacher"], torch.long), tensor(obs["ended"], torch.bool)  # (B,), (B,)
@@ -476,7 +500,7 @@ def rollout(model, env, obs, mode, device):
         obs = env.step(a.cpu().numpy())
         a_prev = a
     out["dist"].append(tensor(obs["distance"]))
-    return {k: torch.stack(v) for k, v in out.items()}
+    return {k: torch.stack(v) for k, v in out.items() if v}
 
 
 @torch.no_grad()
@@ -648,7 +672,7 @@ def train_policy(cfg, phase, world, train_ep, val_sets, vocab, out, init=None, e
         opt.step()
         runs.check_finite(it + 1, {**terms, "loss": loss.item()}, model)
         row = {"iteration": it + 1, **terms}
-        if (it + 1) % cfg.val_every == 0 or it + 1 == cfg.iters:
+        if runs.validates(cfg, it + 1):
             row["val"] = {name: evaluate(model, world, ep, cfg.batch_size, device, cfg.val_max)[0]
                           for name, ep in val_sets.items()}
             sr = row["val"].get("val_unseen", next(iter(row["val"].values())))["SR"]

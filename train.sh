@@ -18,7 +18,9 @@
 # Per seed: the baselines; XE; model-free RL from it; the environment model; RPA from model-free RL; two controls
 # of RPA from the same start for as many iterations (rpa_zeros: the imagined trajectories tau' replaced by zeros;
 # rpa_untrained: the environment model at its initial weights); "model-free RL, continued" from the same start;
-# teacher forcing; evaluation; NumPy inference of RPA; the report. Each seed runs into
+# teacher forcing; beyond the paper, the look-ahead that sees progress (rpa_progress) and its two controls
+# (rpa_progress_zeros, rl_cont_progress); the oracles of RPA and rpa_progress (imagine_*/); evaluation; NumPy
+# inference of RPA (best and last checkpoints); the report. Each seed runs into
 # $RUNS/<preset>-<features>-s<seed>; with several seeds the report over them goes to $RUNS/<preset>-<features>.
 # A failing stage stops train.sh with its exit status and leaves no .tmp file. Started again with the same
 # settings, train.sh skips every finished stage and resumes a killed one from its last checkpoint. A training stage
@@ -308,6 +310,23 @@ lookahead() { train rpa "${RPA[@]}" --envmodel "$RUN/envmodel/last.pt" "${CONT[@
               train rpa_zeros "${RPA[@]}" --imagination zeros --envmodel "$RUN/envmodel/last.pt" "${CONT[@]}"; }
 beside_lookahead() { train rpa_untrained "${RPA[@]}" --imagination untrained "${CONT[@]}"
                      train rl_cont --phase rl --reward discounted_success --init "$RUN/rl/last.pt" "${CONT[@]}"; }
+# Beyond the paper: the look-ahead that can see progress (rpa.py's Config.progress: the imagined reward from a
+# progress head over the policy's [h; c] and the state, learnt online from the visited states), from the same start
+# for as many iterations, and its two controls, each with the same progress head and loss: tau' = 0 (the head an
+# auxiliary loss alone), and model-free RL, continued. Beside them: the oracles of RPA and of the variant (the
+# simulator's true states in their look-ahead; support/imagine.py), with the variant's reward correlation (its gate).
+progress() { train rpa_progress "${RPA[@]}" --progress true --envmodel "$RUN/envmodel/last.pt" "${CONT[@]}"
+             train rpa_progress_zeros "${RPA[@]}" --progress true --imagination zeros \
+               --envmodel "$RUN/envmodel/last.pt" "${CONT[@]}"; }
+beside_progress() { train rl_cont_progress --phase rl --reward discounted_success --progress true \
+                      --init "$RUN/rl/last.pt" "${CONT[@]}"
+                    [ -n "${CHECKING:-}" ] || oracles rpa; }
+oracles() {  # oracles NAME: support/imagine.py on NAME's last checkpoint over val_unseen, into $RUN/imagine_NAME
+  local dir=$RUN/imagine_$1
+  mkdir -p "$dir"
+  stage "$dir/table.md" "$PY" -m support.imagine "$RUN/$1/last.pt" --split val_unseen --limit "$EVAL_LIMIT" \
+    --device "$DEVICE" --out-dir "$dir"
+}
 # The ablations: Table 2's other three rewards, from the same XE model; RPA with the paper's stand-alone action
 # predictor (on a preset whose RPA has it already, the paper's and smoke, skipped: it would be a copy of rpa). Two
 # rewards beside the third and the predictor: the lanes' stage times are closest so (a reward's RL 22 min, the
@@ -343,16 +362,22 @@ pipeline() {
   local names=(xe_teacher xe_sample rl rl_cont rpa rpa_zeros rpa_untrained)
   together chain beside_chain
   together lookahead beside_lookahead
+  together progress beside_progress
+  oracles rpa_progress
   together two_rewards third_and_predictor
-  names+=("${rewards[@]}" "${predictor[@]}")
+  names+=(rpa_progress rpa_progress_zeros rl_cont_progress "${rewards[@]}" "${predictor[@]}")
   say "evaluation of ${names[*]} (best and last checkpoints; last with shuffled instructions)"
   evaluate "${names[@]}"
 
-  say "NumPy inference of the RPA model (must equal PyTorch)"
-  "$PY" rpa.py export "$RUN/rpa/best.pt" "$RUN/rpa/best.npz" > /dev/null
-  for split in val_seen val_unseen; do
-    stage "$RUN/eval/numpy_rpa_best_$split.metrics.json" last_line "$PY" infer_numpy.py "$RUN/rpa/best.npz" \
-      --split "$split" --limit "$EVAL_LIMIT" --out "$RUN/eval/numpy_rpa_best_$split.results.json"
+  say "NumPy inference of the RPA model, its best and last checkpoints (must equal PyTorch)"
+  for which in best last; do  # exported again only while a check of it is missing
+    [ -f "$RUN/eval/numpy_rpa_${which}_val_seen.metrics.json" ] &&
+      [ -f "$RUN/eval/numpy_rpa_${which}_val_unseen.metrics.json" ] ||
+      "$PY" rpa.py export "$RUN/rpa/$which.pt" "$RUN/rpa/$which.npz" > /dev/null
+    for split in val_seen val_unseen; do
+      stage "$RUN/eval/numpy_rpa_${which}_$split.metrics.json" last_line "$PY" infer_numpy.py "$RUN/rpa/$which.npz" \
+        --split "$split" --limit "$EVAL_LIMIT" --out "$RUN/eval/numpy_rpa_${which}_$split.results.json"
+    done
   done
   if fresh "$RUN" "$RUN"; then say "report of seed $1: no stage output newer than $RUN/results.md, kept as it was"
   else
@@ -362,21 +387,23 @@ pipeline() {
   say "done: $RUN/results.md"
 }
 
-# fresh OUT RUN...: OUT/results.md exists and no stage output of the RUNs (a baseline, a done.json, a metrics file)
+# fresh OUT RUN...: OUT/results.md exists and no stage output of the RUNs (a baseline, a done.json, a metrics file,
+# an oracle's table.md)
 # is newer: the report is redone only when something new was made (a rerun that trains nothing keeps the report and
 # its wall time, "train.sh: N s", the time of the invocation that last made something), or when a report was cut
 # short (results.md is its last file). After changing the report's code: python -m support.report RUN --wall N.
 fresh() {
   local out=$1; shift
   [ -f "$out/results.md" ] &&
-    [ -z "$(find "$@" \( -name 'baseline_*.json' -o -name done.json -o -name '*.metrics.json' \) \
+    [ -z "$(find "$@" \( -name 'baseline_*.json' -o -name done.json -o -name '*.metrics.json' -o -name table.md \) \
       -newer "$out/results.md" -print -quit)" ]
 }
 
 # Before any work: every training stage of every seed that is done or resumable was made from what it would be now.
 for s in "${seeds[@]}"; do
   ( CHECKING=1; use_seed "$s"
-    chain; beside_chain; lookahead; beside_lookahead; ablate "${rewards[@]}" "${predictor[@]}" )
+    chain; beside_chain; lookahead; beside_lookahead; progress; beside_progress
+    ablate "${rewards[@]}" "${predictor[@]}" )
 done
 
 LANES=1

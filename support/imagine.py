@@ -7,11 +7,16 @@ Two analyses of an RPA checkpoint, over the greedy decisions of a split (val_uns
     states, replayed from the true state): the imagined reward r' against the true r = D(s) - D(s') (Eq. 10), the
     imagined next state s' against the true one, mean_F (s' - s)^2, beside copying s_t (predicting that nothing
     changes). Per depth, over all decisions: the Pearson correlation of r' with r and the mean errors.
-  oracle dynamics: the agent's look-ahead fed the simulator's true next state and reward instead of the
-    environment model's, all else unchanged (same rollouts, policy, trajectory encoder, action predictor). An
-    analysis, not an agent: it reads the simulator, which our features make exact for any pose. Its SR, SPL and
-    NE beside the agent's bound what a better environment model could give, as Pathdreamer (Koh et al., 2021)
-    measured with ground-truth look-ahead.
+  oracles: the agent's look-ahead fed the simulator's true next states instead of the environment model's, all
+    else unchanged (same rollouts, policy, trajectory encoder, action predictor), with three kinds of reward
+    (ORACLES), each labelled by what it bounds. Analyses, not agents: they read the simulator, which our features
+    make exact for any pose. Pathdreamer (Koh et al., 2021) measured a ground-truth look-ahead so.
+      goal_distance: true rewards D(s) - D(s'): it reads the episode's goal, so it bounds a look-ahead that knows
+        the goal distance, not a better environment model;
+      true_states: the agent's own imagined rewards (the environment model's f_reward, or with Config.progress the
+        progress head's) on the true states: goal-free, what a perfect transition model would give;
+      other_goal: rewards toward another episode's goal in the same building: a negative control, a goal-distance
+        signal that is wrong for the instruction.
 
 The picture shows one decision: imagined against true rewards and the next-state errors per rollout and depth,
 the action probabilities with the agent's tau' and with tau' = 0, and the per-depth reward correlation.
@@ -41,7 +46,11 @@ matplotlib.use("Agg")  # no display needed
 import matplotlib.pyplot as plt  # noqa: E402
 
 A = E.N_ACTIONS
-ORACLE_LABEL = "analysis: oracle dynamics (not an agent: it reads the simulator)"
+ORACLES = {  # the oracles' names and labels (an analysis, not an agent: each reads the simulator)
+    "goal_distance": "true states + true rewards (reads the goal)",
+    "true_states": "true states + the agent's own rewards (goal-free)",
+    "other_goal": "true states + another episode's goal (negative control)",
+}
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -68,40 +77,63 @@ def simulated(world, z, goal, actions):
     return np.stack(states, 2), np.stack(rewards, 2)
 
 
-def simulator(env, device):
+def simulator(env, device, goals, reward=None):
     """The simulator as LookAhead.imagine's step (s, a) -> (s', r'): it carries each rollout's pose itself, from
-    env's current viewpoints and views, and ignores the imagined s it is given."""
-    z, goal = (env.vp * E.N_VIEWS + env.view)[:, None], env.goal[:, None]  # (B, 1), (B, 1)
+    env's current viewpoints and views, and ignores the imagined s it is given but for reward(s, a), which gives
+    r' in place of the true reward toward goals (B,) when given."""
+    z = (env.vp * E.N_VIEWS + env.view)[:, None]  # (B, 1)
 
     def step(s, a):
         nonlocal z
-        z, s1, r = true_step(env.world, z, goal, a.cpu().numpy())  # (B, J), (B, J, F), (B, J)
-        return torch.as_tensor(s1, dtype=torch.float32, device=device), torch.as_tensor(r, device=device)
+        z, s1, r = true_step(env.world, z, goals[:, None], a.cpu().numpy())  # (B, J), (B, J, F), (B, J)
+        return (torch.as_tensor(s1, dtype=torch.float32, device=device),
+                torch.as_tensor(r, device=device) if reward is None else reward(s, a))
     return step
 
 
+def other_goals(episodes):
+    """For each episode, the goal of another episode in the same building with another goal (the next such one in
+    the episodes' order, cyclically), for the negative control; its own where the building has no other goal."""
+    out = episodes.goal.copy()
+    for scan in set(episodes.scans):
+        idx = np.flatnonzero(np.array(episodes.scans) == scan)
+        for k, i in enumerate(idx):
+            later = [j for j in np.roll(idx, -k - 1) if episodes.goal[j] != episodes.goal[i]]
+            out[i] = episodes.goal[later[0]] if later else episodes.goal[i]
+    return out
+
+
 class OracleLookAhead(rpa.LookAhead):
-    """The look-ahead module (Sec. 3.3) with the simulator in place of the environment model: the same J rollouts
-    of depth M, look-ahead policy and trajectory encoder, but each imagined step (s'_{t+d+1}, r'_{t+d}) is the
-    simulator's true next state and reward for the rollout's action. An analysis, not an agent. Set env (the
-    R2RBatch the agent acts in) before a rollout; each call reads its viewpoints, views and goals."""
+    """The look-ahead module (Sec. 3.3) with the simulator's true next states in place of the environment model's:
+    the same J rollouts of depth M, look-ahead policy and trajectory encoder, with the rewards of the oracle (one of
+    ORACLES). An analysis, not an agent. Set env (the R2RBatch the agent acts in) before a rollout, and for
+    other_goal goals (one per episode of env.episodes); each call reads env's viewpoints, views and goals."""
 
-    env = None
+    env, oracle, goals = None, "goal_distance", None
 
-    def forward(self, policy, words, mask, s, h, cell, g=None):
-        """As rpa.LookAhead.forward: s (B, F), h and cell (B, H) -> tau' (B, J traj_hidden); g is not needed."""
+    def forward(self, policy, words, mask, s, h, cell, g=None, feat=None, progress=None):
+        """As rpa.LookAhead.forward: s (B, F), h and cell (B, H) -> tau' (B, J traj_hidden)."""
         env = self.env
         if env is None or not np.array_equal(s.cpu().numpy(), env.world.feats[env.vp, env.view]):
             raise RuntimeError("OracleLookAhead.env is not the environment the agent acts in")
-        states, rewards, _ = self.imagine(policy, words, mask, s, h, cell, step=simulator(env, s.device))
+        g1 = None if g is None else g[:, None]  # (B, 1, H)
+        if self.oracle == "true_states":  # the agent's own rewards: the progress head's, or f_reward's on true states
+            step = simulator(env, s.device, env.goal, lambda s_j, a: self.env_model(s_j, a, g1)[1])
+        else:
+            progress = None  # the simulator's rewards toward the episode's goal, or another episode's
+            step = simulator(env, s.device, env.goal if self.oracle == "goal_distance" else self.goals[env.idx])
+        states, rewards, _ = self.imagine(policy, words, mask, s, h, cell, step=step, feat=feat, progress=progress)
         return self.encode(states, rewards)
 
 
-def with_oracle(agent):
-    """A copy of the RPA agent whose look-ahead is an OracleLookAhead holding the agent's look-ahead weights."""
+def with_oracle(agent, env, oracle):
+    """A copy of the RPA agent whose look-ahead is an OracleLookAhead of the oracle holding the agent's look-ahead
+    weights, reading env."""
     out, la = copy.deepcopy(agent), agent.lookahead
     out.lookahead = OracleLookAhead(la.traj_encoder.input_size - 1, agent.cfg, agent.encoder.embedding.num_embeddings)
     out.lookahead.load_state_dict(la.state_dict())
+    out.lookahead.env, out.lookahead.oracle = env, oracle
+    out.lookahead.goals = other_goals(env.episodes) if oracle == "other_goal" else None
     return out.to(next(agent.parameters()).device).eval()
 
 
@@ -163,7 +195,8 @@ def imagination(agent, env, batch_size, device):
     def act(words, mask, s, a_prev, h, cell, g=None):
         logits, h1, c1, feat = rpa.Agent.act(agent, words, mask, s, a_prev, h, cell, g)  # (B, A): the decision
         blind = rpa.Agent.act(zeros, words, mask, s, a_prev, h, cell, g)[0]  # (B, A) with tau' = 0
-        s_im, r_im, a_im = agent.lookahead.imagine(agent.policy, words, mask, s, h1, c1, g)  # (B, J, M, F), ...
+        s_im, r_im, a_im = agent.lookahead.imagine(agent.policy, words, mask, s, h1, c1, g, feat=feat,
+                                                   progress=agent.progress)  # (B, J, M, F), (B, J, M), (B, J, M)
         a_im = a_im.cpu().numpy()
         s_tr, r_tr = simulated(world, (env.vp * E.N_VIEWS + env.view)[:, None], env.goal[:, None], a_im)
         fwd = world.fwd[env.vp, env.view] >= 0  # (B,)
@@ -227,7 +260,7 @@ def one_decision(rec, k, episodes):
 
 def picture(dec, depths, learned_sr, oracle_sr):
     """Four panels: one decision's imagined and true rewards, its next-state errors, its action probabilities
-    with and without tau'; the reward correlation per depth over all decisions. PNG bytes."""
+    with and without tau'; the reward correlation per depth over all decisions; oracle_sr {oracle: SR}. PNG bytes."""
     J, M = len(dec["actions"]), len(dec["actions"][0])
     x = np.array([j * (M + 1) + d for j in range(J) for d in range(M)])  # a group of M bars per rollout
     short = lambda a: "fwd" if a == "forward" else a  # noqa: E731
@@ -258,8 +291,8 @@ def picture(dec, depths, learned_sr, oracle_sr):
     ax[1, 1].axhline(0, color="k", lw=0.5)
     ax[1, 1].set_xlabel("depth d")
     ax[1, 1].set_title("Pearson r of imagined r' with true r, %d decisions" % (depths[0]["n"] // J))
-    fig.suptitle("What the look-ahead imagines. SR: learned look-ahead %.3f, %s %.3f"
-                 % (learned_sr, ORACLE_LABEL, oracle_sr), fontsize=10)
+    fig.suptitle("What the look-ahead imagines. SR: learned look-ahead %.3f; oracles (analyses, not agents): %s"
+                 % (learned_sr, ", ".join("%s %.3f" % (k, v) for k, v in oracle_sr.items())), fontsize=10)
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)
@@ -309,20 +342,19 @@ def main(argv=None):
         episodes = eps[args.split].first(args.limit)
         env = E.R2RBatch(world, episodes, args.batch, max_steps=cfg.max_steps)
         rec, results = imagination(agent, env, args.batch, device)
-        oracle = with_oracle(agent)
-        oracle.lookahead.env = env
-        oracle_results = greedy(oracle, env, args.batch, device, "oracle dynamics")
+        oracles = {name: E.score(world, episodes, greedy(with_oracle(agent, env, name), env, args.batch, device,
+                                                         "oracle " + name))[0] for name in ORACLES}
         k = int(np.argmax(rec["can_forward"])) if args.decision is None else args.decision
         if k >= len(rec["step"]):
             raise E.DataError("--decision %d: there are %d decisions (0 to %d)" % (k, len(rec["step"]),
                                                                                 len(rec["step"]) - 1))
         depths, learned_m = per_depth(rec), E.score(world, episodes, results)[0]
-        oracle_m = E.score(world, episodes, oracle_results)[0]
         res = {"checkpoint": args.ckpt, "envmodel": args.envmodel, "split": args.split, "episodes": len(episodes),
                "decisions": len(rec["step"]), "J": cfg.J, "M": cfg.depth, "per_depth": depths,
                "forward_first_step": forward_first_step(rec), "learned": learned_m,
-               "oracle_dynamics": dict(oracle_m, label=ORACLE_LABEL), "decision": one_decision(rec, k, episodes)}
-        png = picture(res["decision"], depths, learned_m["SR"], oracle_m["SR"])
+               "oracles": {name: dict(m, label=ORACLES[name]) for name, m in oracles.items()},
+               "decision": one_decision(rec, k, episodes)}
+        png = picture(res["decision"], depths, learned_m["SR"], {name: m["SR"] for name, m in oracles.items()})
         E.atomic_save(outs[0], lambda f: f.write(png))
         E.write_json(outs[1], res)
         print("| depth | Pearson r(r', r) | reward MSE | state error | copy-s_t error |\n|---:|---:|---:|---:|---:|")
@@ -332,7 +364,7 @@ def main(argv=None):
                                                          row["copy_state_error"]))
         print("\n| %s | SR | SPL | NE |\n|---|---:|---:|---:|" % args.split)
         learned = "learned look-ahead" + (" with --envmodel (not a result)" if args.envmodel else "")
-        for name, m in ((learned, learned_m), (ORACLE_LABEL, oracle_m)):
+        for name, m in ((learned, learned_m), *(("oracle %s: %s" % (k, ORACLES[k]), m) for k, m in oracles.items())):
             print("| %s | %.3f | %.3f | %.2f |" % (name, m["SR"], m["SPL"], m["NE"]))
         print("\nwrote %s and %s" % tuple(outs))
         sys.stdout.flush()  # here, not at exit: a reader that has gone (| head) is answered by cli_exit

@@ -19,9 +19,9 @@ import time
 import numpy as np
 
 from env_r2r import (ArgParser, DataError, FORWARD, HEADING_STEP, R2RBatch, RIGHT, SPLITS, STOP, SUCCESS_M, World,
-                     all_scans, atomic_save, bounded, check_connectivity, check_output,
+                     atomic_save, bounded, check_connectivity, check_output,
                      check_tasks, cli_exit, inputs_of, load, metrics_table, progress, read_json, resolve_data_dir,
-                     score, write_json)
+                     score, teacher_toward, write_json)
 
 R2R_BASE = "https://storage.googleapis.com/bringmeaspoon/R2Rdata"
 CONNECTIVITY_BASE = "https://raw.githubusercontent.com/peteanderson80/Matterport3DSimulator/master/connectivity"
@@ -70,6 +70,21 @@ def shortest_trajectories(env):
             traj.append([w.vp_ids[vp], heading, 0.0])
         out.append({"instr_id": env.episodes.instr_ids[e], "trajectory": traj})
     return out
+
+
+def all_scans(data_dir):
+    """The scan ids that connectivity/scans.txt lists (90 for the full data): World(d, all_scans(d))."""
+    with open(os.path.join(data_dir, "connectivity", "scans.txt")) as f:
+        return f.read().split()
+
+
+def teacher_action(world, vp, view, goal):
+    """The teacher's action of a batch, by its definition: (B,). Stop at the goal, and where no path leads to it. Any
+    world with pos and next_hop will do; World.teacher looks the same actions up in a table built with teacher_toward
+    (tests/test_simulator.py checks the two agree)."""
+    hop = world.next_hop(vp, goal)  # (B,)
+    toward = teacher_toward(world.pos[hop] - world.pos[vp], view)  # (B,)
+    return np.where((vp == goal) | (hop < 0), STOP, toward)
 
 
 def teacher_stats(world, episodes, max_steps=20, cap=300):

@@ -15,6 +15,7 @@ written) or, with --strict, an empty cell; 130 on Ctrl-C (one line).
 What each row and table means: docs/results.md, "The report".
 """
 import argparse
+import functools
 import glob
 import io
 import json
@@ -39,12 +40,16 @@ import matplotlib.pyplot as plt  # noqa: E402
 # The files of a train.sh run folder
 SPLITS = ("val_seen", "val_unseen")
 BASELINES = ("shortest", "random", "stop")  # the trivial agents of env_r2r.py
+# beyond the paper: RPA with the progress look-ahead (rpa.py's Config.progress) and its two controls
+PROGRESS_RUNS = ("rpa_progress", "rpa_progress_zeros", "rl_cont_progress")
 # the policies of the paper's Table 1 (and the controls), each diagnosed from its trajectories
-TABLE1_RUNS = ("xe_teacher", "xe_sample", "rl", "rl_cont", "rpa", "rpa_zeros", "rpa_untrained", "rpa_plain")
+TABLE1_RUNS = ("xe_teacher", "xe_sample", "rl", "rl_cont", "rpa", "rpa_zeros", "rpa_untrained",
+               "rpa_plain") + PROGRESS_RUNS
 ABLATION_RUNS = ("rl_global", "rl_success", "rl_discounted")  # Table 2's other rewards (ABLATION=1)
 POLICY_RUNS = TABLE1_RUNS + ABLATION_RUNS  # each a folder with best.pt and last.pt, evaluated into eval/
-STAGES = ("xe_teacher", "xe_sample", "rl", "rl_cont", "envmodel", "rpa", "rpa_zeros", "rpa_untrained",
-          "rpa_plain") + ABLATION_RUNS  # the training stages' folders, in train.sh's order
+STAGES = ("xe_teacher", "xe_sample", "rl", "rl_cont", "envmodel", "rpa", "rpa_zeros", "rpa_untrained") + \
+    PROGRESS_RUNS + ("rpa_plain",) + ABLATION_RUNS  # the training stages' folders, in train.sh's order
+IMAGINED = ("rpa", "rpa_progress")  # the policies whose look-ahead support/imagine.py analyses (imagine_<name>/)
 # {checkpoint: metrics file, %s the split} of each run: a baseline's one file, a policy's last and best
 FILES = {n: {"measured": "baseline_%s_%%s.json" % n} if n in BASELINES else
          {w: "eval/%s_%s_%%s.metrics.json" % (n, w) for w in ("last", "best")} for n in BASELINES + POLICY_RUNS}
@@ -55,8 +60,10 @@ RUN_FIELDS = {"features", "data_dir", "seed", "device", "feedback", "reward", "i
 RECORD = "record.json"  # a record's stand-in for the large files it leaves out (write_record, read_large)
 LARGE = {"checkpoints", "numpy_check", "episodes", "diagnostics"}  # its keys
 NUMPY_STATUS = ("equal", "differ", "not run")  # read_large's numpy_check statuses
-KEPT = re.compile(  # the files of a run that its record copies: each stage's log, done.json and metrics, the baselines
-    r"^(baseline_\w+\.json|machines\.txt|[\w.-]+/(done\.json|log\.jsonl|wall_s|[\w.-]+\.metrics\.json|log\w*\.txt))$")
+# the files of a run that its record copies: each stage's log, done.json and metrics, the baselines, and what
+# support/imagine.py measured (imagination.json, table.md; not its ~100 KB imagination.png, one decision's picture)
+KEPT = re.compile(r"^(baseline_\w+\.json|machines\.txt|imagine_\w+/(imagination\.json|table\.md)|"
+                  r"[\w.-]+/(done\.json|log\.jsonl|wall_s|[\w.-]+\.metrics\.json|log\w*\.txt))$")
 NO_OP = "no-op"  # a pose that does not change in mid-episode: camera up at the top or down at the bottom
 ACTION_KINDS = E.ACTIONS + (NO_OP,)
 MOVES = {(1, 0): "right", (-1, 0): "left", (0, 1): "up", (0, -1): "down"}  # (heading, elevation) in steps
@@ -64,8 +71,19 @@ UNDO = {"left": "right", "right": "left"}
 
 # The report
 COLUMNS = ("TL", "NE", "SR", "OSR", "SPL", "nDTW")  # the paper's four, then SPL and nDTW
-OPTIONAL_RUNS = ("rpa_zeros", "rpa_untrained", "rpa_plain")  # rows shown only where a run directory has them
+OPTIONAL_RUNS = ("rpa_zeros", "rpa_untrained", "rpa_plain") + PROGRESS_RUNS  # rows shown only where a run has them
 CONTROLS = ("rl_cont", "rpa_zeros", "rpa_untrained")  # "Is it the look-ahead?": RPA minus each
+# The blocks of paired differences, each a model minus its controls: {key: (title, model, its name in a verdict,
+# controls)}. The progress look-ahead against its two controls, each changing one thing, and against the paper's RPA.
+COMPARISONS = {"lookahead": ("Is it the look-ahead?", "rpa", "RPA", CONTROLS),
+               "progress": ("Does the progress look-ahead help?", "rpa_progress", "the variant",
+                            ("rpa_progress_zeros", "rl_cont_progress", "rpa"))}
+GATE = 0.5  # the progress look-ahead's gate: the Pearson r of its first imagined forward reward with the true one,
+# where forward is available (support/imagine.py's forward_first_step), at least this
+ORACLE_METRICS = ("SR", "SPL", "NE")  # of the learned look-ahead and of each oracle (support/imagine.py)
+LAST_K = 4  # the study's measure, fixed before the runs, written in README: the mean of the val_unseen SR of the last
+# four validations, every 50 iterations over each stage's last 150 iterations on the cpu preset
+MEASURES = ("last checkpoint", "last %d validations" % LAST_K)  # the two measures of a policy, the second LAST_K's
 PLOTS = {"envmodel_loss.png": "Environment model losses (the paper's Figure 3)",
          "val_sr.png": "Validation SR over iterations",
          "episode.png": "One val_unseen episode of the RPA model (the paper's Figure 5)",
@@ -79,7 +97,10 @@ TABLE1 = [("Shortest", "shortest"), ("Random", "random"), ("Stop", "stop"), ("Te
           ("Student-forcing", None), ("XE", "xe_sample"), ("Model-free RL", "rl"),
           ("Model-free RL, continued", "rl_cont"), ("RPA", "rpa"), ("RPA, imagination removed (tau' = 0)", "rpa_zeros"),
           ("RPA, untrained environment model", "rpa_untrained"),
-          ("RPA, the paper's stand-alone action predictor", "rpa_plain")]
+          ("RPA, the paper's stand-alone action predictor", "rpa_plain"),
+          ("RPA, progress look-ahead (beyond the paper)", "rpa_progress"),
+          ("RPA, progress look-ahead, tau' = 0 (the progress head an auxiliary loss alone)", "rpa_progress_zeros"),
+          ("Model-free RL, continued, with the progress loss", "rl_cont_progress")]
 TABLE2 = [("Global Distance", "rl_global"), ("Success", "rl_success"), ("Discounted", "rl_discounted"),
           ("Discounted & Success", "rl")]
 LABEL = {name: label for label, name in TABLE1 if name and name not in BASELINES}
@@ -192,10 +213,51 @@ def mse_entry(p, model="model"):
     return dict(e, ratio=None if e["model"] is None or exact else e["model"] / min(base))
 
 
+def split_status(splits):
+    """The status of one checkpoint's NumPy check from its splits' comparisons (numpy_check): one of NUMPY_STATUS."""
+    ok = all(isinstance(v, dict) and not v["differ"] and v["trajectories"] != "differ" for v in splits.values())
+    return "not run" if all(v == "not run" for v in splits.values()) else "equal" if ok else "differ"
+
+
+def both_status(statuses):
+    """The status of the NumPy checks of several checkpoints together: "equal" only where each one run is."""
+    run = [s for s in statuses if s != "not run"]
+    return "not run" if not run else "differ" if any(s != "equal" for s in run) else "equal"
+
+
+def numpy_check(run):
+    """infer_numpy.py against PyTorch on the RPA model's trajectories, per split: its metrics within NUMPY_TOL, its
+    trajectories the same. {"status": of the two checkpoints together (both_status), "splits": the best
+    checkpoint's (where a record made before the last's check holds them), "last": {"status", "splits"}}."""
+    checks = {}
+    for w in ("best", "last"):
+        splits = {}
+        for s in SPLITS:
+            stem = os.path.join(run, "eval", "%%srpa_%s_%s" % (w, s))
+            np_m, pt_m = (read(stem % p + ".metrics.json", "metrics") for p in ("numpy_", ""))
+            pt, nq = (sorted(read(stem % p + ".results.json", "results") or [], key=lambda r: r["instr_id"])
+                      for p in ("", "numpy_"))
+            if np_m is None or pt_m is None:
+                splits[s] = "not run" if np_m is None else "no PyTorch metrics to compare with"
+                continue
+            same = [r["instr_id"] for r in pt] == [r["instr_id"] for r in nq] and all(
+                len(a["trajectory"]) == len(b["trajectory"]) and all(p[0] == q[0] and np.allclose(
+                    p[1:], q[1:], rtol=0, atol=NUMPY_TOL) for p, q in zip(a["trajectory"], b["trajectory"]))
+                for a, b in zip(pt, nq))
+            splits[s] = {"differ": {k: (pt_m.get(k), np_m.get(k)) for k in sorted(set(pt_m) | set(np_m))
+                                    if not (k in pt_m and k in np_m and abs(pt_m[k] - np_m[k]) <= NUMPY_TOL)},
+                         "trajectories": "not compared (a results file is missing)" if not (pt and nq) else
+                         "identical (%d episodes)" % len(pt) if same else "differ"}
+        checks[w] = {"status": split_status(splits), "splits": splits}
+    return {"status": both_status([c["status"] for c in checks.values()]), "splits": checks["best"]["splits"],
+            "last": checks["last"]}
+
+
 def read_large(run, cells):
     """What the report reads from a run's large files, which a record (write_record) leaves out: each checkpoint's
-    config and iteration; infer_numpy.py against PyTorch on the RPA model's trajectories; the instructions of each
-    split; and each policy's actions, read from the trajectories of its last checkpoint ("name split": stats)."""
+    config and iteration; infer_numpy.py against PyTorch on the RPA model's trajectories (numpy_check); the
+    instructions of each split; and each policy's actions, read from the trajectories of its last checkpoint
+    ("name split": stats)."""
     import torch
     ckpts = {}
     for p in sorted(glob.glob(os.path.join(run, "*", "best.pt")) + glob.glob(os.path.join(run, "*", "last.pt"))):
@@ -204,26 +266,7 @@ def read_large(run, cells):
             ckpts[os.path.relpath(p, run)] = {"config": dict(ckpt["config"]), "iteration": ckpt["iteration"]}
         except Exception:  # a killed run's half-written checkpoint: report the rest
             pass
-    splits = {}  # infer_numpy.py against PyTorch on the RPA best checkpoint: metrics within NUMPY_TOL, trajectories
-    for s in SPLITS:
-        stem = os.path.join(run, "eval", "%srpa_best_" + s)
-        np_m, pt_m = (read(stem % p + ".metrics.json", "metrics") for p in ("numpy_", ""))
-        pt, nq = (sorted(read(stem % p + ".results.json", "results") or [], key=lambda r: r["instr_id"])
-                  for p in ("", "numpy_"))
-        if np_m is None or pt_m is None:
-            splits[s] = "not run" if np_m is None else "no PyTorch metrics to compare with"
-            continue
-        same = [r["instr_id"] for r in pt] == [r["instr_id"] for r in nq] and all(
-            len(a["trajectory"]) == len(b["trajectory"]) and all(p[0] == q[0] and np.allclose(
-                p[1:], q[1:], rtol=0, atol=NUMPY_TOL) for p, q in zip(a["trajectory"], b["trajectory"]))
-            for a, b in zip(pt, nq))
-        splits[s] = {"differ": {k: (pt_m.get(k), np_m.get(k)) for k in sorted(set(pt_m) | set(np_m))
-                                if not (k in pt_m and k in np_m and abs(pt_m[k] - np_m[k]) <= NUMPY_TOL)},
-                     "trajectories": "not compared (a results file is missing)" if not (pt and nq) else
-                     "identical (%d episodes)" % len(pt) if same else "differ"}
-    ok = all(isinstance(v, dict) and not v["differ"] and v["trajectories"] != "differ" for v in splits.values())
-    numpy = {"status": "not run" if all(v == "not run" for v in splits.values()) else "equal" if ok else "differ",
-             "splits": splits}
+    numpy = numpy_check(run)
     listed = {s: sorted(glob.glob(os.path.join(run, "eval", "*_%s.results.json" % s))) for s in SPLITS}
     episodes = {s: len(read(f[0], "results")) for s, f in listed.items() if f}  # instructions of each split
     diagnostics = {}  # the actions of each policy's last checkpoint, read from its trajectories
@@ -243,68 +286,108 @@ def read_large(run, cells):
     return {"checkpoints": ckpts, "numpy_check": numpy, "episodes": episodes, "diagnostics": diagnostics}
 
 
+def need(path, ok, field, value, what):
+    """Unless ok, one line naming the file path, the field and its value, and what it should be (env_r2r.need)."""
+    E.need(ok, "%s: %s is %s, not %s" % (path, field, json.dumps(value)[:60], what))
+
+
+NUMPY_LAST_BEFORE = {"status": "not run", "splits": {}, "why": "not in this record, made before train.sh checked the "
+                     "last checkpoint"}  # read_run's numpy_check["last"] of such a record
+
+
 def check_record(large, path):
     """A record's RECORD as read_large writes it, each field the report reads of the type and within the bounds it
     has there (each checkpoint's config as rpa.py checks a checkpoint's, as its flags); else one line naming the file
-    and the field."""
+    and the field. A record made before the NumPy check of the last checkpoint (numpy_check without last) reads as
+    one whose last check was not run (NUMPY_LAST_BEFORE)."""
     import rpa
     from support import runs
-
-    def need(ok, field, value, what):
-        if not ok:
-            raise E.DataError("%s: %s is %s, not %s" % (path, field, json.dumps(value)[:60], what))
-    need(isinstance(large, dict) and set(large) == LARGE and all(isinstance(large[k], dict) for k in LARGE),
-         "the file", large, "a record's (an object of the objects %s)" % ", ".join(sorted(LARGE)))
+    check = functools.partial(need, path)
+    check(isinstance(large, dict) and set(large) == LARGE and all(isinstance(large[k], dict) for k in LARGE),
+          "the file", large, "a record's (an object of the objects %s)" % ", ".join(sorted(LARGE)))
     nc = large["numpy_check"]
-    need(nc.get("status") in NUMPY_STATUS, "numpy_check.status", nc.get("status"), "one of " + ", ".join(NUMPY_STATUS))
-    need(isinstance(nc.get("splits"), dict), "numpy_check.splits", nc.get("splits"), "an object")
+    check(nc.get("status") in NUMPY_STATUS, "numpy_check.status", nc.get("status"), "one of " + ", ".join(NUMPY_STATUS))
+    check(isinstance(nc.get("splits"), dict), "numpy_check.splits", nc.get("splits"), "an object")
+    last = nc.setdefault("last", dict(NUMPY_LAST_BEFORE))
+    check(isinstance(last, dict) and last.get("status") in NUMPY_STATUS and isinstance(last.get("splits"), dict),
+          "numpy_check.last", last, "an object with a status (%s) and splits" % ", ".join(NUMPY_STATUS))
     for name, c in large["checkpoints"].items():
         field = "checkpoints[%s]" % json.dumps(name)
-        need(isinstance(c, dict) and isinstance(c.get("config"), dict) and "seed" in c["config"], field, c,
-             "an object with a config (holding a seed) and an iteration")
-        need(is_count(c.get("iteration")), field + ".iteration", c.get("iteration"), "an integer >= 0")
+        check(isinstance(c, dict) and isinstance(c.get("config"), dict) and "seed" in c["config"], field, c,
+              "an object with a config (holding a seed) and an iteration")
+        check(is_count(c.get("iteration")), field + ".iteration", c.get("iteration"), "an integer >= 0")
         runs.config_from(c, rpa.Config, "%s: %s" % (path, field))
     for split, n in large["episodes"].items():
-        need(is_count(n), "episodes.%s" % split, n, "an integer >= 0")
+        check(is_count(n), "episodes.%s" % split, n, "an integer >= 0")
     for name, d in large["diagnostics"].items():
         field = "diagnostics[%s]" % json.dumps(name)
-        need(d is None or isinstance(get(d, "values"), dict), field, d, "null or an object with values")
+        check(d is None or isinstance(get(d, "values"), dict), field, d, "null or an object with values")
         if d is None:  # a policy not evaluated
             continue
         for key, _, _ in SHARES + BEHAVIOUR:
             v = d["values"].get(key, "missing")
-            need(v is None or E.is_number(v) and 0 <= v <= (1 if key in FRACTIONS else math.inf),
-                 "%s.values.%s" % (field, key), v, "null or a number from 0%s" % (" to 1" * (key in FRACTIONS)))
+            check(v is None or E.is_number(v) and 0 <= v <= (1 if key in FRACTIONS else math.inf),
+                  "%s.values.%s" % (field, key), v, "null or a number from 0%s" % (" to 1" * (key in FRACTIONS)))
     return large
 
 
-def wrong_type(row):
-    """What keeps a row of log.jsonl (read_log's: its iteration checked there) from being one the report reads, in
-    words (None: nothing): every value a number, but val, {split: {name: number, per_action: {action: {name:
-    number}}}}."""
-    values = [(k, v) for k, v in row.items() if k not in ("iteration", "val")]
-    val = row.get("val", {})
-    if not (isinstance(val, dict) and all(isinstance(m, dict) for m in val.values())):
-        return "val is %s, not {split: {name: number}}" % json.dumps(val)[:40]
-    for s, m in val.items():
-        values += [("val.%s.%s" % (s, k), v) for k, v in m.items() if k != "per_action"]
-        per = m.get("per_action", {})
-        if not (isinstance(per, dict) and all(isinstance(e, dict) for e in per.values())):
-            return "val.%s.per_action is %s, not {action: {name: number}}" % (s, json.dumps(per)[:40])
-        values += [("val.%s.per_action.%s.%s" % (s, a, k), v) for a, e in per.items() for k, v in e.items()]
-    return next(("%s is %s, not a number" % (k, json.dumps(v)[:40]) for k, v in values
-                 if not isinstance(v, (int, float)) or isinstance(v, bool)), None)
+def last_k_sr(rows, split):
+    """The mean SR on split of a policy stage's last LAST_K validations, read from its log.jsonl's rows: {"SR",
+    "iterations", "why"}. Only where they are its final window: LAST_K validations within (LAST_K - 1) * spacing of
+    its last iteration (spacing: the smallest gap between them, so evenly spaced), closer than the validations
+    before them (the dense end of Config.val_last_k). Else SR None and why: an old log, validated every 250
+    iterations, has no dense end, and far-apart checkpoints are not averaged."""
+    its, sr = series(rows, "val", split, "SR")
+    gaps = np.diff([0] + its)  # gaps[0]: from iteration 0 to the first validation
+    spacing = int(min(gaps[-(LAST_K - 1):])) if len(its) >= LAST_K else None
+    why = None
+    if not rows:
+        why = "not run"
+    elif spacing is None:
+        why = "n/a (%d validation%s)" % (len(its), "s" * (len(its) != 1))
+    elif its[-1] != rows[-1]["iteration"]:
+        why = "n/a (no validation at its last iteration, %d)" % rows[-1]["iteration"]
+    elif its[-LAST_K] < its[-1] - (LAST_K - 1) * spacing:
+        why = "n/a (its last %d validations, at iterations %s, are not evenly spaced)" % (
+            LAST_K, ", ".join(map(str, its[-LAST_K:])))
+    elif spacing >= gaps.max():  # no dense end: as far apart as all the others
+        why = "n/a (validated every %d iterations)" % spacing
+    return {"SR": None if why else float(np.mean(sr[-LAST_K:])), "iterations": its[-LAST_K:], "why": why}
 
 
-def read_rows(path):
-    """The rows of a log.jsonl (read_log), each checked by wrong_type; else one line naming the file and the line
-    (counted as read_log counts them, the lines that are not blank)."""
-    rows = read_log(path)
-    for k, row in enumerate(rows):
-        problem = wrong_type(row)
-        if problem:
-            raise E.DataError("%s, line %d: %s" % (path, k + 1, problem))
-    return rows
+def read_imagination(run, name):
+    """What support/imagine.py measured of the policy name's look-ahead (train.sh: RUN/imagine_<name>/
+    imagination.json), None where there is none: its split and episodes; the SR, SPL and NE of the learned look-ahead
+    and of each oracle, with the oracle's label (as imagine.ORACLES labels it: read here, so that the report needs
+    neither rpa nor the simulator); and, where forward is available, the Pearson r of the first imagined forward
+    reward with the true one (forward_first_step), the progress look-ahead's gate (GATE). A field of the wrong type is
+    one line naming the file and the field."""
+    rel = os.path.join("imagine_" + name, "imagination.json")
+    path = os.path.join(run, rel)
+    x = read(path)
+    if x is None:
+        return None
+    check = functools.partial(need, path)
+    check(isinstance(x, dict), "the file", x, "an object (support/imagine.py's imagination.json)")
+    check(isinstance(x.get("split"), str), "split", x.get("split"), "a split's name")
+    check(is_count(x.get("episodes")), "episodes", x.get("episodes"), "an integer >= 0")
+    oracles = x.get("oracles")
+    check(isinstance(oracles, dict), "oracles", oracles, "an object {oracle: metrics and label}")
+    for field, m in [("learned", x.get("learned"))] + [("oracles.%s" % k, v) for k, v in oracles.items()]:
+        check(isinstance(m, dict), field, m, "an object of metrics")
+        for k in ORACLE_METRICS:
+            check(E.is_number(m.get(k)), "%s.%s" % (field, k), m.get(k), "a finite number")
+        if field != "learned":
+            check(isinstance(m.get("label"), str), field + ".label", m.get("label"), "a string")
+    fwd = get(x, "forward_first_step", "forward available")
+    field = "forward_first_step[\"forward available\"]"
+    check(isinstance(fwd, dict) and is_count(fwd.get("n")), field, fwd, "an object with n, an integer >= 0")
+    r = fwd.get("reward_pearson")
+    check(r is None or E.is_number(r), field + ".reward_pearson", r, "null or a finite number")
+    return {"source": rel, "split": x["split"], "episodes": x["episodes"],
+            "learned": {k: x["learned"][k] for k in ORACLE_METRICS},
+            "oracles": {o: {"label": m["label"], **{k: m[k] for k in ORACLE_METRICS}} for o, m in oracles.items()},
+            "forward_available": {"n": fwd["n"], "reward_pearson": r}}
 
 
 def read_run(run):
@@ -314,6 +397,7 @@ def read_run(run):
              for n, files in FILES.items() for w, f in files.items() for s in SPLITS}
     large = read(os.path.join(run, RECORD))
     large = read_large(run, cells) if large is None else check_record(large, os.path.join(run, RECORD))
+    imagine = {n: read_imagination(run, n) for n in IMAGINED}  # support/imagine.py's, where it ran
     ckpts = large["checkpoints"]
     configs = [c["config"] for c in ckpts.values()]
     main = get(ckpts, "rpa/best.pt", "config") or (configs[0] if configs else {})
@@ -321,19 +405,23 @@ def read_run(run):
     preset = (name and name["preset"]) or "unknown (no checkpoint)"
     if main:
         import rpa
-        preset = next((p for p in rpa.PRESETS if all(main.get(k) == v for k, v in rpa.dataclasses.asdict(
+        # main.get(k, v): a field that an older checkpoint lacks (added to Config after it) holds nothing against it
+        preset = next((p for p in rpa.PRESETS if all(main.get(k, v) == v for k, v in rpa.dataclasses.asdict(
             rpa.make_config(p)).items() if k not in RUN_FIELDS)), "custom (no preset of rpa.py matches its config)")
     stages = {}  # wall seconds (done.json, summed over resumes) and iterations (log.jsonl) of each training stage
+    last_k = {}  # each policy stage's mean SR over its last LAST_K validations (log.jsonl), or why it has none
     for n in STAGES:
-        path, log = os.path.join(run, n, "done.json"), read_rows(os.path.join(run, n, "log.jsonl"))
+        path, log = os.path.join(run, n, "done.json"), read_log(os.path.join(run, n, "log.jsonl"))
         done = read(path)
         seconds = get(done, "seconds")
         if done is not None and not (isinstance(done, dict) and (seconds is None or E.is_number(seconds))):
             raise E.DataError("%s is not a stage's done.json (an object whose seconds is a number)" % path)
         if done is not None or log:
             stages[n] = {"seconds": seconds, "iterations": log[-1]["iteration"] if log else 0, "done": done is not None}
+        if n in POLICY_RUNS:
+            last_k[n] = {s: last_k_sr(log, s) for s in SPLITS}
     envmodel = None  # the environment model at its last validation on val_unseen, overall and per action
-    rows = [r for r in read_rows(os.path.join(run, "envmodel", "log.jsonl"))
+    rows = [r for r in read_log(os.path.join(run, "envmodel", "log.jsonl"))
             if isinstance(get(r, "val", "val_unseen"), dict)]
     if rows:
         v = rows[-1]["val"]["val_unseen"]
@@ -348,7 +436,8 @@ def read_run(run):
             "seed": seeds[0] if len(seeds) == 1 else (int(name["seed"]) if name and not seeds else None),
             "checkpoints": {n: {w + "_iteration": get(ckpts, "%s/%s.pt" % (n, w), "iteration")
                                 for w in ("best", "last")} for n in POLICY_RUNS},
-            "cells": cells, "stages": stages, "numpy_check": large["numpy_check"], "envmodel": envmodel,
+            "cells": cells, "stages": stages, "last_k": last_k, "numpy_check": large["numpy_check"],
+            "envmodel": envmodel, "imagine": imagine,
             "episodes": large["episodes"], "large": large,
             "diagnostics": {(n, s): large["diagnostics"].get("%s %s" % (n, s)) for n in TABLE1_RUNS for s in SPLITS}}
 
@@ -430,13 +519,25 @@ def read_runs(dirs, out, outputs):
         E.check_output(os.path.join(out, name), own=out)
     runs = [read_run(d) for d in dirs]
     seeds, configs = [r["seed"] for r in runs], [r["config"] for r in runs if r["config"]]
+    # A field that a checkpoint lacks, older than it, reads as rpa.Config's default: the code before the field ran
+    # so (no progress head, no dense validations at the end: val_last_k 0). A record of that code and one of today's
+    # cpu preset so differ in val_last_k, and are refused: the last-K measure of the one has no counterpart in the
+    # other, so their seeds are reported apart rather than combined.
+    default = {}
+    if configs:
+        import rpa
+        default = rpa.dataclasses.asdict(rpa.Config())
+    field = lambda c, k: c.get(k, default.get(k))  # noqa: E731
     differ = sorted({k for c in configs for k in set(c) | set(configs[0])
-                     if k not in RUN_FIELDS and c.get(k) != configs[0].get(k)})
+                     if k not in RUN_FIELDS and field(c, k) != field(configs[0], k)})
     problems = ["cannot tell the seed of %s (checkpoints: %s; name not <preset>-<features>-s<seed>)" % (
         r["run_dir"], r["seeds_in_checkpoints"] or "none") for r in runs if r["seed"] is None]
     problems += ["the runs differ in %s: %s" % (key, ", ".join("%s %s" % (r["run_dir"], r[key]) for r in runs))
                  for key in ("preset", "features") if len({r[key] for r in runs}) > 1]
-    problems += ["the runs' checkpoints differ in %s" % ", ".join(differ)] if differ else []
+    problems += ["the runs' checkpoints differ in %s" % "; ".join("%s (%s)" % (k, ", ".join(
+        "%s %s%s" % (os.path.basename(r["run_dir"]), json.dumps(field(r["config"], k)),
+                     " (its checkpoint predates the field: the default)" * (k not in r["config"]))
+        for r in runs if r["config"])) for k in differ)] if differ else []
     problems += ["seed %s repeats: %s" % (s, ", ".join("%s seed %s" % (r["run_dir"], r["seed"]) for r in runs))
                  for s in sorted({s for s in seeds if seeds.count(s) > 1}, key=str)]
     if problems and len(runs) > 1:
@@ -484,19 +585,96 @@ def build_table(runs, rows, paper):
     return table
 
 
-def paired_t(diffs):
-    """The mean of paired differences and its two-sided 95 % interval by Student's t over the seeds."""
+def paired_t(diffs, verdicts=("RPA ahead", "RPA behind")):
+    """The mean of paired differences, its two-sided 95 % interval by Student's t over the seeds, and the two
+    one-sided 95 % bounds of the equivalence test (TOST): U, the largest gain of the model (RPA) over the control the
+    data leave open, and the TOST margin, the smallest delta for which both one-sided tests at 5 % reject
+    |difference| >= delta. The verdict: verdicts[0] where the interval lies above 0, verdicts[1] where below."""
     n, mean = len(diffs), float(np.mean(diffs)) if diffs else None
-    out = {"n": n, "differences": diffs, "mean": mean, "sd": None, "t": None, "ci": None,
+    out = {"n": n, "differences": diffs, "mean": mean, "sd": None, "t": None, "ci": None, "t_one_sided": None,
+           "U": None, "L": None, "tost_margin": None,
            "test": "paired t, %d seed%s, two-sided 95 %%" % (n, "s" * (n != 1)),
            "verdict": "not run" if n == 0 else "no difference shown (the interval needs at least two seeds)"}
     if n >= 2:
         import scipy.stats
-        sd, t = float(np.std(diffs, ddof=1)), float(scipy.stats.t.ppf(0.975, n - 1))
+        sd = float(np.std(diffs, ddof=1))
+        t, t1 = (float(scipy.stats.t.ppf(q, n - 1)) for q in (0.975, 0.95))  # two-sided 95 %, one-sided 95 %
         lo, hi = mean - t * sd / math.sqrt(n), mean + t * sd / math.sqrt(n)  # mean ± t_{0.975, n-1} · sd / √n
-        out.update(sd=sd, t=t, ci=[lo, hi], verdict="RPA ahead" if lo > 0 else "RPA behind" if hi < 0 else
-                   "no difference shown")
+        low, up = mean - t1 * sd / math.sqrt(n), mean + t1 * sd / math.sqrt(n)  # L, U: mean ∓ t_{0.95} · sd / √n
+        out.update(sd=sd, t=t, ci=[lo, hi], t_one_sided=t1, U=up, L=low, tost_margin=max(up, -low),
+                   verdict=verdicts[0] if lo > 0 else verdicts[1] if hi < 0 else "no difference shown")
     return out
+
+
+def comparison(runs, key):
+    """The block COMPARISONS[key]: its model minus each control, paired by seed, in points: SR by both measures, SPL
+    of the last checkpoint; and its headline measure, the last LAST_K validations where every seed's model and
+    controls (those it ran) have them, else the last checkpoint, with each stage and split that lacks them and why."""
+    title, model, who, controls = COMPARISONS[key]
+    lacking = ["seed %s's %s, %s: %s" % (r["seed"], n, s, r["last_k"][n][s]["why"]) for r in runs
+               for n in (model,) + controls if n == model or n in r["present"] for s in ("val_unseen", "val_seen")
+               if r["last_k"][n][s]["SR"] is None]
+    headline = {"measure": MEASURES[0] if lacking else MEASURES[1], "lacking": lacking}
+    out = {}
+    for ctrl in controls:
+        out[ctrl] = {"row": LABEL[ctrl], "sources": {}, "sources_last_k": ["%s/log.jsonl" % n for n in (model, ctrl)]}
+        for s in ("val_unseen", "val_seen"):
+            out[ctrl]["sources"][s] = [FILES[n]["last"] % s for n in (model, ctrl)]
+            for col, measure in (("SR", MEASURES[0]), ("SR", MEASURES[1]), ("SPL", MEASURES[0])):
+                dense = measure == MEASURES[1]
+                value = (lambda r, n: r["last_k"][n][s]["SR"]) if dense else (  # noqa: E731
+                    lambda r, n: number(r["cells"][n, "last", s], col))
+                pairs = [{"seed": r["seed"], "model": value(r, model), "control": value(r, ctrl)} for r in runs]
+                pairs = [p for p in pairs if p["model"] is not None and p["control"] is not None]
+                why = sorted({r["last_k"][n][s]["why"] for r in runs for n in (model, ctrl)
+                              if dense and r["last_k"][n][s]["SR"] is None})  # why a seed has no pair
+                st = paired_t([100 * (p["model"] - p["control"]) for p in pairs], (who + " ahead", who + " behind"))
+                if not pairs and any(w.startswith("n/a") for w in why):
+                    st["verdict"] = "n/a"  # run, but no seed validated densely at its end
+                out[ctrl]["%s %s" % (s, col) + (", " + measure) * dense] = dict(
+                    st, pairs=pairs, split=s, metric=col, measure=measure, headline=measure == headline["measure"],
+                    why_missing=why)
+    return {"title": title, "model": model, "row": LABEL[model], "who": who, "headline": headline, "controls": out}
+
+
+def oracles(runs, name):
+    """support/imagine.py's oracles of the policy name, None where no seed has them: the learned look-ahead's and each
+    oracle's SR, SPL and NE over the seeds, and each oracle minus the learned look-ahead, paired by seed (SR and SPL
+    in points, NE in metres)."""
+    per = [r["imagine"][name] for r in runs]
+    if not any(per):
+        return None
+    names = list(dict.fromkeys(o for p in per if p for o in p["oracles"]))  # in support/imagine.py's order
+
+    def minus(o, k):  # the oracle o minus the learned look-ahead in the metric k
+        pairs = [{"seed": r["seed"], "oracle": p["oracles"][o][k], "learned": p["learned"][k]}
+                 for r, p in zip(runs, per) if p and o in p["oracles"]]
+        scale = 1 if k == "NE" else 100  # metres; points of a fraction
+        return dict(paired_t([scale * (p["oracle"] - p["learned"]) for p in pairs],
+                             ("the oracle higher", "the oracle lower")), pairs=pairs)
+    return {"row": LABEL[name], "source": "imagine_%s/imagination.json" % name,
+            "labels": {o: next(p["oracles"][o]["label"] for p in per if p and o in p["oracles"]) for o in names},
+            "learned": summaries([get(p, "learned") for p in per], ORACLE_METRICS),
+            "oracles": {o: summaries([get(p, "oracles", o) for p in per], ORACLE_METRICS) for o in names},
+            "minus_learned": {o: {k: minus(o, k) for k in ORACLE_METRICS} for o in names},
+            "per_seed": with_seeds(runs, per)}
+
+
+def gate(runs, name):
+    """The progress look-ahead's gate on the policy name's imagination.json: each seed's Pearson r of the first
+    imagined forward reward with the true one where forward is available, their mean, each against GATE (pass: at
+    least GATE); None where no seed has it."""
+    per = [r["imagine"][name] for r in runs]
+    if not any(per):
+        return None
+    word = lambda r: "n/a (r undefined)" if r is None else "pass" if r >= GATE else "fail"  # noqa: E731
+    seeds = [{"seed": run["seed"], "r": p["forward_available"]["reward_pearson"], "n": p["forward_available"]["n"]}
+             if p else {"seed": run["seed"], "r": None, "status": "not run"} for run, p in zip(runs, per)]
+    rs = [p["r"] for p in seeds if p["r"] is not None]
+    mean = float(np.mean(rs)) if rs else None
+    return {"row": LABEL[name], "source": "imagine_%s/imagination.json" % name,
+            "per_seed": [dict(p, verdict=p.get("status") or word(p["r"])) for p in seeds],
+            "mean": mean, "n": len(rs), "verdict": word(mean)}
 
 
 def collect(runs, wall=None, commit=None, report_command=None):
@@ -507,21 +685,20 @@ def collect(runs, wall=None, commit=None, report_command=None):
                                            "--always", "--dirty"], capture_output=True, text=True).stdout.strip()
     except OSError:
         pass
-    status = {r["numpy_check"]["status"] for r in runs}
-    status = "differ" if "differ" in status else status.pop() if len(status) == 1 else "not run for seed %s" % (
-        ", ".join(str(r["seed"]) for r in runs if r["numpy_check"]["status"] != "equal"))
+    def over_seeds(statuses):  # the NumPy check's status over the seeds
+        got = set(statuses)
+        return "differ" if "differ" in got else got.pop() if len(got) == 1 else "not run for seed %s" % (
+            ", ".join(str(r["seed"]) for r, s in zip(runs, statuses) if s != "equal"))
+    status = over_seeds([r["numpy_check"]["status"] for r in runs])
+    numpy_checkpoints = {"best": over_seeds([split_status(r["numpy_check"]["splits"]) for r in runs]),
+                         "last": over_seeds([r["numpy_check"]["last"]["status"] for r in runs])}
     has = lambda n: any(n in r["present"] for r in runs)  # noqa: E731
-    lookahead = {}  # RPA minus each control on the last checkpoints, paired by seed, in points of SR and SPL
-    for ctrl in CONTROLS:
-        lookahead[ctrl] = {"row": LABEL[ctrl], "sources": {}}
-        for s in ("val_unseen", "val_seen"):
-            lookahead[ctrl]["sources"][s] = [FILES[n]["last"] % s for n in ("rpa", ctrl)]
-            for col in ("SR", "SPL"):
-                pairs = [{"seed": r["seed"], "rpa": number(r["cells"]["rpa", "last", s], col),
-                          "control": number(r["cells"][ctrl, "last", s], col)} for r in runs]
-                pairs = [p for p in pairs if p["rpa"] is not None and p["control"] is not None]
-                lookahead[ctrl]["%s %s" % (s, col)] = dict(
-                    paired_t([100 * (p["rpa"] - p["control"]) for p in pairs]), pairs=pairs)
+    labels = dict(LABEL, **{n: "Model-free RL, %s reward" % label for label, n in TABLE2 if n != "rl"})
+    last_k = {n: {"row": labels[n], **{s: {  # each policy's SR by the two measures, over the seeds
+        MEASURES[0]: summaries([r["cells"][n, "last", s] for r in runs], ("SR",))["SR"],
+        MEASURES[1]: summaries([r["last_k"][n][s] for r in runs], ("SR",))["SR"],
+        "per_seed": with_seeds(runs, [r["last_k"][n][s] for r in runs])} for s in SPLITS}}
+        for n in POLICY_RUNS if has(n)}
     features = first["features"] or ""
     res = {"run_dirs": [r["run_dir"] for r in runs], "seeds_of_runs": seeds, "preset": first["preset"],
            "features": first["features"], "val_max": first["val_max"], "episodes": first["episodes"],
@@ -532,13 +709,21 @@ def collect(runs, wall=None, commit=None, report_command=None):
            "seeds": (first["seeds_in_checkpoints"] or [s for s in seeds if s is not None]) if len(runs) == 1 else seeds,
            "checkpoints": {n: {k: [r["checkpoints"][n][k] for r in runs] for k in ("best_iteration", "last_iteration")}
                            for n in POLICY_RUNS if any(any(r["checkpoints"][n].values()) for r in runs)},
-           "table1": build_table(runs, TABLE1, PAPER_TABLE1), "lookahead": lookahead,
+           "table1": build_table(runs, TABLE1, PAPER_TABLE1),
+           "comparisons": {k: comparison(runs, k) for k, c in COMPARISONS.items()
+                           if c[1] not in OPTIONAL_RUNS or has(c[1])},  # the progress block where it ran
+           "oracles": {n: o for n in IMAGINED for o in [oracles(runs, n)] if o},
+           "gate": {"threshold": GATE, "what": "the Pearson r of the first imagined forward reward with the true one, "
+                    "where forward is available (imagination.json: forward_first_step, forward available, "
+                    "reward_pearson); pass: at least the threshold",
+                    "models": {n: g for n in IMAGINED for g in [gate(runs, n)] if g}},
+           "last_k": {"k": LAST_K, "measures": MEASURES, "models": last_k},
            "table2": build_table(runs, TABLE2, PAPER_TABLE2) if any(map(has, ABLATION_RUNS)) else None,
            "envmodel": {"split": "val_unseen", "target_ratio": ENVMODEL_TARGET, "per_seed": with_seeds(runs, env),
                         "summary": {k: summaries([get(p, k) for p in env], ("model", "mean_state", "copy_state",
                                                                           "ratio", "n"))
                                     for k in ("overall",) + E.ACTIONS if any(get(p, k) for p in env)}},
-           "numpy_check": {"tolerance": NUMPY_TOL, "status": status,
+           "numpy_check": {"tolerance": NUMPY_TOL, "status": status, "checkpoints": numpy_checkpoints,
                            "per_seed": with_seeds(runs, [r["numpy_check"] for r in runs])},
            "wall": {"train_sh_seconds": wall, "stages": {}},
            "diagnostics": {n: {s: {"source": "eval/%s_last_%s.results.json" % (n, s), "per_seed": with_seeds(runs, per),
@@ -571,7 +756,7 @@ def series(rows, *keys):
 def plot_envmodel(runs):
     """The paper's Figure 3: l_transition and l_reward, train per iteration, val points, and the val MSE of the two
     trivial predictors (dashed: the mean next state, dotted: a copy of the current state)."""
-    logs = [rows for rows in (read_rows(os.path.join(r["run_dir"], "envmodel", "log.jsonl")) for r in runs) if rows]
+    logs = [rows for rows in (read_log(os.path.join(r["run_dir"], "envmodel", "log.jsonl")) for r in runs) if rows]
     if not logs:
         return "no envmodel/log.jsonl"
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
@@ -592,7 +777,7 @@ def plot_envmodel(runs):
 
 def plot_val_sr(runs, val_max):
     """Validation SR of every policy phase over iterations, a star at the iteration its best.pt holds."""
-    logs = [(n, r["checkpoints"][n]["best_iteration"], read_rows(os.path.join(r["run_dir"], n, "log.jsonl")))
+    logs = [(n, r["checkpoints"][n]["best_iteration"], read_log(os.path.join(r["run_dir"], n, "log.jsonl")))
             for n in POLICY_RUNS for r in runs]
     logs = [x for x in logs if any(series(x[2], "val", s, "SR")[0] for s in SPLITS)]
     if not logs:
@@ -772,15 +957,119 @@ def table_md(table, checkpoints):
     return md_table(head, "ll" + "r" * len(SPLITS) * len(COLUMNS), rows)
 
 
+def signed(v, f="%+.2f"):
+    return "–" if v is None else f % v
+
+
+def paired_cells(st):
+    """A paired_t entry's cells: each seed's difference (or why none), mean, sd, 95 % interval, U, TOST margin, test,
+    verdict."""
+    return [", ".join("seed %s %+.2f" % (p["seed"], d) for p, d in zip(st["pairs"], st["differences"])) or
+            "; ".join(st.get("why_missing", [])) or "not run", signed(st["mean"]), signed(st["sd"], "%.2f"),
+            "[%.2f, %.2f]" % tuple(st["ci"]) if st["ci"] else "–", signed(st["U"]), signed(st["tost_margin"], "%.2f"),
+            st["test"] if st["n"] else "–", st["verdict"]]
+
+
+def comparison_md(block, key):
+    """A block of paired differences (comparison): its heading, what it holds and its headline, and its table."""
+    hl, who = block["headline"], block["who"]
+    rows = [[per["row"], st["split"], st["metric"], st["measure"] + " (headline)" * st["headline"]] + paired_cells(st)
+            for per in block["controls"].values() for st in per.values()
+            if isinstance(st, dict) and "measure" in st]  # its entries, not its row and sources
+    headline = "**Headline: the %s**%s." % (hl["measure"], " (every seed's %s and controls have them)" % who if not hl[
+        "lacking"] else ": the mean of the last %d validations is not there for every seed (%s%s)" % (
+        LAST_K, hl["lacking"][0], ", and %d more" % (len(hl["lacking"]) - 1) if len(hl["lacking"]) > 1 else ""))
+    if key == "lookahead":
+        intro = "RPA minus each control, paired by seed, in points: SR by the two measures above, SPL of the last " \
+            "checkpoints. %s The mean's 95 %% interval by Student's t over the seeds, mean ± t_{0.975, n-1} · sd / " \
+            "√n; \"RPA ahead\" only when it lies above 0, \"RPA behind\" when below. Two one-sided tests (TOST), " \
+            "each at 5 %%: **U**, the one-sided 95 %% upper bound mean + t_{0.95, n-1} · sd / √n, is the largest " \
+            "gain of RPA over the control the data leave open; the **TOST equivalence margin** max(U, -L), L = mean " \
+            "- t_{0.95, n-1} · sd / √n, is the smallest delta for which both one-sided tests reject |difference| " \
+            ">= delta." % headline
+    else:
+        intro = "Beyond the paper. The variant (RPA with the progress look-ahead, `rpa_progress`) minus each of its " \
+            "two controls, which have the same progress head and loss and change one thing (tau' = 0, " \
+            "`rpa_progress_zeros`: no imagined rollouts; model-free RL, continued, `rl_cont_progress`: no " \
+            "look-ahead), and minus the paper's RPA; paired by seed, in points, as above: SR by the two measures, " \
+            "SPL of the last checkpoints, the 95 %% interval, U and the TOST margin. %s \"the variant ahead\" only " \
+            "when the interval lies above 0." % headline
+    head = ["%s minus" % ("RPA" if key == "lookahead" else "the variant"), "split", "metric", "measure", "each seed",
+            "mean", "sd", "95 % interval", "U, one-sided 95 % upper bound (TOST)", "TOST equivalence margin", "test",
+            "verdict"]
+    return ["## " + block["title"], "", intro, "", *md_table(head, "lllllrrrrrll", rows)]
+
+
+def oracles_md(res):
+    """The oracles of each look-ahead that support/imagine.py analysed: the SR, SPL and NE of the learned look-ahead
+    and of each oracle, each oracle minus the learned, paired by seed; and the progress look-ahead's gate."""
+    if not res["oracles"]:
+        return ["not run (no imagine_rpa/imagination.json or imagine_rpa_progress/imagination.json: train.sh runs "
+                "`python -m support.imagine RUN/NAME/last.pt --split val_unseen` for NAME rpa and rpa_progress)."]
+    n = len(res["seeds_of_runs"])
+    fmts = {"SR": PCT, "SPL": PCT, "NE": F2}
+    metrics, minus = [], []
+    for name, o in res["oracles"].items():
+        episodes = sorted({"%s %s" % (p["split"], p["episodes"]) for p in o["per_seed"] if "split" in p})
+        metrics.append([o["row"], "learned look-ahead", "; ".join(episodes)] + [
+            stat_md(o["learned"][k], fmts[k], n) for k in ORACLE_METRICS])
+        for oracle, label in o["labels"].items():
+            metrics.append([o["row"], "oracle %s: %s" % (oracle, label), ""] + [
+                stat_md(o["oracles"][oracle][k], fmts[k], n) for k in ORACLE_METRICS])
+            minus += [[o["row"], oracle, k] + paired_cells(o["minus_learned"][oracle][k]) for k in ORACLE_METRICS]
+    g = res["gate"]
+    gates = [[m["row"], ", ".join("seed %s %s" % (p["seed"], "–" if p["r"] is None else "%.3f" % p["r"]) +
+                                  ("" if p["r"] is None else " (%s decisions)" % p["n"]) for p in m["per_seed"]),
+              signed(m["mean"], "%.3f") + (" (%d of %d seeds)" % (m["n"], n) if m["n"] < n else ""),
+              ", ".join("seed %s %s" % (p["seed"], p["verdict"]) for p in m["per_seed"]), m["verdict"]]
+             for m in g["models"].values()]
+    return [
+        "support/imagine.py on each look-ahead's last checkpoint (`imagine_<name>/imagination.json`): the agent "
+        "greedy with its learned look-ahead, and with the simulator's true next states in its look-ahead (oracles: "
+        "analyses, not agents), each labelled by what it bounds (the labels of imagination.json). SR and SPL in "
+        "percent, NE in metres; %s." % ("mean ± sd over the seeds" if n > 1 else "one seed"), "",
+        *md_table(["model", "look-ahead", "episodes", "SR", "SPL", "NE"], "lllrrr", metrics), "",
+        "Each oracle minus the learned look-ahead, paired by seed: SR and SPL in points, NE in metres; the mean's 95 "
+        "% interval by Student's t over the seeds, U and the TOST margin as above.", "",
+        *md_table(["model", "oracle minus learned", "metric", "each seed", "mean", "sd", "95 % interval",
+                   "U, one-sided 95 % upper bound (TOST)", "TOST equivalence margin", "test", "verdict"],
+                  "llllrrrrrll", minus), "",
+        "**The gate** of the progress look-ahead: where forward is available, the Pearson r of the first imagined "
+        "forward reward with the true one (imagination.json's forward_first_step), at least GATE = %g to pass; the "
+        "variant's (RPA, progress look-ahead) is the gate, RPA's environment model beside it for comparison." % (
+            g["threshold"]), "",
+        *md_table(["model", "r, each seed", "r, mean", "each seed", "gate (mean r >= %g)" % g["threshold"]],
+                  "llrll", gates)]
+
+
+def numpy_md(nc):
+    """The NumPy check: its status over the seeds, then each checkpoint's (best and last); why the last's was not
+    run where a record made before it says so."""
+    why = sorted({p["last"]["why"] for p in nc["per_seed"] if p["last"].get("why")})
+    lines = [{
+        "equal": "NumPy metrics equal PyTorch (every metric within %g on %s) for each checkpoint checked." % (
+            NUMPY_TOL, " and ".join(SPLITS)),
+        "differ": "**FAIL: NumPy metrics or trajectories differ from PyTorch's** (results.json, numpy_check).",
+        "not run": "not run (no eval/numpy_rpa_best_*.metrics.json or eval/numpy_rpa_last_*.metrics.json)."}.get(
+        nc["status"], nc["status"]), ""]
+    for w, st in nc["checkpoints"].items():
+        text = "**differ**" if st == "differ" else st if st != "not run" else "not run (%s)" % (
+            "; ".join(why) if w == "last" and why else "no eval/numpy_rpa_%s_*.metrics.json" % w)
+        lines.append("- %s checkpoint: %s" % (w, text))
+    return lines
+
+
 def render(res):
     """results.md; what each row and table means is in docs/results.md, "The report"."""
     nc, n, ep, wall = res["numpy_check"], len(res["seeds_of_runs"]), res["episode"], res["wall"]["train_sh_seconds"]
     seed_list, seed_word = ", ".join(map(str, res["seeds"])) or "unknown", "seed" + "s" * (len(res["seeds"]) > 1)
-    lookahead = [[per["row"]] + key.split() + [
-        ", ".join("seed %s %+.2f" % (p["seed"], d) for p, d in zip(st["pairs"], st["differences"])) or "not run",
-        "–" if st["mean"] is None else "%+.2f" % st["mean"], "–" if st["sd"] is None else "%.2f" % st["sd"],
-        "[%.2f, %.2f]" % tuple(st["ci"]) if st["ci"] else "–", st["test"] if st["n"] else "–", st["verdict"]]
-        for per in res["lookahead"].values() for key, st in per.items() if key not in ("row", "sources")]
+    measures = []  # each policy's SR by the two measures; where no seed has the second, why
+    for m in res["last_k"]["models"].values():
+        cells = [stat_md(m[s][w], PCT, n) if m[s][w]["n"] else "not run" if w == MEASURES[0] else "; ".join(sorted(
+            {p["why"] for p in m[s]["per_seed"] if p["why"]})) for s in SPLITS for w in MEASURES]
+        windows = dict.fromkeys(", ".join(map(str, p["iterations"])) for s in SPLITS for p in m[s]["per_seed"]
+                                if p["SR"] is not None)  # each seed's iterations, each once
+        measures.append([m["row"]] + cells + ["; ".join(windows) or "–"])
     shares, behaviour = [md_table(["model", "split"] + [h for _, h, _ in cols], "ll" + "r" * len(cols), [
         [name, s] + ["not run" if not sm or key == "SR_shuffled" and not sm[key]["n"] else stat_md(sm[key], f, n)
                      for key, _, f in cols]
@@ -822,12 +1111,20 @@ def render(res):
         "", "## Table 2: reward shaping (the paper's Table 2)", "",
         *(table_md(res["table2"], res["checkpoints"]) if res["table2"] else
           ["not run (train with `ABLATION=1 bash train.sh`)."]),
-        "", "## Is it the look-ahead?", "",
-        "RPA minus each control, last checkpoints, paired by seed, in points; the mean's 95 % interval by Student's "
-        "t over the seeds, mean ± t_{0.975, n-1} · sd / √n; \"RPA ahead\" only when it lies above 0, \"RPA behind\" "
-        "when below.", "",
-        *md_table(["RPA minus", "split", "metric", "each seed", "mean", "sd", "95 % interval", "test", "verdict"],
-                  "llllrrrll", lookahead),
+        "", "## Two measures: the last checkpoint and the last %d validations" % LAST_K, "",
+        "Each policy's SR in percent by two measures, %s: its **last checkpoint** (Table 1's \"ours, last\", every "
+        "instruction) and the mean of its **last %d validations** (the study's measure, fixed before the runs: every "
+        "50 iterations over each stage's last 150 on the cpu preset; validations on %s), where its log.jsonl has "
+        "them: %d validations evenly spaced up to the stage's last iteration, closer than those before them "
+        "(`--val-last-k`). \"n/a (validated every N iterations)\": a log without that dense end, whose far-apart "
+        "validations are not averaged." % (
+            "mean ± sd over the seeds" if n > 1 else "one seed", LAST_K,
+            "the first %d instructions" % res["val_max"] if res["val_max"] else "every instruction", LAST_K), "",
+        *md_table(["model"] + ["%s SR, %s" % (s.replace("val_", ""), w) for s in SPLITS for w in MEASURES] + [
+            "the last %d validations' iterations" % LAST_K], "lrrrrl", measures),
+        *(line for key in COMPARISONS for line in ["", *(comparison_md(res["comparisons"][key], key) if key in res[
+            "comparisons"] else ["## " + COMPARISONS[key][0], "", "not run (no %s stage)." % COMPARISONS[key][1]])]),
+        "", "## The oracles of the look-ahead (support/imagine.py)", "", *oracles_md(res),
         "", "## Diagnostics of the trained policies", "",
         "Last checkpoints, actions read from their trajectories. Share of each action, percent:", "", *shares,
         "", "Behaviour:", "", *behaviour,
@@ -837,10 +1134,7 @@ def render(res):
         *(md_table(["transitions", "model", "mean next state", "copy of current state", "model / min(baselines)",
                     "target <= %g" % ENVMODEL_TARGET, "n"], "lrrrrlr", env) if env else
           ["not run (no validation in envmodel/log.jsonl)."]),
-        "", "## NumPy inference (infer_numpy.py) of the RPA best checkpoint", "", {
-            "equal": "NumPy metrics equal PyTorch (every metric within %g on %s)." % (NUMPY_TOL, " and ".join(SPLITS)),
-            "differ": "**FAIL: NumPy metrics or trajectories differ from PyTorch's** (results.json, numpy_check).",
-            "not run": "not run (no eval/numpy_rpa_best_*.metrics.json)."}.get(nc["status"], nc["status"]),
+        "", "## NumPy inference (infer_numpy.py) of the RPA best and last checkpoints", "", *numpy_md(nc),
         "", "## Wall time", "", "train.sh: %s." % ("not measured" if wall is None else "%d s" % wall), "",
         *md_table(["stage", "iterations", "wall"], "lrr", stages), "", "## Plots", ""]
     for name, status in res["plots"].items():
@@ -895,8 +1189,9 @@ def main(argv=None):
     except (E.DataError, KeyboardInterrupt, BrokenPipeError) as err:
         return E.cli_exit(err)
     if res["numpy_check"]["status"] == "differ":
-        print("FAIL: the NumPy inference of the RPA model does not reproduce the PyTorch metrics: %s"
-              % json.dumps([one["splits"] for one in res["numpy_check"]["per_seed"]]), file=sys.stderr)
+        print("FAIL: the NumPy inference of the RPA model does not reproduce the PyTorch metrics: %s" % json.dumps(
+            [{"seed": one["seed"], "best": one["splits"], "last": one["last"]["splits"]}
+             for one in res["numpy_check"]["per_seed"]]), file=sys.stderr)
         return 1
     if args.strict and res["missing"]:
         print("error: %d cells have no measurement, e.g. %s" % (len(res["missing"]), res["missing"][0]),

@@ -9,6 +9,7 @@ import argparse
 import ast
 import dataclasses
 import fcntl
+import hashlib
 import inspect
 import io
 import json
@@ -36,7 +37,8 @@ BOUNDS = {"seed": (0, 2 ** 32 - 1), "batch_size": (1, 10 ** 4), "max_steps": (1,
           "val_max": (0, MAX_ITERS), "J": (1, E.N_ACTIONS - 1), "depth": (1, 20), "lr": (1e-12, 1),
           "env_lr": (1e-12, 1), "weight_decay": (0, 1), "clip": (1e-6, 1e6), "gamma": (0, 1), "p_human": (0, 1),
           "dropout": (0, 0.99), "env_dropout": (0, 0.99), "w_sl_floor": (0, 1), "w_sl_T": (1e-6, 1e9),
-          "success_reward": (-1e6, 1e6), "reward_loss_weight": (0, 1e6),
+          "success_reward": (-1e6, 1e6), "reward_loss_weight": (0, 1e6), "progress_weight": (0, 1e6),
+          "val_last_k": (0, 1000), "val_last_every": (1, MAX_ITERS),
           **{k: (1, MAX_SIZE) for k in ("word_emb", "enc_hidden", "hidden", "action_emb", "env_action_emb",
                                         "env_proj", "traj_hidden")}}
 
@@ -119,18 +121,26 @@ def config_overrides(args, config_cls):
 
 RUN_FILES = ("log.jsonl", "last.pt", "best.pt")  # what a run writes into its --out, beside .lock and temp files
 TRAIN_SH_FILES = ("done.json", "done.json.tmp", "wall_s", "started", "inputs.json", "inputs.json.tmp")  # train.sh's
-# {Config field: the phases it means something for}; given for another phase it is a mistake (the phase would ignore it,
-# and its checkpoint would say otherwise). The budgets (iters, env_iters) are not here: scripts pass one set of them to
-# every phase of a pipeline (tests/test_device.py, support/gpu_check.py), and a phase reads only its own.
-PHASE_FIELDS = {"feedback": ("xe",), "reward": ("rl", "rpa"),
-                **{k: ("rpa",) for k in ("imagination", "J", "depth", "traj_hidden", "predictor_residual")},
-                **{k: ("envmodel", "rpa") for k in ("env_action_emb", "env_proj", "env_residual", "env_language")},
-                **{k: ("envmodel",) for k in ("env_lr", "env_dropout", "p_human", "reward_loss_weight")}}
 # The config fields that define a checkpoint's computation, which a run that loads it must share: the environment
 # model of --envmodel (with env_language also its language encoder's sizes), the model-free path of --init.
 ENVMODEL_FIELDS = ("features", "env_action_emb", "env_proj", "env_residual", "env_language")
 LANGUAGE_FIELDS = ("word_emb", "enc_hidden", "hidden")
 MODEL_FREE_FIELDS = ("features", "word_emb", "enc_hidden", "hidden", "action_emb")
+# {Config field: the phases it means something for}, the budgets too (iters, env_iters); a field not here means
+# something for every phase. Given for another phase it is a mistake (the phase would ignore it, and its checkpoint
+# would say otherwise). The language sizes mean something for envmodel too when its model reads the instruction
+# (env_language true): check_train_args.
+PHASE_FIELDS = {"iters": POLICY_PHASES, "env_iters": ("envmodel",), "feedback": ("xe",),
+                **{k: POLICY_PHASES for k in (*LANGUAGE_FIELDS, "action_emb", "dropout", "lr", "val_last_k",
+                                              "val_last_every")},
+                **{k: ("rl", "rpa") for k in ("reward", "gamma", "success_reward", "w_sl_floor", "w_sl_T", "progress",
+                                              "progress_weight")},
+                **{k: ("rpa",) for k in ("imagination", "J", "depth", "traj_hidden", "predictor_residual")},
+                **{k: ("envmodel", "rpa") for k in ("env_action_emb", "env_proj", "env_residual", "env_language")},
+                **{k: ("envmodel",) for k in ("env_lr", "env_dropout", "p_human", "reward_loss_weight")}}
+# Config fields whose true infer_numpy.py does not implement, for the phases they mean something for: what it adds.
+# An export of such a checkpoint is refused (infer_numpy.py would run another agent, or refuse the file's keys).
+NOT_IN_NUMPY = {"env_language": "its environment model reads the instruction"}
 
 
 def check_train_args(args, cfg):
@@ -139,10 +149,12 @@ def check_train_args(args, cfg):
     holding anything but the files of a run (RUN_FILES, .lock, temp files) and train.sh's is refused. A config flag
     given for a phase that ignores it (PHASE_FIELDS) is refused, and so is an --init or --envmodel checkpoint whose
     config defines another computation than this run's (MODEL_FREE_FIELDS, ENVMODEL_FIELDS): shapes alone can agree."""
-    for k, v in config_overrides(args, type(cfg)).items():
-        if args.phase not in PHASE_FIELDS.get(k, PHASES):
-            raise E.DataError("--%s means nothing for --phase %s (it is for --phase %s): leave it out"
-                              % (k.replace("_", "-"), args.phase, " or ".join(PHASE_FIELDS[k])))
+    for k in config_overrides(args, type(cfg)):
+        language = ("envmodel",) if k in LANGUAGE_FIELDS and cfg.env_language else ()  # its own encoder's sizes
+        if args.phase not in PHASE_FIELDS.get(k, PHASES) + language:
+            raise E.DataError("--%s means nothing for --phase %s (it is for --phase %s%s): leave it out"
+                              % (k.replace("_", "-"), args.phase, " or ".join(PHASE_FIELDS[k]),
+                                 ", or envmodel with --env-language true" if k in LANGUAGE_FIELDS else ""))
     if args.phase == "rpa" and cfg.imagination == "learned" and not args.envmodel:
         raise E.DataError("--phase rpa needs --envmodel CKPT (a trained environment model), or --imagination "
                           "untrained / zeros for the controls")
@@ -173,14 +185,49 @@ def check_train_args(args, cfg):
 
 def check_same_config(path, flag, cfg, fields, phases):
     """The checkpoint at path (of one of phases) was made with this run's value of each of fields; else one line
-    naming each that differs."""
-    theirs = load_checkpoint(path, type(cfg), phases)["config"]
+    naming each that differs. ResNet features are compared by the file's content where the checkpoint records its
+    sha256 (Run does, in its notes), so that the same file elsewhere agrees and other bytes at the same path do not;
+    by their path where it does not (a checkpoint of before)."""
+    ckpt = load_checkpoint(path, type(cfg), phases)
+    theirs, notes = ckpt["config"], ckpt.get("notes") if isinstance(ckpt.get("notes"), dict) else {}
+    recorded = notes.get(FEATURES_SHA256) if isinstance(notes.get(FEATURES_SHA256), str) else None
     show = lambda v: json.dumps(v)  # noqa: E731 (true, "geometry": as a flag or a config file writes them)
-    bad = ["%s %s (here %s)" % (k, show(theirs.get(k)), show(getattr(cfg, k))) for k in fields
-           if theirs.get(k) != getattr(cfg, k)]
+    bad = []
+    for k in fields:
+        if k == "features" and recorded and cfg.features.startswith("resnet:"):  # the file by its content
+            here = features_digest(cfg.features)
+            if here != recorded:
+                bad.append("features %s sha256 %s (here %s sha256 %s)" % (show(theirs.get(k)), recorded[:12],
+                                                                          show(cfg.features), here[:12]))
+        elif theirs.get(k) != getattr(cfg, k):
+            bad.append("%s %s (here %s)" % (k, show(theirs.get(k)), show(getattr(cfg, k))))
     if bad:
         raise E.DataError("%s %s was trained with %s: another computation than this run's; give this run its flags, "
                           "or another %s" % (flag, path, ", ".join(bad), flag))
+
+
+FEATURES_SHA256 = "features_sha256"  # the notes key of a checkpoint trained on a resnet:PATH file: its sha256
+_digests = {}  # (real path, device, inode, size, mtime): sha256, so that a file is read once per process
+
+
+def features_digest(features):
+    """The sha256 of the file of resnet:PATH features (a few GB: read once per file and process); None for the
+    feature sources that are no file."""
+    if not features.startswith("resnet:"):
+        return None
+    path = features[len("resnet:"):]
+    try:
+        st = os.stat(path)
+        key = (os.path.realpath(path), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+        if key not in _digests:
+            h = hashlib.sha256()
+            with open(path, "rb") as f:
+                for block in iter(lambda: f.read(1 << 20), b""):
+                    h.update(block)
+            _digests[key] = h.hexdigest()
+    except OSError as err:
+        raise E.DataError("cannot read the ResNet feature file %s: %s" % (path, err.strerror or err)) from None
+    return _digests[key]
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -257,9 +304,13 @@ def load_into(module, path, config_cls, phases, vocab, feature_dim, strict=True)
 
 
 def export(ckpt, path):
-    """An .npz of every parameter under its state_dict key, plus __meta__: format, phase, config, vocabulary."""
+    """An .npz of every parameter under its state_dict key, plus __meta__: format, phase, config, vocabulary (and the
+    ResNet file's sha256 where the checkpoint records it, so that the NumPy side can know its features by content)."""
     meta = {"format": EXPORT_FORMAT, "phase": ckpt["phase"], "config": ckpt["config"], "vocab": ckpt["vocab"],
             "feature_dim": ckpt["feature_dim"], "iteration": ckpt["iteration"]}
+    digest = ckpt["notes"].get(FEATURES_SHA256) if isinstance(ckpt.get("notes"), dict) else None
+    if isinstance(digest, str):
+        meta[FEATURES_SHA256] = digest
     arrays = {k: v.detach().cpu().numpy() for k, v in ckpt["model"].items()}
     arrays["__meta__"] = np.array(json.dumps(meta))
     E.atomic_save(path, lambda f: np.savez(f, **arrays))
@@ -275,8 +326,8 @@ class Run:
     notes) when asked; log.jsonl (rows past a resumed checkpoint dropped; one whose rows up to it are not those of
     iterations 1 to its iteration, each once, refused); the progress line; and writing the
     checkpoints that rpa.py builds (rpa.checkpoint). `notes` is the run's bookkeeping kept in its checkpoints
-    (best SR so far, the last validation). rng: the phase's NumPy generator (the randomized teacher of
-    environment model learning), or None where a phase draws none."""
+    (best SR so far, the last validation, a resnet:PATH file's sha256: one of other bytes is refused on resume). rng:
+    the phase's NumPy generator (the randomized teacher of environment model learning), or None where it draws none."""
 
     def __init__(self, *, out, phase, cfg, model, opt, env, total, rng=None, resume=False, quiet=False):
         self.out, self.phase, self.cfg, self.model, self.opt, self.env, self.rng = out, phase, cfg, model, opt, env, rng
@@ -291,6 +342,12 @@ class Run:
             if not resume:
                 self.check_restart()
             self.start, self.notes = self.resume(last) if resume else (0, {})
+            digest = features_digest(cfg.features)  # the ResNet file by its content, in every checkpoint's notes
+            if digest and self.notes.setdefault(FEATURES_SHA256, digest) != digest:
+                then = self.notes[FEATURES_SHA256]
+                raise E.DataError("--resume: %s was trained on other features: %s holds other bytes now (sha256 %s, "
+                                  "then %s); restore the file, or start afresh in a new --out"
+                                  % (last, cfg.features[len("resnet:"):], digest[:12], then[:12]))
             self.log_path = os.path.join(out, "log.jsonl")
             rows = read_log(self.log_path, self.start) if self.start else []
             problem = resume and (log_problem(rows, self.start) if os.path.isfile(self.log_path) else "it is missing")
@@ -406,6 +463,14 @@ def transition_errors(s, a, s1, r, s_pred, r_pred):
             "mean_state": float(err["mean_state"].mean()), "copy_state": float(err["copy_state"].mean()),
             "per_action": {E.ACTIONS[k]: {**{p: float(e[a == k].mean()) for p, e in err.items()},
                                           "n": int((a == k).sum())} for k in range(E.N_ACTIONS) if (a == k).any()}}
+
+
+def validates(cfg, iteration):
+    """Whether policy learning validates after this iteration: every val_every, at the end, and at the last
+    val_last_k of iters - j * val_last_every (the study's measure: the mean of a stage's last K validations)."""
+    left = cfg.iters - iteration
+    return iteration % cfg.val_every == 0 or left == 0 or (
+        left % cfg.val_last_every == 0 and left < cfg.val_last_k * cfg.val_last_every)
 
 
 def pick_device(cfg):
@@ -540,18 +605,18 @@ def export_command(path, out, config_cls, agent_from_checkpoint):
     E.check_output(out, [path], own=os.path.dirname(os.path.abspath(path)), writes="an export")  # beside its checkpoint
     ckpt = load_checkpoint(path, config_cls, POLICY_PHASES)
     agent_from_checkpoint(ckpt, path)
-    if ckpt["phase"] == "rpa" and ckpt["config"].get("env_language"):
-        raise E.DataError("%s: its environment model reads the instruction (env_language), which infer_numpy.py "
-                          "does not implement; evaluate it with rpa.py eval" % path)
+    lacks = [k for k in NOT_IN_NUMPY if ckpt["config"].get(k) and ckpt["phase"] in PHASE_FIELDS[k]]
+    if lacks:
+        raise E.DataError("%s: %s (%s), which infer_numpy.py does not implement; evaluate it with rpa.py eval"
+                          % (path, " and ".join(NOT_IN_NUMPY[k] for k in lacks), ", ".join(lacks)))
     return {"out": out, "arrays": export(ckpt, out), "phase": ckpt["phase"]}
 
 
 def read_log(path, upto=None):
     """The rows of a run's log.jsonl ([] when there is no file), those past iteration `upto` left out when it is
-    given. A row is a JSON object whose "iteration" is a positive integer (not a bool) and whose numbers, at any
-    depth, are finite (rpa.py logs no other: check_finite stops a run first). A torn last line (not JSON: a run killed
-    while writing it, so past its last checkpoint) is dropped; any other line that is not a row is a E.DataError
-    naming it."""
+    given, each row checked by row_problem (the one check of a row, for training's resume and the report alike). A
+    torn last line (not JSON: a run killed while writing it, so past its last checkpoint) is dropped; any other line
+    that is not a row is a E.DataError naming it."""
     if not os.path.isfile(path):
         return []
     E.check_size(path, E.MAX_JSON_BYTES)
@@ -574,26 +639,30 @@ def read_log(path, upto=None):
 
 
 def row_problem(row):
-    """What keeps a parsed line of log.jsonl from being a row, in words; None when nothing does."""
+    """What keeps a parsed line of log.jsonl from being a row, in words; None when nothing does. A row is what rpa.py
+    logs: a JSON object whose iteration is a positive integer (not a bool), every other value a finite number but
+    val, {split: {name: number, per_action: {action: {name: number}}}} (check_finite stops a run before a NaN)."""
     if not isinstance(row, dict):
         return "not a JSON object"
     it = row.get("iteration")
     if type(it) is not int or it < 1:
         return "its iteration is %s, not a positive integer" % json.dumps(it)
-    return next(("its %s is %s, not a finite number" % (name, x) for name, x in numbers(row)
-                 if not math.isfinite(x)), None)
-
-
-def numbers(x, name=""):
-    """(dotted name, value) of every float in a parsed JSON value (ints are finite, bools are no numbers here)."""
-    if isinstance(x, dict):
-        for k, v in x.items():
-            yield from numbers(v, "%s.%s" % (name, k) if name else str(k))
-    elif isinstance(x, list):
-        for i, v in enumerate(x):
-            yield from numbers(v, "%s[%d]" % (name, i))
-    elif isinstance(x, float):
-        yield name, x
+    values = [(k, v) for k, v in row.items() if k not in ("iteration", "val")]
+    val = row.get("val", {})
+    if not (isinstance(val, dict) and all(isinstance(m, dict) for m in val.values())):
+        return "its val is %s, not {split: {name: number}}" % json.dumps(val)[:40]
+    for s, m in val.items():
+        values += [("val.%s.%s" % (s, k), v) for k, v in m.items() if k != "per_action"]
+        per = m.get("per_action", {})
+        if not (isinstance(per, dict) and all(isinstance(e, dict) for e in per.values())):
+            return "its val.%s.per_action is %s, not {action: {name: number}}" % (s, json.dumps(per)[:40])
+        values += [("val.%s.per_action.%s.%s" % (s, a, k), v) for a, e in per.items() for k, v in e.items()]
+    for name, x in values:
+        if type(x) not in (int, float):  # a bool is no number here
+            return "its %s is %s, not a number" % (name, json.dumps(x)[:40])
+        if not math.isfinite(x):
+            return "its %s is %s, not a finite number" % (name, x)
+    return None
 
 
 def log_problem(rows, last):

@@ -50,8 +50,8 @@ def test_the_mode_catches_a_tensor_made_without_a_device():
         torch.optim.Adam([torch.nn.Parameter(torch.ones(2, device="cpu"))]).step()  # torch's own: not ours
 
 
-SMOKE = ["--preset", "smoke", "--iters", "1", "--env-iters", "1", "--val-every", "1", "--val-max", "4",
-         "--ckpt-every", "1", "--device", DEVICE, "--quiet"]
+SMOKE = ["--preset", "smoke", "--val-every", "1", "--val-max", "4", "--ckpt-every", "1", "--device", DEVICE, "--quiet"]
+BUDGET = {"envmodel": ["--env-iters", "1"]}  # one iteration of each phase: its own budget flag (the other is refused)
 
 
 @pytest.fixture(scope="module")
@@ -68,7 +68,8 @@ def trained(tmp_path_factory):
     ckpt = {}
     for name, flags in runs.items():
         with DeviceNamed():
-            assert rpa.main(["train", *flags, *SMOKE, "--data-dir", d, "--out", str(out / name)]) == 0
+            budget = BUDGET.get(name, ["--iters", "1"])
+            assert rpa.main(["train", *flags, *SMOKE, *budget, "--data-dir", d, "--out", str(out / name)]) == 0
         ckpt[name] = str(out / name / "last.pt")
     return d, ckpt
 

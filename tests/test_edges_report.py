@@ -12,7 +12,7 @@ import subprocess
 import pytest
 
 import conftest
-from support import report
+from support import report, runs
 
 RESULTS = os.path.join(conftest.ROOT, "results")
 
@@ -104,9 +104,10 @@ def test_an_out_onto_a_run_it_reads_or_any_other_run_or_record_is_refused(tmp_pa
 def test_a_record_reported_alone_keeps_its_own_episode_png_and_its_numbers(tmp_path, capsys):
     """The report of the record results/cpu-view-s0 into itself (it replaced the committed 54 KB episode.png, drawn
     from the run's trajectories, with a 'not run' placeholder): every file of the record that it cannot draw stays
-    byte for byte, and results.json equals the committed one but for the command, the paths and the plots' status.
-    A record without episode.png gets none, and results.md no picture of it. Planted bug caught: figures() writing
-    its placeholder into a record (episode.png's bytes change)."""
+    byte for byte, and results.json equals the committed one but for the command and the paths.
+    A record without episode.png gets none, and results.md no picture of it. Planted bugs caught: figures() writing
+    its placeholder into a record (episode.png's bytes change); an old record's last NumPy check read as equal
+    (results.json differs from the committed one)."""
     rec = copy_record(tmp_path, "cpu-view-s0")
     with open(os.path.join(rec, "episode.png"), "rb") as f:
         picture = f.read()
@@ -121,9 +122,10 @@ def test_a_record_reported_alone_keeps_its_own_episode_png_and_its_numbers(tmp_p
         committed = json.load(f)
     assert ours["plots"] == {"envmodel_loss.png": "ok", "val_sr.png": "ok", "episode.png": (
         "not run: no eval/rpa_best_val_unseen.results.json; the record's own episode.png is kept")}
-    for key in ("command", "commit", "run_dirs", "out_dir", "plots"):
+    for key in ("command", "commit", "run_dirs", "out_dir"):
         ours.pop(key), committed.pop(key)
     assert ours == committed
+    assert ours["comparisons"]["lookahead"]["headline"]["measure"] == "last checkpoint"  # validated every 250
     with open(os.path.join(rec, "results.md")) as f:
         assert "](episode.png)" in f.read()
 
@@ -135,6 +137,32 @@ def test_a_record_reported_alone_keeps_its_own_episode_png_and_its_numbers(tmp_p
     with open(os.path.join(rec, "results.md")) as f:
         md = f.read()
     assert "](episode.png)" not in md and "](val_sr.png)" in md
+
+
+def test_records_from_before_and_after_the_dense_validations_are_reported_apart(tmp_path, capsys):
+    """Seeds whose checkpoints differ in a field that only the newer code has: one that it lacks reads as rpa.Config's
+    default, what the code before it ran. A record of today's cpu preset (val_last_k 4: its stages validate densely
+    at their end) beside one from before (no val_last_k: 0) is refused, one line naming the field, each record's value
+    and which predates it, nothing written: their last-K measures do not combine. The fields that equal the default
+    (progress false, progress_weight 1, val_last_every 50) do not stop it: the old records report together as before.
+    Planted bugs caught: a lacking field compared as null (the first report refused: progress, progress_weight,
+    val_last_every); val_last_k among RUN_FIELDS (the mix reported, exit 0)."""
+    old, new = (copy_record(tmp_path, n) for n in ("cpu-view-s0", "cpu-view-s1"))
+    path = os.path.join(new, "record.json")
+    with open(path) as f:
+        record = json.load(f)
+    for c in record["checkpoints"].values():
+        c["config"].update(progress=False, progress_weight=1.0, val_last_every=50)
+    with open(path, "w") as f:
+        json.dump(record, f)
+    assert report.main([old, new, "--commit", "abc"]) == 0  # the defaults: the same config as the old record's
+    shutil.rmtree(tmp_path / "cpu-view")
+    for c in record["checkpoints"].values():
+        c["config"]["val_last_k"] = 4
+    with open(path, "w") as f:
+        json.dump(record, f)
+    refused(capsys, [old, new], str(tmp_path), "the runs' checkpoints differ in val_last_k (cpu-view-s0 0 (its "
+            "checkpoint predates the field: the default), cpu-view-s1 4)")
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -164,6 +192,9 @@ BAD_RECORDS = {  # case: (the path in cpu-view-s0's record.json, its new value, 
     "numpy_check {}": (("numpy_check",), {}, "numpy_check.status is null"),
     "numpy_check status maybe": (("numpy_check", "status"), "maybe", 'numpy_check.status is "maybe"'),
     "numpy_check splits 5": (("numpy_check", "splits"), 5, "numpy_check.splits is 5"),
+    "numpy_check last 5": (("numpy_check", "last"), 5, "numpy_check.last is 5"),
+    "numpy_check last status maybe": (("numpy_check", "last"), {"status": "maybe", "splits": {}},
+                                      'numpy_check.last is {"status": "maybe"'),
     "checkpoint 5": (BEST, 5, 'checkpoints["rpa/best.pt"] is 5'),
     "iteration -1": (LAST + ("iteration",), -1, 'checkpoints["rpa/last.pt"].iteration is -1'),
     "iteration true": (LAST + ("iteration",), True, 'checkpoints["rpa/last.pt"].iteration is true'),
@@ -217,8 +248,8 @@ def test_a_record_json_with_bad_contents_is_one_line_naming_the_field(tmp_path, 
     refused(capsys, [str(rec)], str(tmp_path), str(rec / "record.json"), words)
 
 
-BAD_ROWS = {  # case: (stage, the second of three rows, what the error must name after "<log>, line 2"); the
-    # iterations are read_log's to refuse (support/runs.py), the rest read_rows's
+BAD_ROWS = {  # case: (stage, the second of three rows, what the error must name after "<log>, line 2"); each
+    # refused by support/runs.py's row_problem, the one check of a row (training's resume reads logs by it too)
     "iteration true": ("rpa", {"iteration": True}, ""),
     "iteration -3": ("rpa", {"iteration": -3}, ""),
     "a loss that is a string": ("rl", {"iteration": 2, "xe": "x"}, "xe is \"x\""),
@@ -260,11 +291,13 @@ def test_log_rows_of_the_right_types_report(tmp_path):
 @pytest.mark.parametrize("case", sorted(BAD_ROWS))
 def test_log_rows_of_the_wrong_type_are_one_line_naming_the_file_and_line(tmp_path, capsys, case):
     """A log row whose values are of the wrong type (each a traceback, {"iteration": true} among them, or a value
-    read as no number at all): one line naming the file and the line, exit 2, nothing written. Planted bug caught:
-    read_rows returning read_log's rows unchecked (every case but the iterations, which read_log refuses)."""
+    read as no number at all): one line naming the file and the line, exit 2, nothing written; the words are those
+    of runs.row_problem, the check training's read_log makes. Planted bugs caught: row_problem without its number
+    check (the three strings: a traceback); without its two checks of val's shape (the four val cases)."""
     stage, second, words = BAD_ROWS[case]
     run = run_with_logs(tmp_path, stage, second)
-    refused(capsys, [run], str(tmp_path), "%s, line 2" % os.path.join(run, stage, "log.jsonl"), words)
+    refused(capsys, [run], str(tmp_path), "%s, line 2" % os.path.join(run, stage, "log.jsonl"), words,
+            runs.row_problem(second))
 
 
 # ----------------------------------------------------------------------------------------------------------

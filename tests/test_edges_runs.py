@@ -2,19 +2,29 @@
 features' content, its flags, its checkpoints) and one made from other inputs stops train.sh before any work; a
 checkpoint is accepted by config, not by shape (--envmodel, --init), a flag meaningless for the phase is refused,
 an ablation that would copy a row is skipped; log rows are bounded, and a log that does not match its last.pt
-is refused on resume. train.sh runs on test_train_sh's fake python; rpa.py in this process on the synthetic data."""
+is refused on resume; a ResNet file is known by its content; an export infer_numpy.py cannot run is refused; Ctrl-C
+while rpa.py imports is one line. train.sh runs on test_train_sh's fake python; rpa.py in this process on the
+synthetic data (in a child process for Ctrl-C)."""
+import base64
 import dataclasses
+import hashlib
 import json
 import os
 import shutil
+import signal
+import subprocess
+import sys
 
+import numpy as np
 import pytest
+import torch
 
 import rpa
 from support import runs as R
-from test_train_sh import calls, fake, refused, snapshot, train_sh, trainings  # noqa: F401 (fake: a fixture)
+from test_train_sh import ROOT, calls, fake, refused, snapshot, train_sh, trainings, until  # noqa: F401 (fake)
 
-SMOKE = ["--preset", "smoke", "--batch-size", "4", "--iters", "4", "--ckpt-every", "2", "--val-every", "2", "--quiet"]
+# the smoke preset's budgets (iters 4, env_iters 4) are its own: each flag means something for some phases only
+SMOKE = ["--preset", "smoke", "--batch-size", "4", "--ckpt-every", "2", "--val-every", "2", "--quiet"]
 
 
 def unlocked(top):
@@ -65,7 +75,8 @@ def test_a_stage_made_from_other_inputs_stops_train_sh_before_any_work(fake, syn
     refused(train_sh(env), "%s was made from other inputs (--init)" % (run / "rl"))
     assert len(calls(fake[1])) == n and unlocked(runs) == before
     shutil.rmtree(run / "rl")
-    for name in ("rpa", "rpa_zeros", "rpa_untrained", "rl_cont"):  # made from the old rl: refused in turn
+    for name in ("rpa", "rpa_zeros", "rpa_untrained", "rl_cont", "rpa_progress", "rpa_progress_zeros",
+                 "rl_cont_progress"):  # made from the old rl: refused in turn
         refused(train_sh(env), "%s was made from other inputs (--init)" % (run / name))
         shutil.rmtree(run / name)
     assert train_sh(env).returncode == 0 and len(trainings(fake[1])["rl"]) == 2
@@ -128,20 +139,74 @@ MEANINGLESS = [("rl", ["--imagination", "zeros"], "--imagination means nothing f
                ("rpa", ["--feedback", "sample"], "--feedback means nothing for --phase rpa"),
                ("xe", ["--reward", "global"], "--reward means nothing for --phase xe"),
                ("envmodel", ["--traj-hidden", "8"], "--traj-hidden means nothing for --phase envmodel"),
-               ("rpa", ["--p-human", "0.5"], "--p-human means nothing for --phase rpa")]
+               ("rpa", ["--p-human", "0.5"], "--p-human means nothing for --phase rpa"),
+               ("envmodel", ["--iters", "4"], "--iters means nothing for --phase envmodel (it is for --phase xe or rl"),
+               ("xe", ["--env-iters", "4"], "--env-iters means nothing for --phase xe (it is for --phase envmodel)"),
+               ("rpa", ["--env-iters", "4"], "--env-iters means nothing for --phase rpa"),
+               ("envmodel", ["--lr", "0.01"], "--lr means nothing for --phase envmodel"),
+               ("envmodel", ["--action-emb", "4"], "--action-emb means nothing for --phase envmodel"),
+               ("envmodel", ["--dropout", "0.1"], "--dropout means nothing for --phase envmodel"),
+               ("envmodel", ["--hidden", "8"], "--hidden means nothing for --phase envmodel (it is for --phase xe or "
+                "rl or rpa, or envmodel with --env-language true)"),
+               ("xe", ["--gamma", "0.5"], "--gamma means nothing for --phase xe"),
+               ("xe", ["--success-reward", "2"], "--success-reward means nothing for --phase xe"),
+               ("xe", ["--w-sl-floor", "0.5"], "--w-sl-floor means nothing for --phase xe"),
+               ("xe", ["--progress", "true"], "--progress means nothing for --phase xe (it is for --phase rl or rpa)"),
+               ("envmodel", ["--progress-weight", "2"], "--progress-weight means nothing for --phase envmodel"),
+               ("envmodel", ["--val-last-k", "2"], "--val-last-k means nothing for --phase envmodel"),
+               ("envmodel", ["--val-last-every", "2"], "--val-last-every means nothing for --phase envmodel")]
 
 
 @pytest.mark.parametrize("phase, flags, says", MEANINGLESS, ids=["%s %s" % (m[0], m[1][0]) for m in MEANINGLESS])
 def test_a_flag_meaningless_for_the_phase_is_refused(phase, flags, says, synth_dir, tmp_path, capsys):
     """`--phase rl --imagination zeros`, `--phase xe --env-language true` (the issue's; accepted and saved in the
-    checkpoint's config) and the like: one line, exit 2, no run folder. The budgets that scripts pass every phase
-    (--iters, --env-iters) stay accepted. Planted bug caught: the PHASE_FIELDS check removed (each trained, or
-    went on to the --envmodel check)."""
+    checkpoint's config), the budgets of the other phases (`--phase envmodel --iters 4`, `--phase xe --env-iters 4`:
+    accepted, ignored and saved) and the like: one line, exit 2, no run folder. Planted bugs caught: the
+    PHASE_FIELDS check removed (each trained, or went on to the --envmodel check); iters and env_iters out of
+    PHASE_FIELDS (the budgets' cases trained); the language sizes for envmodel whatever its env_language."""
     out = tmp_path / "run"
     extra = ["--imagination", "untrained"] if phase == "rpa" else []
     one_line(rpa.main(["train", "--phase", phase, "--out", str(out), "--data-dir", synth_dir, *SMOKE, *extra,
                        *flags]), capsys, says)
     assert not out.exists()
+
+
+ACCEPTED = [("xe", ["--iters", "4", "--val-last-k", "2", "--val-last-every", "1", "--lr", "0.01"]),
+            ("envmodel", ["--env-iters", "4", "--env-language", "true", "--hidden", "8", "--word-emb", "8"]),
+            ("rl", ["--iters", "4", "--progress", "true", "--progress-weight", "2", "--gamma", "0.5"]),
+            ("rpa", ["--iters", "4", "--imagination", "untrained", "--progress", "true", "--val-last-k", "2"])]
+
+
+@pytest.mark.parametrize("phase, flags", ACCEPTED, ids=[a[0] for a in ACCEPTED])
+def test_a_flag_is_accepted_for_the_phases_it_means_something_for(phase, flags, synth_dir, tmp_path):
+    """Each phase's own budget and the new fields where they mean something (progress: rl and rpa; val_last_k and
+    val_last_every: xe, rl and rpa), the language sizes for an environment model that reads the instruction: accepted
+    (check_train_args). Every field PHASE_FIELDS and NOT_IN_NUMPY name is a Config field, of the phases there are."""
+    args = R.command_line(rpa.Config, "").parse_args(["train", "--phase", phase, "--out", str(tmp_path / "run"),
+                                                       "--data-dir", synth_dir, *SMOKE, *flags])
+    R.check_train_args(args, rpa.make_config("smoke", **R.config_overrides(args, rpa.Config)))
+    assert set(R.PHASE_FIELDS) <= set(R.field_types(rpa.Config)) and set(R.NOT_IN_NUMPY) <= set(R.PHASE_FIELDS)
+    assert all(set(p) <= set(R.PHASES) for p in R.PHASE_FIELDS.values())
+
+
+def test_train_sh_passes_no_flag_meaningless_for_the_phase(fake, synth_dir, tmp_path, monkeypatch):
+    """Every `rpa.py train` of train.sh, on the cpu preset with every ablation (RPA's budget CONT_ITERS, the rewards,
+    the predictor) and on smoke, passes check_train_args' phase check (its checkpoints are the fake python's, so
+    their config comparison is left out here). Planted bug caught: train.sh passing "${CONT[@]}" (--iters) to its
+    envmodel stage."""
+    monkeypatch.setattr(R, "check_same_config", lambda *a: None)
+    monkeypatch.setenv("R2R_DATA", synth_dir)  # as train.sh gives it to rpa.py
+    for preset in ("cpu", "smoke"):
+        runs = tmp_path / preset
+        env = {"RUNS": str(runs), "R2R_DATA": synth_dir, "PYTHON": fake[0], "FAKE_LOG": str(fake[1]), "PRESET": preset,
+               "ABLATION": "1"}
+        assert train_sh(env).returncode == 0
+    made = [c for c in calls(fake[1]) if c[:2] == ["rpa.py", "train"]]
+    assert {c[c.index("--phase") + 1] for c in made} == set(R.PHASES) and any("--iters" in c for c in made)
+    for c in made:
+        args = R.command_line(rpa.Config, "").parse_args(c[1:])
+        args.out = str(tmp_path / "new")  # the flags are what is looked at here, not the stage folder after its export
+        R.check_train_args(args, rpa.make_config(args.preset, **R.config_overrides(args, rpa.Config)))
 
 
 def envmodel_checkpoint(path, cfg, vocab=("<pad>", "<unk>", "<eos>", "go"), feature_dim=16):
@@ -176,6 +241,144 @@ def test_a_checkpoint_is_accepted_by_its_config_not_its_shapes(synth_dir, tmp_pa
     assert not out.exists()
     args = R.command_line(rpa.Config, "").parse_args([*base, "--out", str(out), "--envmodel", sigmoid])
     R.check_train_args(args, rpa.make_config("smoke", data_dir=synth_dir))  # the same config: accepted
+
+
+def resnet_file(path, synth_dir, value=1.0):
+    """resnet:PATH, a file of 4-dimensional ResNet features (all value) for every viewpoint of the synthetic data,
+    written whole into a new file (a new inode, as a copy or a download makes it)."""
+    with open(os.path.join(synth_dir, "connectivity", "scans.txt")) as f:
+        w = R.E.World(synth_dir, f.read().split(), "none")
+    x = base64.b64encode(np.full((R.E.N_VIEWS, 4), value, np.float32).tobytes()).decode()
+    path.parent.mkdir(exist_ok=True)
+    (path.parent / "new").write_text("".join("\t".join([w.scans[w.scan_of[g]], vp, "640", "480", "60", x]) + "\n"
+                                             for g, vp in enumerate(w.vp_ids)))
+    os.replace(path.parent / "new", path)
+    return "resnet:%s" % path
+
+
+class Counted:
+    """hashlib as support/runs.py sees it, counting the digests it makes."""
+    made = 0
+
+    @staticmethod
+    def sha256():
+        Counted.made += 1
+        return hashlib.sha256()
+
+
+def test_a_resnet_file_is_known_by_its_content_not_its_path(synth_dir, tmp_path, capsys, monkeypatch):
+    """A run on resnet:A records A's sha256 in its checkpoints' notes (and its export's __meta__). Its --init with the
+    same file at B (moved: the issue's, refused by path) is accepted, A's file read once for the check and the run;
+    A with other bytes (the issue's, accepted by path) is refused naming both digests, and so is a --resume on it,
+    every file as it was. A checkpoint of before (no digest) is compared by its path, as it was. Planted bugs
+    caught: check_same_config comparing the path always (B refused); the digest recorded nowhere (A's other bytes
+    accepted); the digest's cache removed (A read twice); Run's resume check removed (the resume went on)."""
+    a, b = tmp_path / "A" / "feat.tsv", tmp_path / "B" / "feat.tsv"
+    features = resnet_file(a, synth_dir)
+    xe, sha = str(tmp_path / "xe"), hashlib.sha256(a.read_bytes()).hexdigest()
+    resume = ["train", "--phase", "xe", "--out", xe, "--data-dir", synth_dir, *SMOKE, "--features", features]
+    assert rpa.main(resume) == 0
+    last = os.path.join(xe, "last.pt")
+    for name in ("last.pt", "best.pt"):
+        assert R.load_checkpoint(os.path.join(xe, name), rpa.Config)["notes"]["features_sha256"] == sha
+    assert rpa.main(["export", last, str(tmp_path / "xe.npz")]) == 0
+    assert R.E.read_npz(str(tmp_path / "xe.npz"), "an export")["__meta__"][()].count('"features_sha256": "%s"' % sha)
+
+    shutil.copytree(a.parent, b.parent)
+    rl = ["train", "--phase", "rl", "--data-dir", synth_dir, *SMOKE, "--init", last]
+    monkeypatch.setattr(R, "hashlib", Counted)
+    assert rpa.main([*rl, "--out", str(tmp_path / "rl"), "--features", "resnet:%s" % b]) == 0
+    assert Counted.made == 1  # B's digest: made for the --init check, kept for the run's notes
+    assert R.load_checkpoint(str(tmp_path / "rl" / "last.pt"), rpa.Config)["notes"]["features_sha256"] == sha
+
+    resnet_file(a, synth_dir, value=2.0)  # A's path, other bytes
+    other = hashlib.sha256(a.read_bytes()).hexdigest()
+    one_line(rpa.main([*rl, "--out", str(tmp_path / "rl2"), "--features", features]), capsys,
+             '--init %s was trained with features "%s" sha256 %s (here "%s" sha256 %s)'
+             % (last, features, sha[:12], features, other[:12]))
+    assert not (tmp_path / "rl2").exists()
+    before = files(xe)
+    one_line(rpa.main([*resume, "--resume"]), capsys, "--resume: %s was trained on other features: %s holds other "
+             "bytes now (sha256 %s, then %s)" % (last, a, other[:12], sha[:12]))
+    assert files(xe) == before
+
+    old = torch.load(last, weights_only=True)
+    del old["notes"]["features_sha256"]
+    R.save_checkpoint(str(tmp_path / "old.pt"), **old)
+    rl_old = [*rl[:-1], str(tmp_path / "old.pt"), "--out", str(tmp_path / "rl3")]
+    one_line(rpa.main([*rl_old, "--features", "resnet:%s" % b]), capsys,
+             'was trained with features "%s" (here "resnet:%s")' % (features, b))
+    args = R.command_line(rpa.Config, "").parse_args([*rl_old, "--features", features])
+    R.check_train_args(args, rpa.make_config("smoke", **R.config_overrides(args, rpa.Config)))  # its path: accepted
+
+
+NOT_IMPLEMENTED = [("rl", dict(progress=True), None), ("rpa", dict(progress=True), None),
+                   ("rpa", dict(progress=True, env_language=True),
+                    "its environment model reads the instruction (env_language)"),
+                   ("xe", dict(env_language=True), None)]
+
+
+@pytest.mark.parametrize("phase, fields, says", NOT_IMPLEMENTED, ids=["rl progress", "rpa progress", "rpa both", "xe"])
+def test_an_export_of_what_infer_numpy_does_not_implement_is_refused(phase, fields, says, tmp_path, capsys):
+    """rpa.py export of an rpa checkpoint whose environment model reads the instruction (env_language, which
+    infer_numpy.py does not implement), with a progress head beside it or not: one line naming it, exit 2, nothing
+    written. A progress head alone (infer_numpy.py has it), and an xe checkpoint whose config says env_language
+    (accepted before PHASE_FIELDS; it has no environment model): exported. Planted bugs caught: env_language left
+    out of NOT_IN_NUMPY (the export written); progress left in it (the rl and rpa exports refused)."""
+    cfg, vocab = rpa.make_config("smoke", **fields), ["<pad>", "<unk>", "<eos>", "go"]
+    ckpt, out = str(tmp_path / "c.pt"), tmp_path / "c.npz"
+    R.save_checkpoint(ckpt, phase=phase, model=rpa.Agent(len(vocab), 16, cfg, rpa=phase == "rpa").state_dict(),
+                      config=dataclasses.asdict(cfg), iteration=0, vocab=vocab, feature_dim=16, notes={})
+    if says is None:
+        assert rpa.main(["export", ckpt, str(out)]) == 0 and out.exists()
+        return
+    one_line(rpa.main(["export", ckpt, str(out)]), capsys, "%s: %s, which infer_numpy.py does not implement"
+             % (ckpt, says))
+    assert not out.exists() and not list(tmp_path.glob(".tmp*"))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Ctrl-C while rpa.py imports torch (seconds): one line and exit 130, as in main()
+
+
+BLOCKED_IMPORT = """
+import os, sys, time
+
+
+class Blocked:
+    # the first import named by $BLOCK_IMPORT waits here until the test's SIGINT, having said so in $BLOCK_READY
+    def find_spec(self, name, path=None, target=None):
+        if name == os.environ["BLOCK_IMPORT"] and not os.path.exists(os.environ["BLOCK_READY"]):
+            open(os.environ["BLOCK_READY"], "w").close()
+            while True:
+                time.sleep(1)
+
+
+sys.meta_path.insert(0, Blocked())
+"""
+
+
+@pytest.mark.parametrize("module", ["numpy", "torch"])
+def test_ctrl_c_while_rpa_py_imports_is_one_line_and_exit_130(module, tmp_path):
+    """SIGINT to `python rpa.py ...` while it imports torch (the issue's: a traceback), or numpy, its first import: a
+    sitecustomize holds the import until the signal has come, so the test waits on a file, never on a clock. One
+    line, "error: interrupted ...", exit 130, nothing on stdout. Planted bug caught: the guard around rpa.py's
+    imports removed (a traceback, and SIGINT's own exit status)."""
+    (tmp_path / "sitecustomize.py").write_text(BLOCKED_IMPORT)
+    ready = tmp_path / "ready"
+    env = dict(os.environ, BLOCK_IMPORT=module, BLOCK_READY=str(ready),
+               PYTHONPATH=os.pathsep.join(filter(None, [str(tmp_path), os.environ.get("PYTHONPATH")])))
+    proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "rpa.py"), "eval", str(tmp_path / "none.pt")],
+                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # as Ctrl-C finds it
+    try:
+        until(lambda: ready.exists() or proc.poll() is not None, "rpa.py reaching import %s" % module)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130 and out == "" and err.startswith("error: interrupted") and err.count("\n") == 1, (
+        proc.returncode, err[-2000:])
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -2,11 +2,12 @@
 (the whole agent of Sec. 3: encoder, policy, look-ahead, action predictor; docs/numpy.md).
 
 On the smoke preset, for xe, rl, RPA (with the cpu preset's residual environment model and action predictor),
-RPA as the paper (no residuals) and RPA with imagination zeros, with random weights and with weights trained for
-a few iterations by rpa.py's own phases: per-step logits allclose (rtol = atol = 1e-5, float32) and identical greedy
-actions and trajectories, on the synthetic episodes of conftest.py and (random weights) on 200 real val_unseen
-episodes; other J and M; the forward mask of the NumPy rollout; the CLI without torch, from a folder holding only
-infer_numpy.py and env_r2r.py, equals rpa.evaluate; then every refusal of the loader, and of the export.
+RPA as the paper (no residuals) and RPA with imagination zeros, and the progress head (Config.progress, beyond the
+paper) in RPA, in RPA with imagination zeros and in rl (where it never acts), with random weights and with weights
+trained for a few iterations by rpa.py's own phases: per-step logits allclose (rtol = atol = 1e-5, float32) and
+identical greedy actions and trajectories, on the synthetic episodes of conftest.py and (random weights) on 200 real
+val_unseen episodes; other J and M; the forward mask of the NumPy rollout; the CLI without torch, from a folder
+holding only infer_numpy.py and env_r2r.py, equals rpa.evaluate; then every refusal of the loader, and of the export.
 """
 import dataclasses
 import io
@@ -43,7 +44,12 @@ RESIDUAL = dict(env_residual=True, predictor_residual=True)  # the cpu preset's 
 # different actions and stop some episodes early on the real episodes (test_parity_real checks that).
 VARIANTS = {"xe": ("xe", {}, 0), "rl": ("rl", {}, 0), "rpa": ("rpa", RESIDUAL, 2),
             "rpa_paper": ("rpa", dict(env_residual=False, predictor_residual=False), 2),
-            "rpa_zeros": ("rpa", dict(RESIDUAL, imagination="zeros"), 2)}
+            "rpa_zeros": ("rpa", dict(RESIDUAL, imagination="zeros"), 2),
+            "rpa_progress": ("rpa", dict(RESIDUAL, progress=True), 2),
+            "rpa_paper_progress": ("rpa", dict(env_residual=False, predictor_residual=False, progress=True), 2),
+            "rpa_zeros_progress": ("rpa", dict(RESIDUAL, imagination="zeros", progress=True), 2),
+            "rl_progress": ("rl", dict(progress=True), 0)}
+PROGRESS = [v for v, (_, overrides, _) in VARIANTS.items() if overrides.get("progress")]
 
 
 TOL = dict(rtol=1e-5, atol=1e-5)
@@ -74,8 +80,9 @@ def synth(tmp_path_factory):
 @pytest.fixture(scope="module")
 def trained(synth, tmp_path_factory):
     """{variant: (torch model, params, meta)} of agents trained by rpa.py's phases for the smoke preset's 4
-    iterations on the synthetic train split: xe, rl from it, environment models (with and without env_residual),
-    then each RPA variant from rl and its environment model. Their world is the synthetic val splits'."""
+    iterations on the synthetic train split: xe, rl from it (and rl with the progress head), environment models
+    (with and without env_residual), then each RPA variant from rl and its environment model. Their world is the
+    synthetic val splits'."""
     d, world, episodes, vocab = synth
     out = tmp_path_factory.mktemp("runs")
     cfg = lambda **kw: rpa.make_config("smoke", data_dir=d, **kw)  # noqa: E731
@@ -93,6 +100,9 @@ def trained(synth, tmp_path_factory):
             c = cfg(**overrides)
             rpa.train_policy(c, "rpa", w, eps["train"], val, vocab, str(out / variant), init=path("rl"),
                              envmodel=path("env%d" % c.env_residual), quiet=True)
+        elif variant != phase:  # a model-free variant (the progress head's): rl from xe
+            rpa.train_policy(cfg(**overrides), phase, w, eps["train"], val, vocab, str(out / variant),
+                             init=path("xe"), quiet=True)
         ckpt = runs.load_checkpoint(path(variant), rpa.Config, ("xe", "rl", "rpa"), vocab, world.feature_dim)
         model = rpa.agent_from_checkpoint(ckpt, path(variant))
         params, meta = bench_infer.exported(ckpt, str(out / (variant + ".npz")))
@@ -167,6 +177,24 @@ def test_parity_synthetic_trained_weights(variant, synth, trained):
     assert summary["same_metrics"] and summary["episodes"] == len(episodes) == 13
     if meta["config"]["predictor_residual"]:  # training moved the predictor's last layer off its zero start
         assert np.abs(params["predictor"]["fc3"]["weight"]).max() > 0
+    assert ("progress" in params) == meta["config"]["progress"]
+
+
+@pytest.mark.parametrize("variant", PROGRESS)
+def test_the_progress_head_acts_only_through_the_look_ahead(variant, synth, tmp_path):
+    """The NumPy agent with its progress head and without it (params["progress"] removed): in RPA the head's
+    rewards replace f_reward's in imagination, so the first step's logits move (the parity tests above therefore see
+    whether the head is read, and where); under imagination zeros and in rl, where rpa.py never acts with it, the
+    logits are the same to the bit."""
+    _, world, episodes, vocab = synth
+    _, params, meta = make(variant, vocab, world.feature_dim, tmp_path / "m.npz")
+    env = E.R2RBatch(world, episodes, 8, max_steps=meta["config"]["max_steps"])
+    logits = [N.rollout(p, meta["config"], env, env.reset(np.arange(8)))[0]
+              for p in (params, {k: v for k, v in params.items() if k != "progress"})]
+    if VARIANTS[variant][1].get("imagination") != "zeros" and VARIANTS[variant][0] == "rpa":
+        assert np.abs(logits[0][0] - logits[1][0]).max() > 1e-3  # the first step: every episode running
+    else:
+        np.testing.assert_array_equal(logits[0], logits[1])
 
 
 @pytest.mark.parametrize("J, depth", [(3, 3), (2, 1)])
@@ -180,7 +208,10 @@ def test_parity_other_look_ahead_sizes(J, depth, synth, tmp_path):
     check_parity(*bench_infer.compare(model, params, meta, world, episodes, batch_size=8))
 
 
-@pytest.mark.parametrize("variant", ["rl", "rpa", "rpa_paper", "rpa_zeros"])  # xe's random agent is rl's
+# xe's random agent is rl's. The progress head on real data in the paper's form: with the residual environment model
+# this random agent's imagined states reach |s'| = 57, and float32 rounding reaches 2e-5 in small logits (rpa.py's own
+# float32 is 1.1e-5 from float64 there; rpa's is 1.3e-5, in logits large enough for rtol)
+@pytest.mark.parametrize("variant", ["rl", "rpa", "rpa_paper", "rpa_zeros", "rpa_paper_progress"])
 def test_parity_real(variant, real, tmp_path):
     world, episodes, vocab = real
     model, params, meta = make(variant, vocab, world.feature_dim, tmp_path / "m.npz")
@@ -192,10 +223,11 @@ def test_parity_real(variant, real, tmp_path):
     assert (steps < meta["config"]["max_steps"]).any() and (steps == meta["config"]["max_steps"]).any()
 
 
-def test_float32_throughout(synth, tmp_path, monkeypatch):
+@pytest.mark.parametrize("variant", ["rpa", "rpa_progress"])
+def test_float32_throughout(variant, synth, tmp_path, monkeypatch):
     """No silent upcast to float64: every array that a layer function takes or returns in a rollout is float32."""
     _, world, episodes, vocab = synth
-    _, params, meta = make("rpa", vocab, world.feature_dim, tmp_path / "m.npz")
+    _, params, meta = make(variant, vocab, world.feature_dim, tmp_path / "m.npz")
     seen = set()
     for name in ("linear", "mlp", "lstm_cell", "sigmoid", "attend", "environment_model", "look_ahead", "act"):
         def spy(*args, _f=getattr(N, name), **kw):
@@ -209,13 +241,15 @@ def test_float32_throughout(synth, tmp_path, monkeypatch):
     assert seen == {np.dtype(np.float32)} and logits.dtype == np.float32
 
 
-def test_the_two_files_alone_without_torch_equal_rpa_evaluate(synth, trained, tmp_path):
+@pytest.mark.parametrize("variant", ["rpa", "rpa_progress"])
+def test_the_two_files_alone_without_torch_equal_rpa_evaluate(variant, synth, trained, tmp_path):
     """A constrained user's evaluation (docs/numpy.md): only infer_numpy.py and env_r2r.py, copied into an empty
-    folder and run there with PYTHONPATH cleared and `import torch` failing, score an exported smoke RPA model as
-    rpa.evaluate (what `rpa.py eval` runs) does: the same metrics JSON and results file. Planted bug caught:
-    infer_numpy.py importing `from support import r2r_tools` (NumPy only, so a run from the checkout still passes)."""
+    folder and run there with PYTHONPATH cleared and `import torch` failing, score an exported smoke RPA model (and
+    one with the progress head) as rpa.evaluate (what `rpa.py eval` runs) does: the same metrics JSON and results
+    file. Planted bug caught: infer_numpy.py importing `from support import r2r_tools` (NumPy only, so a run from the
+    checkout still passes)."""
     d, world, _, vocab = synth
-    model, _, meta = trained["rpa"]
+    model, _, meta = trained[variant]
     _, episodes, _ = E.load(d, "val_seen", vocab=vocab)
     metrics, results = rpa.evaluate(model, world, episodes, 100, torch.device("cpu"))
     npz, out, alone = tmp_path / "m.npz", tmp_path / "results.json", tmp_path / "alone"
@@ -326,6 +360,9 @@ BAD = {  # case: (edit, what the one line says)
                                      "lookahead.env_model.transition.fc2.weight holds NaN or infinite values"),
     "object array": (lambda a, m: _set(a, "policy.head.fc2.bias", np.array([None] * 6, dtype=object)),
                      "not an export of rpa.py (Object arrays cannot be loaded when allow_pickle=False)"),
+    "meta progress": (lambda a, m: _set(m["config"], "progress", 1), "__meta__ lacks or has a bad config"),
+    "progress without its head": (lambda a, m: _set(m["config"], "progress", True),
+                                  "4 missing and 0 unexpected key(s) for a rpa model, e.g. progress.fc1.bias"),
 }
 
 
@@ -368,6 +405,13 @@ def refusals(good, tmp_path):
     data.write_bytes(bytes(raw))
     yield "damaged data", data, "not an export of rpa.py (Bad CRC-32"
     yield "absent", tmp_path / "absent.npz", "absent.npz: no such file"
+
+
+def test_an_export_older_than_the_progress_head_loads(good_export, tmp_path):
+    """A config without the field progress (an export written before Config.progress) is read as progress false."""
+    rewrite(good_export, tmp_path / "old.npz", lambda a, m: m["config"].pop("progress"))
+    params, meta = N.load_export(str(tmp_path / "old.npz"))
+    assert "progress" not in meta["config"] and "progress" not in params and "predictor" in params
 
 
 def test_refusals_in_process(good_export, tmp_path):
@@ -424,7 +468,24 @@ def test_forward_is_never_taken_where_it_is_not_available_in_numpy(synth, tmp_pa
 
 
 # ----------------------------------------------------------------------------------------------------------
-# rpa.py export: what infer_numpy.py cannot run is refused
+# rpa.py export: what infer_numpy.py runs is written (the progress head), what it cannot run is refused
+
+
+@pytest.mark.parametrize("phase", ["rl", "rpa"])
+def test_export_writes_a_progress_head(phase, tmp_path):
+    """rpa.py export of an rl or rpa checkpoint with a progress head (Config.progress) writes it, and infer_numpy.py
+    loads it whole, the head under its state_dict key (the parity tests run it). Planted bug caught: progress left in
+    runs.NOT_IN_NUMPY (the export refused)."""
+    cfg, F = rpa.make_config("smoke", progress=True), 16
+    vocab = ["<pad>", "<unk>", "<eos>"] + ["w%d" % i for i in range(20)]
+    agent = rpa.Agent(len(vocab), F, cfg, rpa=phase == "rpa")
+    ckpt, out = str(tmp_path / "c.pt"), tmp_path / "c.npz"
+    R.save_checkpoint(ckpt, phase=phase, model=agent.state_dict(), config=dataclasses.asdict(cfg), iteration=0,
+                      vocab=vocab, feature_dim=F, notes={})
+    assert rpa.main(["export", ckpt, str(out)]) == 0
+    params, meta = N.load_export(str(out))
+    assert meta["config"]["progress"] and set(params["progress"]) == {"fc1", "fc2"}
+    np.testing.assert_array_equal(params["progress"]["fc2"]["weight"], agent.progress.fc2.weight.detach().numpy())
 
 
 def test_export_refuses_a_language_environment_model(tmp_path, capsys):

@@ -83,8 +83,7 @@ def test_oracle_imagines_what_the_simulator_gives_for_the_actions_it_takes(synth
     model = spread_agent(vocab, cfg, F)
     env = E.R2RBatch(world, eps["train"], B, max_steps=cfg.max_steps)
     obs = moved(env, B)
-    oracle = imagine.with_oracle(model).lookahead
-    oracle.env = env
+    oracle = imagine.with_oracle(model, env, "goal_distance").lookahead
     reads, taken = [], [torch.arange(J).expand(B, J)]
 
     oracle.traj_encoder = Reading(oracle.traj_encoder, reads)
@@ -152,13 +151,15 @@ def test_a_perfect_environment_model_gives_the_oracle_s_tau(unique_world):
     words, mask, s, h, c = decision_inputs(model, obs)
     with torch.no_grad():
         own = model.lookahead(model.policy, words, mask, s, h, c)
-        oracle = imagine.with_oracle(model)
-        oracle.lookahead.env = env
+        oracle = imagine.with_oracle(model, env, "goal_distance")
+        states = imagine.with_oracle(model, env, "true_states")  # the perfect model's own rewards are the true ones
         fresh = imagine.OracleLookAhead(world.feature_dim, cfg, len(vocab))  # its own initial weights
         fresh.env = env
         model.lookahead.env_model = Perfect(env)
         perfect = model.lookahead(model.policy, words, mask, s, h, c)
         torch.testing.assert_close(oracle.lookahead(oracle.policy, words, mask, s, h, c), perfect)
+        states.lookahead.env_model = Perfect(env)
+        torch.testing.assert_close(states.lookahead(states.policy, words, mask, s, h, c), perfect)
         assert not torch.allclose(fresh(model.policy, words, mask, s, h, c), perfect, atol=1e-3)
         assert not torch.allclose(perfect, own, atol=1e-3)  # the perfect model imagines otherwise than the agent's
 
@@ -269,16 +270,17 @@ def test_command_line_writes_the_picture_and_the_figures_and_refuses_what_it_can
     save_agent(ckpt, agent, vocab, world)
     metrics, results = rpa.evaluate(agent, world, eps["val_unseen"], 100, CPU)
     assert imagine.main([ckpt, "--data-dir", d, "--out-dir", out, "--decision", "3"]) == 0
-    assert "oracle dynamics (not an agent" in capsys.readouterr().out
+    assert "(reads the goal)" in capsys.readouterr().out
     with open(os.path.join(out, "imagination.png"), "rb") as f:
         assert f.read(8) == b"\x89PNG\r\n\x1a\n"
     with open(os.path.join(out, "imagination.json")) as f:
         res = json.load(f)
     assert res["split"] == "val_unseen" and res["episodes"] == len(eps["val_unseen"]) == 4
     assert res["decisions"] == sum(len(r["trajectory"]) - 1 for r in results)
-    oracle = res["oracle_dynamics"]
+    oracle = res["oracles"]["goal_distance"]
     assert res["learned"] == pytest.approx(metrics) and oracle["NE"] != metrics["NE"]  # the oracle acts otherwise
-    assert oracle["label"] == imagine.ORACLE_LABEL and {"SR", "SPL", "NE"} <= set(oracle)
+    assert {k: v["label"] for k, v in res["oracles"].items()} == imagine.ORACLES
+    assert all({"SR", "SPL", "NE"} <= set(m) for m in res["oracles"].values())
     assert [r["depth"] for r in res["per_depth"]] == [1, 2]
     assert all(r["n"] == res["decisions"] * cfg.J for r in res["per_depth"])
     dec = res["decision"]
@@ -297,7 +299,7 @@ def test_command_line_writes_the_picture_and_the_figures_and_refuses_what_it_can
         assert err[-1].startswith("error: ") and why in err[-1], err
     with pytest.raises(SystemExit) as ex:
         imagine.main(["--help"])
-    assert ex.value.code == 0 and "oracle dynamics" in capsys.readouterr().out
+    assert ex.value.code == 0 and "negative control" in capsys.readouterr().out
 
 
 def test_envmodel_swaps_in_another_environment_model_and_keeps_the_rest(synth, tmp_path, capsys):
@@ -439,3 +441,31 @@ def test_the_control_without_imagination_feeds_zeros_as_tau_and_trains_what_rpa_
                for x in seen)
     assert all(p.grad is None for p in model.lookahead.parameters())
     assert all(p.grad is not None for p in model.predictor.parameters())
+
+
+def test_the_negative_control_reads_another_goal_of_the_same_building(unique_world):
+    """imagine.other_goals gives each episode the goal of another episode in its building, another viewpoint where
+    the building has one; the other_goal oracle is the goal_distance oracle toward those goals: given the episodes'
+    own goals it gives the same tau', given the others another. Planted bugs caught: a goal from another building;
+    the other_goal oracle reading the episode's own goal."""
+    d, world, eps, vocab = unique_world
+    cfg = rpa.make_config("smoke", data_dir=d, depth=3)
+    episodes, B = eps["train"], 6
+    other = imagine.other_goals(episodes)
+    scan_of = np.array(episodes.scans)
+    for i in range(len(episodes)):
+        same = np.flatnonzero(scan_of == scan_of[i])
+        assert other[i] in episodes.goal[same]
+        assert other[i] != episodes.goal[i] or (episodes.goal[same] == episodes.goal[i]).all()
+    assert (other != episodes.goal).any()
+    model = spread_agent(vocab, cfg, world.feature_dim)
+    env = E.R2RBatch(world, episodes, B, max_steps=cfg.max_steps)
+    obs = moved(env, B)
+    inputs = decision_inputs(model, obs)
+    with torch.no_grad():
+        goal = imagine.with_oracle(model, env, "goal_distance")
+        control = imagine.with_oracle(model, env, "other_goal")
+        tau_goal, tau_other = (m.lookahead(model.policy, *inputs) for m in (goal, control))
+        control.lookahead.goals = episodes.goal
+        torch.testing.assert_close(control.lookahead(model.policy, *inputs), tau_goal)
+    assert (other[env.idx] != env.goal).any() and not torch.allclose(tau_other, tau_goal, atol=1e-4)

@@ -393,7 +393,7 @@ def test_train_sh_report_has_every_cell_measured(pipeline):
     res = read(os.path.join(run, "results.json"))
     assert res["missing"] == [], res["missing"]
     assert res["table2"] is None and res["preset"] == "smoke" and res["features"] == "geometry"
-    assert len(list(our_cells(res))) == (3 + 7 * 2) * 2  # 3 baselines, 7 runs x best/last
+    assert len(list(our_cells(res))) == (3 + 10 * 2) * 2  # 3 baselines, 10 runs x best/last
     assert set(res["wall"]["stages"]) == set(STAGES) and all(st["done"] for st in res["wall"]["stages"].values())
     assert res["wall"]["train_sh_seconds"] > 0
     out = subprocess.run(conftest.command("support.report", run, "--strict"), cwd=ROOT,
@@ -410,7 +410,7 @@ def test_train_sh_results_equal_the_metrics_files(pipeline):
         sources.add(cell["source"])
     evals = {"eval/" + p for p in os.listdir(os.path.join(run, "eval"))
              if p.endswith(".metrics.json") and not p.startswith("numpy_") and ".shuffled." not in p}
-    assert evals == {s for s in sources if s.startswith("eval/")} and len(evals) == 7 * 2 * 2
+    assert evals == {s for s in sources if s.startswith("eval/")} and len(evals) == 10 * 2 * 2
     check_md_matches_files(run, res, open(os.path.join(run, "results.md")).read())
 
 

@@ -322,8 +322,8 @@ def runs(tmp_path_factory):
     and an export of the xe model. Tests copy what they would change."""
     root = tmp_path_factory.mktemp("runs")
     data = conftest.write_synthetic(root / "r2r")
-    flags = ["--preset", "smoke", "--data-dir", data, "--batch-size", "4", "--iters", "4", "--env-iters", "4",
-             "--ckpt-every", "2", "--val-every", "2", "--quiet"]
+    flags = ["--preset", "smoke", "--data-dir", data, "--batch-size", "4", "--ckpt-every", "2", "--val-every", "2",
+             "--quiet"]  # the smoke preset's budgets (iters 4, env_iters 4): each phase refuses the other's flag
     for phase in ("xe", "envmodel"):
         assert rpa.main(["train", "--phase", phase, "--out", str(root / phase), *flags]) == 0
     assert rpa.main(["export", str(root / "xe" / "last.pt"), str(root / "xe.npz")]) == 0

@@ -1,6 +1,8 @@
 """report.py on hand-made run directories (a few tiny JSON files, no checkpoints, no R2R data): means and
-standard deviations over seeds, the actions read from poses, the paper's cells, "Is it the look-ahead?" (paired t
-over seeds), and the refusals of bad input by the real CLI: exit 2, one line, no file written or changed."""
+standard deviations over seeds, the actions read from poses, the paper's cells, the last-K measure, "Is it the
+look-ahead?" (paired t over seeds, the one-sided bounds of TOST), the progress look-ahead's rows and block, the oracles
+of support/imagine.py and the gate, the NumPy check of the best and last checkpoints, and the refusals of bad input by
+the real CLI: exit 2, one line, no file written or changed."""
 import contextlib
 import hashlib
 import io
@@ -266,6 +268,66 @@ def test_paired_t_by_hand():
     assert report.paired_t([])["verdict"] == "not run" and report.paired_t([])["mean"] is None
 
 
+def test_one_sided_upper_bound_and_tost_margin_by_hand():
+    """U = mean + t_{0.95, n-1} sd / sqrt(n), L = mean - t_{0.95, n-1} sd / sqrt(n), the TOST margin max(U, -L).
+    Planted bugs caught: t_{0.975} in place of t_{0.95} (U 4.484 = the two-sided interval's end); the margin U alone
+    (the second case's 3.686 becomes -0.314)."""
+    # [1, 2, 3]: mean 2, sd 1, sd / sqrt(3) = 0.577350; t_{0.95, 2} = 2.919986 (a t table: 2.920);
+    # 2.919986 * 0.577350 = 1.685854: U = 3.685854, L = 0.314146, margin max(3.685854, -0.314146) = 3.685854
+    st = report.paired_t([1.0, 2.0, 3.0])
+    assert st["t_one_sided"] == pytest.approx(2.919986, abs=1e-6)
+    assert (st["U"], st["L"], st["tost_margin"]) == pytest.approx((3.685854, 0.314146, 3.685854), abs=1e-6)
+    # [-1, -2, -3]: the mirror image, U = -0.314146, L = -3.685854: the margin is -L, 3.685854
+    st = report.paired_t([-1.0, -2.0, -3.0])
+    assert (st["U"], st["L"], st["tost_margin"]) == pytest.approx((-0.314146, -3.685854, 3.685854), abs=1e-6)
+    # [0, 2]: mean 1, sd sqrt(2), sd / sqrt(2) = 1; t_{0.95, 1} = 6.313752: U = 7.313752, L = -5.313752, margin U
+    st = report.paired_t([0.0, 2.0])
+    assert (st["U"], st["L"], st["tost_margin"]) == pytest.approx((7.313752, -5.313752, 7.313752), abs=1e-6)
+    # geometry's RPA minus RL continued, val_unseen SR, seeds 0-4 as results.md rounds them: mean -1.79 / 5 = -0.358;
+    # squares of the deviations 1.208, -0.112, 0.698, -0.702, -1.092 sum to 3.64428, sd sqrt(3.64428 / 4) = 0.954500,
+    # sd / sqrt(5) = 0.426865, t_{0.95, 4} = 2.131847, times it 0.910011: U = 0.552011, L = -1.268011, margin -L
+    st = report.paired_t([0.85, -0.47, 0.34, -1.06, -1.45])
+    assert st["sd"] == pytest.approx(0.954500, abs=1e-6)
+    assert (st["U"], st["L"], st["tost_margin"]) == pytest.approx((0.552011, -1.268011, 1.268011), abs=1e-6)
+    one = report.paired_t([4.0])  # one seed: no sd, no bound
+    assert (one["U"], one["L"], one["tost_margin"]) == (None, None, None)
+
+
+def val_log(dense, every=50, iters=1000, val_every=250):
+    """A policy stage's log.jsonl: iterations 1 to iters, validated every val_every at val_unseen SR 0.10 and, with
+    dense (SRs, the last one's at iters), at iters - j * every too (the dense end); val_seen SR 0.5 throughout."""
+    srs = dict(zip(range(iters, 0, -every), dense[::-1]))
+    return [dict({"iteration": i}, **({"val": {"val_seen": {"SR": 0.5}, "val_unseen": {"SR": srs.get(i, 0.10)}}}
+                                      if i % val_every == 0 or i in srs else {})) for i in range(1, iters + 1)]
+
+
+def test_last_k_sr_by_hand():
+    """The mean SR of a stage's last LAST_K validations, where they are its dense end; else n/a, and why. Planted bugs
+    caught: K off by one (sr[-LAST_K + 1:]: the mean 0.353 of the last three); the dense-end check removed (the old
+    log's 250-apart validations averaged: 0.10, not n/a)."""
+    assert report.LAST_K == 4
+    # the cpu preset: every 250, and at 850, 900, 950, 1000 (0.30, 0.34, 0.32, 0.40); 750's 0.10 is not in it:
+    # (0.30 + 0.34 + 0.32 + 0.40) / 4 = 1.36 / 4 = 0.34
+    got = report.last_k_sr(val_log([0.30, 0.34, 0.32, 0.40]), "val_unseen")
+    assert got["SR"] == pytest.approx(0.34) and got["iterations"] == [850, 900, 950, 1000] and got["why"] is None
+    assert report.last_k_sr(val_log([0.30, 0.34, 0.32, 0.40]), "val_seen")["SR"] == pytest.approx(0.5)
+    # validated every 100, and at 850 and 950 too: 800, 850, 900, 950, 1000, the last four 50 apart
+    got = report.last_k_sr(val_log([0.2, 0.3, 0.4, 0.5, 0.6], val_every=100), "val_unseen")
+    assert got["SR"] == pytest.approx((0.3 + 0.4 + 0.5 + 0.6) / 4) and got["iterations"] == [850, 900, 950, 1000]
+    # an old log, validations 250 apart (250, 500, 750, 1000): evenly spaced, but as far apart as all the others
+    old = report.last_k_sr(val_log([]), "val_unseen")
+    assert old == {"SR": None, "iterations": [250, 500, 750, 1000], "why": "n/a (validated every 250 iterations)"}
+    # a stage that validates only at its dense end (val_every past iters): from iteration 0, 850 is the larger gap
+    assert report.last_k_sr(val_log([0.3, 0.3, 0.3, 0.3], val_every=2000), "val_unseen")["SR"] == pytest.approx(0.3)
+    # three dense validations and 750's: 750, 900, 950, 1000 are not evenly spaced
+    assert report.last_k_sr(val_log([0.3, 0.3, 0.3]), "val_unseen")["why"] == (
+        "n/a (its last 4 validations, at iterations 750, 900, 950, 1000, are not evenly spaced)")
+    assert report.last_k_sr(val_log([0.3, 0.3, 0.3, 0.3])[:990], "val_unseen")["why"] == (
+        "n/a (no validation at its last iteration, 990)")  # a killed stage: its final window never came
+    assert report.last_k_sr(val_log([], iters=750), "val_unseen")["why"] == "n/a (3 validations)"
+    assert report.last_k_sr([], "val_unseen")["why"] == "not run"
+
+
 def lookahead_seeds(root, n=3):
     """n seeds: RPA's last SR 0.30, 0.32, 0.34 (SPL 0.2); RL continued 1, 2, 3 points below in SR (same SPL);
     tau' = 0 5, 6, 7 points below in SR, 5 above in SPL; the untrained environment model on seeds 0 and 1 only."""
@@ -279,7 +341,7 @@ def test_lookahead_over_three_seeds(tmp_path):
     assert report.main(runs + ["--commit", "abc1234"]) == 0
     out = os.path.join(str(tmp_path), "cpu-geometry")
     res, md = read(os.path.join(out, "results.json")), open(os.path.join(out, "results.md")).read()
-    la = res["lookahead"]
+    la = res["comparisons"]["lookahead"]["controls"]
     cont = la["rl_cont"]["val_unseen SR"]
     assert cont["differences"] == pytest.approx([1.0, 2.0, 3.0]) and cont["mean"] == pytest.approx(2.0)
     assert cont["sd"] == pytest.approx(1.0) and cont["ci"] == pytest.approx([-0.484138, 4.484138], abs=1e-6)
@@ -293,15 +355,85 @@ def test_lookahead_over_three_seeds(tmp_path):
     unt = la["rpa_untrained"]["val_unseen SR"]
     assert unt["n"] == 2 and unt["differences"] == pytest.approx([0.0, 2.0]) and unt["test"].startswith("paired t, 2 seeds")
     assert unt["ci"] == pytest.approx([1 - 12.706205, 1 + 12.706205], abs=1e-5)  # t_{0.975, 1} = 12.706, sd sqrt(2)
+    assert (cont["U"], cont["tost_margin"]) == pytest.approx((3.685854, 3.685854), abs=1e-6)  # as by hand above
     section = md.split("## Is it the look-ahead?", 1)[1].split("\n## ", 1)[0]
+    assert "**Headline: the last checkpoint**: the mean of the last 4 validations is not there for every seed (seed " \
+        "0's rpa, val_unseen: not run, and " in section  # no stage has a log
     assert md_row(section, "Model-free RL, continued", "val_unseen") == [
-        "SR", "seed 0 +1.00, seed 1 +2.00, seed 2 +3.00", "+2.00", "1.00", "[-0.48, 4.48]",
-        "paired t, 3 seeds, two-sided 95 %", "no difference shown"]
-    assert md_row(section, "RPA, imagination removed (tau' = 0)", "val_unseen")[-4:] == [
-        "1.00", "[3.52, 8.48]", "paired t, 3 seeds, two-sided 95 %", "RPA ahead"]
+        "SR", "last checkpoint (headline)", "seed 0 +1.00, seed 1 +2.00, seed 2 +3.00", "+2.00", "1.00",
+        "[-0.48, 4.48]", "+3.69", "3.69", "paired t, 3 seeds, two-sided 95 %", "no difference shown"]
+    assert "| U, one-sided 95 % upper bound (TOST) | TOST equivalence margin |" in section
+    assert md_row(section, "RPA, imagination removed (tau' = 0)", "val_unseen")[-6:] == [
+        "1.00", "[3.52, 8.48]", "+7.69", "7.69", "paired t, 3 seeds, two-sided 95 %", "RPA ahead"]
     assert md_row(md, "RPA, imagination removed (tau' = 0)", "ours, last")[column("SR")] == "26.0 ± 1.0"
     assert md_row(md, "RPA, untrained environment model", "ours, last")[column("SR")] == "30.0 ± 0.0 (2 of 3 seeds)"
     assert "Table 1 | RPA, untrained environment model | last | val_unseen | SR | seed 2" in res["missing"]
+
+
+def rows_of(section, *first):
+    """The cells of every markdown row of section whose first cells are first."""
+    rows = [[c.strip() for c in line.strip().strip("|").split("|")] for line in section.splitlines()
+            if line.startswith("|")]
+    return [r for r in rows if r[:len(first)] == list(first)]
+
+
+def test_the_last_k_mean_is_the_headline_where_every_seed_has_it(tmp_path):
+    """Three seeds whose RPA and controls validate densely at their ends (val_log): each model by both measures, the
+    paired differences by each, and the last 4 validations the headline; then seed 2's RPA log an old one (every
+    250 iterations): the last checkpoint is the headline, the report says why, and the last-K pairs are seeds 0, 1.
+    Planted bug caught: the headline the last 4 validations whatever the seeds have (the second half fails)."""
+    runs = lookahead_seeds(tmp_path)
+    for k, run in enumerate(runs):
+        # RPA's last four val_unseen SR, (0.38 + 0.42 + 0.40 + 0.40) / 4 = 0.40 on every seed; RL continued's
+        # 0.38, 0.36, 0.34: 2, 4, 6 points; tau' = 0's and the untrained model's 0.40 (seeds 0 and 1): 0 points
+        write(os.path.join(run, "rpa", "log.jsonl"), val_log([0.38, 0.42, 0.40, 0.40]))
+        write(os.path.join(run, "rl_cont", "log.jsonl"), val_log([0.38 - 0.02 * k] * 4))
+        for name in ("rpa_zeros", "rpa_untrained")[:1 + (k < 2)]:
+            write(os.path.join(run, name, "log.jsonl"), val_log([0.40] * 4))
+    assert report.main(runs + ["--commit", "abc1234"]) == 0
+    out = os.path.join(str(tmp_path), "cpu-geometry")
+    res, md = read(os.path.join(out, "results.json")), open(os.path.join(out, "results.md")).read()
+    la = res["comparisons"]["lookahead"]
+    assert la["headline"] == {"measure": "last 4 validations", "lacking": []}
+    cont = la["controls"]["rl_cont"]["val_unseen SR, last 4 validations"]
+    # [2, 4, 6]: mean 4, sd 2, sd / sqrt(3) = 1.154701; t_{0.975, 2} = 4.302653: 4 ± 4.968276;
+    # t_{0.95, 2} = 2.919986: U = 4 + 3.371709 = 7.371709, L = 0.628291, margin 7.371709
+    assert cont["differences"] == pytest.approx([2.0, 4.0, 6.0]) and cont["sd"] == pytest.approx(2.0)
+    assert cont["ci"] == pytest.approx([-0.968276, 8.968276], abs=1e-6)
+    assert (cont["U"], cont["L"], cont["tost_margin"]) == pytest.approx((7.371709, 0.628291, 7.371709), abs=1e-6)
+    assert la["controls"]["rl_cont"]["val_unseen SR"]["differences"] == pytest.approx([1.0, 2.0, 3.0])  # as before
+    assert la["controls"]["rpa_untrained"]["val_unseen SR, last 4 validations"]["n"] == 2
+    section = md.split("## Is it the look-ahead?", 1)[1].split("\n## ", 1)[0]
+    assert "**Headline: the last 4 validations** (every seed's RPA and controls have them)." in section
+    assert rows_of(section, "Model-free RL, continued", "val_unseen", "SR", "last 4 validations (headline)") == [[
+        "Model-free RL, continued", "val_unseen", "SR", "last 4 validations (headline)",
+        "seed 0 +2.00, seed 1 +4.00, seed 2 +6.00", "+4.00", "2.00", "[-0.97, 8.97]", "+7.37", "7.37",
+        "paired t, 3 seeds, two-sided 95 %", "no difference shown"]]
+    assert rows_of(section, "Model-free RL, continued", "val_unseen", "SR", "last checkpoint")[0][4:6] == [
+        "seed 0 +1.00, seed 1 +2.00, seed 2 +3.00", "+2.00"]
+    measures = md.split("## Two measures", 1)[1].split("\n## ", 1)[0]
+    assert "| model | seen SR, last checkpoint | seen SR, last 4 validations | unseen SR, last checkpoint | unseen " \
+        "SR, last 4 validations | the last 4 validations' iterations |" in measures
+    assert rows_of(measures, "RPA") == [["RPA", "32.0 ± 2.0", "50.0 ± 0.0", "32.0 ± 2.0", "40.0 ± 0.0",
+                                         "850, 900, 950, 1000"]]  # val_seen SR 0.5 at every validation
+    assert rows_of(measures, "Model-free RL, continued")[0][3:5] == ["30.0 ± 1.0", "36.0 ± 2.0"]
+
+    write(os.path.join(runs[2], "rpa", "log.jsonl"), val_log([]))  # seed 2's RPA: validated every 250 iterations
+    assert report.main(runs + ["--commit", "abc1234"]) == 0
+    res, md = read(os.path.join(out, "results.json")), open(os.path.join(out, "results.md")).read()
+    la = res["comparisons"]["lookahead"]
+    assert la["headline"]["measure"] == "last checkpoint" and la["headline"]["lacking"] == [
+        "seed 2's rpa, val_unseen: n/a (validated every 250 iterations)",
+        "seed 2's rpa, val_seen: n/a (validated every 250 iterations)"]
+    cont = la["controls"]["rl_cont"]["val_unseen SR, last 4 validations"]
+    assert [p["seed"] for p in cont["pairs"]] == [0, 1] and cont["differences"] == pytest.approx([2.0, 4.0])
+    assert cont["why_missing"] == ["n/a (validated every 250 iterations)"] and not cont["headline"]
+    section = md.split("## Is it the look-ahead?", 1)[1].split("\n## ", 1)[0]
+    assert "**Headline: the last checkpoint**: the mean of the last 4 validations is not there for every seed (seed " \
+        "2's rpa, val_unseen: n/a (validated every 250 iterations), and 1 more)." in section
+    assert rows_of(section, "Model-free RL, continued", "val_unseen", "SR", "last checkpoint (headline)")
+    measures = md.split("## Two measures", 1)[1].split("\n## ", 1)[0]
+    assert rows_of(measures, "RPA")[0][4] == "40.0 ± 0.0 (2 of 3 seeds)"
 
 
 def test_lookahead_with_one_seed_needs_two(tmp_path):
@@ -310,8 +442,8 @@ def test_lookahead_with_one_seed_needs_two(tmp_path):
     md = open(os.path.join(run, "results.md")).read()
     section = md.split("## Is it the look-ahead?", 1)[1].split("\n## ", 1)[0]
     assert md_row(section, "Model-free RL, continued", "val_unseen") == [
-        "SR", "seed 0 +1.00", "+1.00", "–", "–", "paired t, 1 seed, two-sided 95 %",
-        "no difference shown (the interval needs at least two seeds)"]
+        "SR", "last checkpoint (headline)", "seed 0 +1.00", "+1.00", "–", "–", "–", "–",
+        "paired t, 1 seed, two-sided 95 %", "no difference shown (the interval needs at least two seeds)"]
 
 
 def test_lookahead_without_controls_is_not_run(tmp_path):
@@ -373,6 +505,231 @@ def test_the_study_plot_draws_each_seeds_cell(tmp_path):
 
 
 # ----------------------------------------------------------------------------------------------------------
+# Beyond the paper: the progress look-ahead and its controls, the oracles of support/imagine.py and the gate
+
+
+def progress_seeds(root):
+    """lookahead_seeds with the progress look-ahead (last SR 0.33, 0.36, 0.36, SPL 0.25: 3, 4, 2 points above RPA,
+    5 in SPL) and its two controls: tau' = 0 at 0.33, 0.35, 0.37 (0, +1, -1 points below it), RL continued with the
+    progress loss at 0.29, 0.31, 0.30 (4, 5, 6 below it)."""
+    runs = lookahead_seeds(root)
+    for k, run in enumerate(runs):
+        make_seed(root, k, sr=0.30 + 0.02 * k, tl=9.0, episodes=[STOP], controls={
+            "rpa_progress": ((0.33, 0.36, 0.36)[k], 0.25), "rpa_progress_zeros": ((0.33, 0.35, 0.37)[k], 0.25),
+            "rl_cont_progress": ((0.29, 0.31, 0.30)[k], 0.25)})
+    return runs
+
+
+def test_the_progress_look_ahead_is_three_rows_and_a_comparison_block_by_hand(tmp_path):
+    """The three runs beyond the paper are rows of Table 1, of the two measures and of study.png; "Does the progress
+    look-ahead help?" is the variant minus each of its two controls and minus RPA, paired by seed, as "Is it the
+    look-ahead?" computes it; a run without them has none of their rows and says the block is not run. Planted bugs
+    caught: comparison() reading RPA's cells as every block's model (the variant minus RPA: 0, 0, 0); the differences
+    control minus model (-3, -4, -2); PROGRESS_RUNS left out of OPTIONAL_RUNS (the block made, and its rows "not
+    run", in the run without them)."""
+    runs = progress_seeds(tmp_path)
+    assert report.main(runs + ["--commit", "abc1234"]) == 0
+    out = os.path.join(str(tmp_path), "cpu-geometry")
+    res, md = read(os.path.join(out, "results.json")), open(os.path.join(out, "results.md")).read()
+    # 0.33, 0.36, 0.36: mean 0.35, sd sqrt((0.02^2 + 0.01^2 + 0.01^2) / 2) = 0.0173
+    assert md_row(md, "RPA, progress look-ahead (beyond the paper)", "ours, last")[column("SR")] == "35.0 ± 1.7"
+    assert md_row(md, "RPA, progress look-ahead, tau' = 0 (the progress head an auxiliary loss alone)",
+                  "ours, last")[column("SR")] == "35.0 ± 2.0"
+    assert md_row(md, "Model-free RL, continued, with the progress loss", "ours, last")[column("SPL")] == "25.0 ± 0.0"
+    measures = md.split("## Two measures", 1)[1].split("\n## ", 1)[0]
+    assert rows_of(measures, "RPA, progress look-ahead (beyond the paper)")[0][3] == "35.0 ± 1.7"
+
+    block = res["comparisons"]["progress"]
+    assert (block["model"], list(block["controls"])) == ("rpa_progress", ["rpa_progress_zeros", "rl_cont_progress",
+                                                                          "rpa"])
+    assert list(res["comparisons"]["lookahead"]["controls"]) == list(report.CONTROLS)  # RPA's block as before
+    # minus RPA: [3, 4, 2], mean 3, sd 1, sd / sqrt(3) = 0.577350; t_{0.975, 2} = 4.302653: 3 ± 2.484138;
+    # t_{0.95, 2} = 2.919986: U = 3 + 1.685854 = 4.685854, L = 1.314146, margin U
+    rpa = block["controls"]["rpa"]["val_unseen SR"]
+    assert rpa["differences"] == pytest.approx([3.0, 4.0, 2.0]) and [p["seed"] for p in rpa["pairs"]] == [0, 1, 2]
+    assert (rpa["mean"], rpa["sd"]) == pytest.approx((3.0, 1.0))
+    assert rpa["ci"] == pytest.approx([0.515862, 5.484138], abs=1e-6) and rpa["verdict"] == "the variant ahead"
+    assert (rpa["U"], rpa["L"], rpa["tost_margin"]) == pytest.approx((4.685854, 1.314146, 4.685854), abs=1e-6)
+    # minus tau' = 0: 0.33 - 0.33, 0.36 - 0.35, 0.36 - 0.37: [0, 1, -1], mean 0, sd 1: U 1.685854,
+    # L -1.685854, margin 1.685854; minus RL continued with the loss: [4, 5, 6], mean 5: 5 ± 2.484138
+    zeros = block["controls"]["rpa_progress_zeros"]["val_unseen SR"]
+    assert zeros["differences"] == pytest.approx([0.0, 1.0, -1.0], abs=1e-9) and zeros["verdict"] == \
+        "no difference shown"
+    assert (zeros["U"], zeros["L"], zeros["tost_margin"]) == pytest.approx((1.685854, -1.685854, 1.685854), abs=1e-6)
+    cont = block["controls"]["rl_cont_progress"]["val_unseen SR"]
+    assert cont["differences"] == pytest.approx([4.0, 5.0, 6.0]) and cont["ci"] == pytest.approx(
+        [2.515862, 7.484138], abs=1e-6)
+    assert block["controls"]["rpa"]["val_seen SPL"]["differences"] == pytest.approx([5.0, 5.0, 5.0])
+    section = md.split("## Does the progress look-ahead help?", 1)[1].split("\n## ", 1)[0]
+    assert "| the variant minus | split |" in section
+    assert rows_of(section, "RPA", "val_unseen", "SR", "last checkpoint (headline)") == [[
+        "RPA", "val_unseen", "SR", "last checkpoint (headline)", "seed 0 +3.00, seed 1 +4.00, seed 2 +2.00", "+3.00",
+        "1.00", "[0.52, 5.48]", "+4.69", "4.69", "paired t, 3 seeds, two-sided 95 %", "the variant ahead"]]
+    assert rows_of(section, "Model-free RL, continued, with the progress loss", "val_unseen", "SR")[0][5:8] == [
+        "+5.00", "1.00", "[2.52, 7.48]"]
+
+    fig = report.plot_study(res)
+    ticks = [t.get_text() for t in fig.axes[0].get_yticklabels()]
+    assert ticks[-3:] == ["RPA, progress look-ahead (beyond the paper)",
+                          "RPA, progress look-ahead, tau' = 0 (the progress head an auxiliary loss alone)",
+                          "Model-free RL, continued, with the progress loss"]
+    drawn = {line.get_gid(): list(line.get_xdata()) for line in fig.axes[0].get_lines() if line.get_gid()}
+    assert drawn["seeds rpa_progress"] == pytest.approx([33.0, 36.0, 36.0])
+
+    plain = lookahead_seeds(tmp_path / "plain")[0]  # no progress stage: none of its rows, its block not run
+    assert report.main([plain]) == 0
+    res, md = read(os.path.join(plain, "results.json")), open(os.path.join(plain, "results.md")).read()
+    assert "progress" not in res["comparisons"] and not [line for line in md.split("## Does the progress", 1)[0]
+                                                         .splitlines() if "progress" in line and "|" in line]
+    assert "## Does the progress look-ahead help?\n\nnot run (no rpa_progress stage).\n" in md
+
+
+LABELS = {"goal_distance": "reads the goal (a test's label)", "true_states": "goal-free (a test's label)",
+          "other_goal": "negative control (a test's label)"}
+
+
+def imagination_json(learned, oracles, r, n=40):
+    """imagination.json as support/imagine.py writes it, with the fields the report reads: learned (SR, SPL, NE),
+    {oracle: (SR, SPL, NE)} labelled as LABELS, and r the reward correlation where forward is available."""
+    metrics = lambda m: dict(zip(("SR", "SPL", "NE"), m), TL=9.0, OSR=0.5)  # noqa: E731
+    return {"checkpoint": "x/last.pt", "split": "val_unseen", "episodes": 100, "per_depth": [],
+            "learned": metrics(learned), "oracles": {o: dict(metrics(m), label=LABELS[o]) for o, m in oracles.items()},
+            "forward_first_step": {"forward available": {"n": n, "reward_pearson": r, "r_true_mean": 0.1},
+                                   "forward not available": {"n": 3, "reward_pearson": None}}}
+
+
+def test_the_oracles_minus_the_learned_look_ahead_and_the_gate_by_hand(tmp_path):
+    """Each oracle's SR, SPL and NE beside the learned look-ahead's, labelled as imagination.json labels them; each
+    oracle minus the learned one, paired by seed; the gate, the forward reward correlation of the variant against
+    GATE = 0.5, per seed and on the mean, RPA's beside it; a record copies imagination.json and table.md, not the
+    picture. Planted bugs caught: the gate passing above GATE only (seed 1's r of exactly 0.5 fails); the
+    differences learned minus oracle (-5, -4, -6); NE scaled to points like SR (-50 for -0.5); KEPT without
+    imagine_*/ (the record reports the oracles not run)."""
+    runs = lookahead_seeds(tmp_path)
+    for k, run in enumerate(runs):
+        sr = 0.30 + 0.02 * k  # the learned look-ahead's SR; goal_distance's 0.35, 0.36, 0.40: 5, 4, 6 points above
+        write(os.path.join(run, "imagine_rpa", "imagination.json"), imagination_json((sr, 0.25, 6.0), {
+            "goal_distance": ((0.35, 0.36, 0.40)[k], 0.30, (5.5, 5.0, 5.0)[k]), "true_states": (sr, 0.25, 6.0),
+            "other_goal": (0.20, 0.15, 8.0)}, (0.05, 0.02, None)[k]))
+        write(os.path.join(run, "imagine_rpa_progress", "imagination.json"), imagination_json((0.40, 0.3, 5.0), {
+            "goal_distance": (0.45, 0.35, 4.5)}, (0.6, 0.5, 0.55)[k]))
+    assert report.main(runs + ["--commit", "abc1234"]) == 0
+    out = os.path.join(str(tmp_path), "cpu-geometry")
+    res, md = read(os.path.join(out, "results.json")), open(os.path.join(out, "results.md")).read()
+    o = res["oracles"]["rpa"]
+    assert o["labels"] == LABELS and o["source"] == "imagine_rpa/imagination.json"
+    goal = o["minus_learned"]["goal_distance"]
+    # SR: [5, 4, 6], mean 5, sd 1: 5 ± 2.484138, above 0
+    assert goal["SR"]["differences"] == pytest.approx([5.0, 4.0, 6.0]) and goal["SR"]["ci"] == pytest.approx(
+        [2.515862, 7.484138], abs=1e-6) and goal["SR"]["verdict"] == "the oracle higher"
+    # NE, metres: [-0.5, -1, -1], mean -0.833333, sd 0.288675, sd / sqrt(3) = 0.166667; 4.302653 * it = 0.717109
+    assert goal["NE"]["differences"] == pytest.approx([-0.5, -1.0, -1.0])
+    assert goal["NE"]["ci"] == pytest.approx([-1.550442, -0.116225], abs=1e-6) and goal["NE"]["verdict"] == \
+        "the oracle lower"
+    assert o["minus_learned"]["true_states"]["SR"]["differences"] == pytest.approx([0.0, 0.0, 0.0], abs=1e-9)
+    assert o["minus_learned"]["other_goal"]["SR"]["mean"] == pytest.approx(-12.0)  # -10, -12, -14
+    section = md.split("## The oracles of the look-ahead", 1)[1].split("\n## ", 1)[0]
+    assert rows_of(section, "RPA", "learned look-ahead") == [["RPA", "learned look-ahead", "val_unseen 100",
+                                                               "32.0 ± 2.0", "25.0 ± 0.0", "6.00 ± 0.00"]]
+    assert rows_of(section, "RPA", "oracle goal_distance: reads the goal (a test's label)")[0][3:] == [
+        "37.0 ± 2.6", "30.0 ± 0.0", "5.17 ± 0.29"]
+    assert rows_of(section, "RPA", "goal_distance", "NE")[0][3:7] == [
+        "seed 0 -0.50, seed 1 -1.00, seed 2 -1.00", "-0.83", "0.29", "[-1.55, -0.12]"]
+    assert rows_of(section, "RPA, progress look-ahead (beyond the paper)", "goal_distance", "SR")[0][3] == \
+        "seed 0 +5.00, seed 1 +5.00, seed 2 +5.00"
+
+    assert res["gate"]["threshold"] == report.GATE == 0.5
+    variant, paper = res["gate"]["models"]["rpa_progress"], res["gate"]["models"]["rpa"]
+    assert [p["verdict"] for p in variant["per_seed"]] == ["pass", "pass", "pass"]  # 0.6, 0.5 (at the gate), 0.55
+    assert variant["mean"] == pytest.approx(0.55) and variant["verdict"] == "pass"
+    assert [p["verdict"] for p in paper["per_seed"]] == ["fail", "fail", "n/a (r undefined)"]
+    assert paper["mean"] == pytest.approx(0.035) and paper["n"] == 2 and paper["verdict"] == "fail"
+    assert rows_of(section, "RPA, progress look-ahead (beyond the paper)", "seed 0 0.600 (40 decisions), seed 1 "
+                   "0.500 (40 decisions), seed 2 0.550 (40 decisions)") == [[
+                       "RPA, progress look-ahead (beyond the paper)", "seed 0 0.600 (40 decisions), seed 1 0.500 "
+                       "(40 decisions), seed 2 0.550 (40 decisions)", "0.550", "seed 0 pass, seed 1 pass, seed 2 "
+                       "pass", "pass"]]
+    assert rows_of(section, "RPA")[-1][2:] == ["0.035 (2 of 3 seeds)", "seed 0 fail, seed 1 fail, seed 2 n/a (r "
+                                               "undefined)", "fail"]
+    assert "GATE = 0.5" in section
+
+    write(os.path.join(runs[2], "imagine_rpa_progress", "imagination.json"), imagination_json(
+        (0.40, 0.3, 5.0), {"goal_distance": (0.45, 0.35, 4.5)}, 0.2))  # (0.6 + 0.5 + 0.2) / 3 = 0.433: below
+    assert report.main(runs + ["--commit", "abc1234"]) == 0
+    variant = read(os.path.join(out, "results.json"))["gate"]["models"]["rpa_progress"]
+    assert variant["mean"] == pytest.approx(1.3 / 3) and variant["verdict"] == "fail"
+    assert variant["per_seed"][2]["verdict"] == "fail"
+
+    for name in ("table.md", "imagination.png"):
+        write(os.path.join(runs[0], "imagine_rpa", name), "| depth |")
+    rec = str(tmp_path / "records" / "cpu-geometry-s0")
+    report.write_record(runs[0], rec)
+    assert sorted(os.listdir(os.path.join(rec, "imagine_rpa"))) == ["imagination.json", "table.md"]
+    assert report.main([rec]) == 0
+    assert read(os.path.join(rec, "results.json"))["oracles"]["rpa"]["per_seed"] == o["per_seed"][:1]
+
+
+def numpy_files(run, which, sr=0.3):
+    """The PyTorch metrics and trajectories of RPA's best or last checkpoint, and infer_numpy.py's (SR sr)."""
+    for split in report.SPLITS:
+        m = dict(TL=9.0, NE=5.0, SR=0.3, OSR=0.4, SPL=0.2, nDTW=0.3)
+        episodes = [{"instr_id": "0_0", "trajectory": STOP}]
+        write(os.path.join(run, "eval", "rpa_%s_%s.metrics.json" % (which, split)), m)
+        write(os.path.join(run, "eval", "rpa_%s_%s.results.json" % (which, split)), episodes)
+        write(os.path.join(run, "eval", "numpy_rpa_%s_%s.metrics.json" % (which, split)), dict(m, SR=sr))
+        write(os.path.join(run, "eval", "numpy_rpa_%s_%s.results.json" % (which, split)), episodes)
+
+
+def test_the_numpy_check_reads_the_best_and_the_last_checkpoints(tmp_path, capsys):
+    """The NumPy check is "equal" only where each checkpoint checked is: the last's differing fails the report (exit
+    1) though the best's is equal; a checkpoint not checked says so; a record carries both, and one made before the
+    last's check (record.json without numpy_check.last) reads as the best's status, its last not run. Planted bugs
+    caught: numpy_check reading the best checkpoint's files for both (exit 0 where the last differs); the status the
+    best's alone, or both_status the first's (exit 0 likewise); check_record without the old records' default (the
+    old record refused, exit 2)."""
+    run = make_seed(tmp_path, 0, sr=0.3, tl=9.0, episodes=[STOP])
+    numpy_files(run, "best")
+    numpy_files(run, "last")
+    assert report.main([run]) == 0
+    res, md = read(os.path.join(run, "results.json")), open(os.path.join(run, "results.md")).read()
+    nc = res["numpy_check"]
+    assert (nc["status"], nc["checkpoints"]) == ("equal", {"best": "equal", "last": "equal"})
+    assert nc["per_seed"][0]["last"]["splits"]["val_unseen"]["trajectories"] == "identical (1 episodes)"
+    assert "\n- best checkpoint: equal\n- last checkpoint: equal\n" in md and "NumPy metrics equal PyTorch" in md
+
+    numpy_files(run, "last", sr=0.3 + 1e-6)  # the last's NumPy metrics differ, the best's do not
+    capsys.readouterr()
+    assert report.main([run]) == 1
+    assert "FAIL" in capsys.readouterr().err
+    nc = read(os.path.join(run, "results.json"))["numpy_check"]
+    assert (nc["status"], nc["checkpoints"]) == ("differ", {"best": "equal", "last": "differ"})
+    assert nc["per_seed"][0]["last"]["splits"]["val_seen"]["differ"] == {"SR": [0.3, 0.3 + 1e-6]}
+
+    for split in report.SPLITS:  # the last not checked
+        os.unlink(os.path.join(run, "eval", "numpy_rpa_last_%s.metrics.json" % split))
+    assert report.main([run]) == 0
+    res, md = read(os.path.join(run, "results.json")), open(os.path.join(run, "results.md")).read()
+    assert (res["numpy_check"]["status"], res["numpy_check"]["checkpoints"]["last"]) == ("equal", "not run")
+    assert "- last checkpoint: not run (no eval/numpy_rpa_last_*.metrics.json)" in md
+
+    numpy_files(run, "last")
+    rec = str(tmp_path / "record")
+    report.write_record(run, rec)
+    record = read(os.path.join(rec, "record.json"))
+    assert record["numpy_check"]["status"] == "equal" and record["numpy_check"]["last"]["status"] == "equal"
+    del record["numpy_check"]["last"]  # a record made before train.sh checked the last checkpoint
+    write(os.path.join(rec, "record.json"), record)
+    assert report.main([rec]) == 0
+    res, md = read(os.path.join(rec, "results.json")), open(os.path.join(rec, "results.md")).read()
+    assert (res["numpy_check"]["status"], res["numpy_check"]["checkpoints"]) == ("equal", {"best": "equal",
+                                                                                          "last": "not run"})
+    assert "- last checkpoint: not run (not in this record, made before train.sh checked the last checkpoint)" in md
+    record["numpy_check"]["status"] = "differ"  # its best's status is the record's
+    write(os.path.join(rec, "record.json"), record)
+    assert report.main([rec]) == 1
+
+
+# ----------------------------------------------------------------------------------------------------------
 # Bad input: one line "error: ...", exit 2, and no file created or changed; through report.main in this process
 # (what `python -m support.report` answers, without a process's imports), the torn log through the real CLI
 
@@ -418,6 +775,15 @@ def unwritable(tmp_path):
     pytest.skip("no folder that root cannot write")
 
 
+def put_in(d, keys, value):
+    """d with d[k1][k2]... = value."""
+    inner = d
+    for k in keys[:-1]:
+        inner = inner[k]
+    inner[keys[-1]] = value
+    return d
+
+
 def plant(run, rel, text):
     path = os.path.join(run, rel)
     os.makedirs(os.path.dirname(path), exist_ok=True)
@@ -452,6 +818,14 @@ BAD = {  # case: (arguments after the run directory, what to plant in it or None
     "results with an empty trajectory": ([], ("eval/rpa_last_val_unseen.results.json",
                                               '[{"instr_id": "21_0", "trajectory": []}]'),
                                          ["rpa_last_val_unseen.results.json", "not a results file"]),
+    "imagination an oracle's SR a string": ([], ("imagine_rpa/imagination.json", json.dumps(put_in(imagination_json(
+        (0.3, 0.2, 6.0), {"goal_distance": (0.4, 0.3, 5.0)}, 0.1), ("oracles", "goal_distance", "SR"), "high"))),
+        ["imagine_rpa/imagination.json: oracles.goal_distance.SR is \"high\", not a finite number"]),
+    "imagination r a string": ([], ("imagine_rpa_progress/imagination.json", json.dumps(imagination_json(
+        (0.3, 0.2, 6.0), {}, "0.6"))), ['forward_first_step["forward available"].reward_pearson is "0.6"']),
+    "imagination without a label": ([], ("imagine_rpa/imagination.json", json.dumps(put_in(imagination_json(
+        (0.3, 0.2, 6.0), {"other_goal": (0.2, 0.1, 8.0)}, 0.1), ("oracles", "other_goal", "label"), None))),
+        ["oracles.other_goal.label is null, not a string"]),
 }
 
 

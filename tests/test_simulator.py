@@ -6,7 +6,7 @@ baselines (stop, random, shortest), the loading checks, and support/r2r_tools.py
 Hand cases run on the synthetic graph of conftest.py; the real-data tests check the simulator against numbers
 that do not come from it: an independent re-implementation of the official R2R evaluator (an oracle for
 `score`), the figures of ../shared/r2r/README.md and docs/simulator.md, and the paper. The vectorised step and
-the teacher's table are checked against their definitions (env_r2r.teacher_action, the teacher's plain form,
+the teacher's table are checked against their definitions (r2r_tools.teacher_action, the teacher's plain form,
 and the rules of the actions) on every scan."""
 import base64
 import functools
@@ -44,7 +44,8 @@ def gi(world, vp, scan=conftest.SCAN_A):
 
 
 def teacher(world, vp, view, goal):
-    return int(E.teacher_action(world, np.array([gi(world, vp)]), np.array([view]), np.array([gi(world, goal)]))[0])
+    vp, goal = np.array([gi(world, vp)]), np.array([gi(world, goal)])
+    return int(r2r_tools.teacher_action(world, vp, np.array([view]), goal)[0])
 
 
 def view_of(heading_deg, level=1):
@@ -373,8 +374,8 @@ def test_teacher_thresholds_by_hand():
              (5, up, E.FORWARD), (6, down, E.FORWARD), (7, level, E.UP), (7, up, E.FORWARD), (6, level, E.DOWN),
              (8, 15, E.FORWARD),  # 10 degrees right of heading 90, 24 degrees up (0.9 m over 2 m)
              (9, level, E.FORWARD)]  # 10 degrees right of heading 0, 26.6 degrees up (1 m over 2 m)
-    got = E.teacher_action(w, np.zeros(len(cases), np.int64), np.array([v for _, v, _ in cases]),
-                           np.array([g for g, _, _ in cases]))
+    got = r2r_tools.teacher_action(w, np.zeros(len(cases), np.int64), np.array([v for _, v, _ in cases]),
+                                   np.array([g for g, _, _ in cases]))
     assert got.dtype == np.int64 and got.tolist() == [a for _, _, a in cases]
 
 
@@ -867,7 +868,7 @@ def test_scipy_and_numpy_shortest_paths_agree_on_all_90_scans(real_dir):
     """README: SciPy's Dijkstra and the NumPy Floyd-Warshall fallback agree on next hops and distances for
     all 90 scans (about 2 s)."""
     pytest.importorskip("scipy")
-    scans = E.all_scans(real_dir)
+    scans = r2r_tools.all_scans(real_dir)
     assert len(scans) == 90
     for scan in scans:
         _, pos, adj, _ = E.read_connectivity(real_dir, scan)
@@ -879,23 +880,23 @@ def test_scipy_and_numpy_shortest_paths_agree_on_all_90_scans(real_dir):
 
 
 def test_real_data_counts(real_dir, real_world, real_episodes):
-    assert len(E.all_scans(real_dir)) == 90
+    assert len(r2r_tools.all_scans(real_dir)) == 90
     assert [len(real_episodes(s)) for s in ("train", "val_seen", "val_unseen")] == [14039, 1021, 2349]
     assert len(real_world.scans) == 72
 
 
 # ----------------------------------------------------------------------------------------------------------
 # The vectorised simulator against its definitions: the step is one gather in World.transition and the teacher
-# one in World.teacher_by_hop; env_r2r.teacher_action is the teacher's plain form, and the transitions are
+# one in World.teacher_by_hop; r2r_tools.teacher_action is the teacher's plain form, and the transitions are
 # checked against the rules of the actions (docs/simulator.md) at every state of the 72 scans.
 
 
 def obs_by_definition(world, episodes, idx, vp, view, ended):
     """An observation from its definition, at given viewpoints, views and ends: the teacher by
-    env_r2r.teacher_action (its plain form, not World's table), the distance by World.distance."""
+    r2r_tools.teacher_action (its plain form, not World's table), the distance by World.distance."""
     goal, n = episodes.goal[idx], episodes.instr_len[idx]
     return {"feature": world.feats[vp, view],
-            "teacher": np.where(ended, E.STOP, E.teacher_action(world, vp, view, goal)),
+            "teacher": np.where(ended, E.STOP, r2r_tools.teacher_action(world, vp, view, goal)),
             "can_forward": world.fwd[vp, view] >= 0, "ended": ended,
             "distance": world.distance(vp, goal),
             "instr": episodes.instr[idx][:, : n.max()], "instr_len": n, "view": view, "vp": vp}
@@ -971,7 +972,7 @@ def test_teacher_and_transition_tables_match_the_reference_everywhere(real_world
     hop = w.next_hop(vp, goal)
     reach = (hop >= 0) | (vp == goal)
     assert 0.99 < reach.mean() < 1  # real scans have a few viewpoints apart from the rest
-    want = E.teacher_action(w, vp, view, goal)  # the definition
+    want = r2r_tools.teacher_action(w, vp, view, goal)  # the definition
     got = w.teacher(vp, view, goal)  # the table
     assert got.dtype == want.dtype == np.int64
     np.testing.assert_array_equal(got, want)
@@ -1090,7 +1091,7 @@ def test_download_from_a_local_server(real_dir, serve, tmp_path):
     assert json.loads(r.stdout.splitlines()[-1]) == {"dest": str(sandbox / "dest")}
     assert os.listdir(sandbox) == ["dest"]  # nothing written beside dest
     want = ["R2R_%s.json" % s for s in E.SPLITS] + ["connectivity/scans.txt"] + \
-        ["connectivity/%s_connectivity.json" % s for s in E.all_scans(real_dir)]
+        ["connectivity/%s_connectivity.json" % s for s in r2r_tools.all_scans(real_dir)]
     assert _files(sandbox / "dest") == sorted(want)
     for rel in want:
         assert _sha(sandbox / "dest" / rel) == _sha(os.path.join(real_dir, rel)), rel
@@ -1120,7 +1121,7 @@ def test_download_refuses_damaged_files(real_dir, serve, tmp_path):
     assert _files(tmp_path / "d1") == ["R2R_train.json"]  # the damaged file and everything after: not written
     # a truncated connectivity graph (no known sha256: its JSON is checked)
     (mirror / "R2R_val_seen.json").write_bytes(good)
-    scans = E.all_scans(real_dir)
+    scans = r2r_tools.all_scans(real_dir)
     conn = mirror / "connectivity" / ("%s_connectivity.json" % scans[10])
     conn.write_bytes(conn.read_bytes()[:-100])
     r = _download(url, tmp_path / "d2")

@@ -23,8 +23,10 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SETTINGS = ("PRESET", "FEATURES", "SEED", "SEEDS", "DEVICE", "ABLATION", "CONT_ITERS", "EVAL_LIMIT", "RUNS",
             "R2R_DATA", "PYTHON", "FAKE_LOG", "FAKE_FAIL", "JOBS", "OMP_NUM_THREADS", "FAKE_OMP_LOG", "FAKE_WAIT")
-TRAINED = ["xe_sample", "rl", "envmodel", "xe_teacher", "rpa", "rpa_zeros", "rpa_untrained", "rl_cont"]  # JOBS=1
-EVALUATED = {"xe_teacher", "xe_sample", "rl", "rl_cont", "rpa", "rpa_zeros", "rpa_untrained"}
+TRAINED = ["xe_sample", "rl", "envmodel", "xe_teacher", "rpa", "rpa_zeros", "rpa_untrained", "rl_cont",
+           "rpa_progress", "rpa_progress_zeros", "rl_cont_progress"]  # JOBS=1
+EVALUATED = {"xe_teacher", "xe_sample", "rl", "rl_cont", "rpa", "rpa_zeros", "rpa_untrained", "rpa_progress",
+             "rpa_progress_zeros", "rl_cont_progress"}
 
 FAKE = '''#!{python}
 """PYTHON for train.sh: appends each call's arguments to $FAKE_LOG and fakes the step in a moment; the set-up's
@@ -426,7 +428,7 @@ def test_a_rerun_that_makes_nothing_new_keeps_the_reports(fake, synth_dir, tmp_p
     n = len(calls(fake[1]))
     again = train_sh(env)
     assert again.returncode == 0, again.stderr[-3000:]
-    assert [c[:2] for c in calls(fake[1])[n:]] == [["rpa.py", "export"]] * 2 and reports(n) == []
+    assert calls(fake[1])[n:] == [] and reports(n) == []
     assert {f: snapshot(f) for f in kept} == kept and again.stderr.count("kept as it was") == 3
     n = len(calls(fake[1]))
     assert train_sh(env, ABLATION="predictor").returncode == 0
@@ -477,7 +479,7 @@ def test_the_stages_their_arguments_and_a_rerun_that_skips_them(fake, synth_dir,
     again = train_sh(env)
     assert again.returncode == 0, again.stderr[-3000:]
     later = [c[:2] for c in calls(fake[1])[n:]]
-    assert later == [["rpa.py", "export"]], later  # nothing else runs again, not even the report
+    assert later == [], later  # nothing runs again, not the export, not the report
     assert snapshot(run / "results.md") == report and "kept as it was" in again.stderr
     assert all("%s: done, skipped" % name in again.stderr for name in TRAINED)
     machines = (run / "machines.txt").read_text().splitlines()  # one line per invocation: its time and CPU
@@ -540,7 +542,8 @@ def test_several_seeds_train_side_by_side_at_one_thread_each(jobs, omp, fake, sy
 @pytest.mark.parametrize("jobs", ["2", "1"])
 def test_one_seed_trains_in_two_lanes_at_one_thread_each(jobs, fake, synth_dir, tmp_path):
     """One seed with JOBS=2 (the default): the chain to model-free RL trains beside the environment model and
-    teacher forcing, two of Table 2's rewards beside the third and the stand-alone predictor, each call with
+    teacher forcing, the progress look-ahead and its tau' = 0 control beside RL continued with the progress loss,
+    two of Table 2's rewards beside the third and the stand-alone predictor, each call with
     OMP_NUM_THREADS=1, and every stage once, each lane in its order; JOBS=1 one stage at a time in TRAINED's
     order, the user's threads.
     A stage failing in one lane stops train.sh with its status after the other lane's stages end: nothing of the
@@ -549,7 +552,8 @@ def test_one_seed_trains_in_two_lanes_at_one_thread_each(jobs, fake, synth_dir, 
     (RPA trained after the failure); the two evaluations one after the other (eval waited in vain for shuffled)."""
     env = {"RUNS": str(tmp_path / "runs"), "R2R_DATA": synth_dir, "PYTHON": fake[0], "FAKE_LOG": str(fake[1]),
            "PRESET": "cpu", "SEED": "5", "JOBS": jobs, "FAKE_OMP_LOG": str(tmp_path / "omp.txt"), "ABLATION": "1"}
-    p = train_sh(env, FAKE_WAIT="rl:xe_teacher,rl_success:rl_discounted,eval:shuffled" if jobs == "2" else "")
+    p = train_sh(env, FAKE_WAIT="rl:xe_teacher,rl_cont_progress:rpa_progress,rl_success:rl_discounted,eval:shuffled"
+                 if jobs == "2" else "")
     assert p.returncode == 0, p.stderr[-3000:]
     order, everything = list(trainings(fake[1])), TRAINED + ["rl_global", "rl_success", "rl_discounted", "rpa_plain"]
     assert sorted(order) == sorted(everything) and calls(fake[1])[-1][0] == "support.report"
@@ -558,9 +562,10 @@ def test_one_seed_trains_in_two_lanes_at_one_thread_each(jobs, fake, synth_dir, 
         return
     assert set((tmp_path / "omp.txt").read_text().split()) == {"1"}
     for lane in (["xe_sample", "rl"], ["envmodel", "xe_teacher"], ["rpa", "rpa_zeros"], ["rpa_untrained", "rl_cont"],
-                 everything[8:10], everything[10:]):
+                 ["rpa_progress", "rpa_progress_zeros"], everything[11:13], everything[13:]):
         assert [n for n in order if n in lane] == lane
-    for step, after in ((everything[:4], everything[4:]), (everything[:8], everything[8:])):  # three steps
+    for step, after in ((everything[:4], everything[4:]), (everything[:8], everything[8:]),
+                        (everything[:11], everything[11:])):  # four steps
         assert max(map(order.index, step)) < min(map(order.index, after)), order
     again = {**env, "RUNS": str(tmp_path / "runs2"), "FAKE_LOG": str(tmp_path / "calls2.jsonl")}
     p = train_sh(again, FAKE_FAIL=r"^rpa.py train .*/rl( |$)")
