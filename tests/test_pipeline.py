@@ -30,7 +30,8 @@ ROOT = conftest.ROOT
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
-STAGES = ("xe_teacher", "xe_sample", "rl", "rl_cont", "envmodel", "rpa", "rpa_zeros", "rpa_untrained")
+STAGES = ("xe_teacher", "xe_sample", "rl", "rl_cont", "envmodel", "rpa", "rpa_zeros", "rpa_untrained", "rpa_progress",
+          "rpa_progress_zeros", "rl_cont_progress")
 
 
 def read(path):
