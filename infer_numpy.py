@@ -5,9 +5,10 @@ torch's layout (x @ W.T + b, LSTM gates i, f, g, o): docs/numpy.md. Shape legend
 hidden, F state features, J look-ahead rollouts, M depth, A actions, T steps, K rows per episode (1 or J)."""
 import json, os, sys, time
 
-import numpy as np
-
-import env_r2r as E
+try:  # a Ctrl-C while NumPy imports is main()'s one line and exit 130 (the other commands: support/__init__.py)
+    import numpy as np, env_r2r as E
+except KeyboardInterrupt as interrupted:
+    sys.exit(__import__("env_r2r").cli_exit(interrupted))
 
 A = E.N_ACTIONS
 START = A  # the <start> token of the previous-action embedding
@@ -91,8 +92,7 @@ def look_ahead(p, cfg, policy, words, mask, s, h, cell, feat, progress=None):
 def act(params, cfg, words, mask, s, a_prev, h, cell):
     """Agent.act, Fig. 2(a): the model-free agent, or RPA. s (B, F), a_prev (B,), h, cell (B, H) -> logits, h, cell."""
     policy = params["policy"]
-    feat, h, cell = (x[:, 0] for x in policy_step(policy, words, mask, s[:, None], a_prev[:, None], h[:, None],
-                                               cell[:, None]))  # (B, 2H), (B, H), (B, H)
+    feat, h, cell = (y[:, 0] for y in policy_step(policy, words, mask, *(x[:, None] for x in (s, a_prev, h, cell))))
     head = mlp(policy["head"], feat, np.tanh)  # (B, A) the model-free logits
     if "predictor" not in params:
         return head, h, cell

@@ -15,18 +15,13 @@ import json
 import math
 import sys
 
-try:  # torch takes seconds to import: a Ctrl-C meanwhile is one line and exit 130, as in main()
-    import numpy as np
-    import torch
-    import torch.nn as nn
+import support  # first: a Ctrl-C while torch imports is then main()'s one line and exit 130 (support/__init__.py)
+import numpy as np
+import torch
+import torch.nn as nn
 
-    import env_r2r
-    from support import runs
-except KeyboardInterrupt as interrupted:
-    if __name__ != "__main__":
-        raise
-    import env_r2r
-    sys.exit(env_r2r.cli_exit(interrupted))
+import env_r2r
+from support import runs
 
 A = env_r2r.N_ACTIONS
 START = A  # the <start> token of the previous-action embedding
@@ -572,26 +567,6 @@ def envmodel_losses(model, obs, batch, device):
     return torch.nn.functional.mse_loss(s_pred, s1), torch.nn.functional.mse_loss(r_pred, r)
 
 
-@torch.no_grad()
-def val_transition_losses(cfg, model, world, val_sets, device):
-    """Both losses on the randomized teacher's transitions of each val split (a fixed seed, so every validation
-    sees the same transitions), beside two predictors that imagine nothing, overall and per action (runs.py)."""
-    model.eval()
-    res = {}
-    for name, ep in val_sets.items():
-        env = env_r2r.R2RBatch(world, ep, cfg.batch_size, max_steps=cfg.max_steps)
-        rng = np.random.default_rng(12345)
-        n = len(ep) if cfg.val_max <= 0 else min(cfg.val_max, len(ep))
-        batches = []  # per batch of episodes: s_t, a_t, s_{t+1}, r_t and the predicted s'_{t+1}, r'_t
-        for start in range(0, n, cfg.batch_size):
-            obs = env.reset(np.arange(start, min(start + cfg.batch_size, n)))
-            batch = teacher_transitions(cfg, env, obs, rng)
-            batches.append([*batch[:4], *(v.cpu().numpy() for v in predict_transitions(model, obs, batch, device))])
-        res[name] = runs.transition_errors(*map(np.concatenate, zip(*batches)))
-    model.train()
-    return res
-
-
 def train_envmodel(cfg, world, train_ep, val_sets, vocab, out, resume=False, quiet=False):
     """Environment model learning, the first phase (Algorithm 1, lines 3-6): l = 1 * l_transition + 0.001 *
     l_reward on the randomized teacher's transitions. Returns the last log row."""
@@ -615,7 +590,8 @@ def train_envmodel(cfg, world, train_ep, val_sets, vocab, out, resume=False, qui
         runs.check_finite(it + 1, {"l_transition": l_t.item(), "l_reward": l_r.item(), "loss": loss.item()}, model)
         row = {"iteration": it + 1, "l_transition": l_t.item(), "l_reward": l_r.item()}
         if (it + 1) % cfg.val_every == 0 or it + 1 == cfg.env_iters:
-            row["val"] = val_transition_losses(cfg, model, world, val_sets, device)
+            row["val"] = runs.val_transitions(cfg, model, world, val_sets, device, teacher_transitions,
+                                                   predict_transitions)
         run.log(row, "l_transition %.4f  l_reward %.3f" % (l_t.item(), l_r.item()))
         if (it + 1) % cfg.ckpt_every == 0 or it + 1 == cfg.env_iters:
             run.notes["row"] = row

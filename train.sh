@@ -278,13 +278,15 @@ together() {
 }
 
 # machine: one line for $RUN/machines.txt, where each invocation appends it: a seed reproduces, bit for bit, only
-# on the same kind of CPU with the same threads (docs/reliability.md).
+# on the same kind of CPU with the same threads (docs/reliability.md); and the code's commit that trained it.
 machine() {
-  local cpu simd="no AVX2"
+  local cpu code simd="no AVX2"
   cpu=$(sed -n 's/^model name[[:space:]]*: //p' /proc/cpuinfo 2>/dev/null | head -n 1) || true
   if grep -qw avx512f /proc/cpuinfo 2>/dev/null; then simd=AVX-512
   elif grep -qw avx2 /proc/cpuinfo 2>/dev/null; then simd=AVX2; fi
-  echo "$(date -u +%FT%TZ) ${cpu:-unknown CPU}, $simd, $(nproc --all) cores, OMP_NUM_THREADS=${OMP_NUM_THREADS:-unset}"
+  code=$(git describe --always --dirty 2>/dev/null) || code=unknown  # (train.sh runs in its own folder)
+  echo "$(date -u +%FT%TZ) ${cpu:-unknown CPU}, $simd, $(nproc --all) cores," \
+    "OMP_NUM_THREADS=${OMP_NUM_THREADS:-unset}, code ${code:-unknown}"
 }
 
 # use_seed SEED: the run folder $RUN of seed SEED, the flags COMMON to its stages, and RPA's (RPA and its controls).

@@ -450,19 +450,35 @@ def check_finite(it, terms, model):
                           % (it, len(bad), bad[0]))
 
 
-def transition_errors(s, a, s1, r, s_pred, r_pred):
-    """The validation of environment model learning (rpa.val_transition_losses), from the transitions s (N, F),
-    a (N,), s1 (N, F), r (N,) and the predictions s_pred (N, F), r_pred (N,): l_transition and l_reward, beside
-    two predictors that imagine nothing, the average next state of those transitions (mean_state) and a copy of
-    the current state (copy_state), and the reward's variance (mean_reward, the l_reward of its mean); overall
-    and per action."""
-    err = {"model": ((s_pred - s1) ** 2).mean(1),  # (N,) squared error per transition
-           "mean_state": ((s1.mean(0) - s1) ** 2).mean(1), "copy_state": ((s - s1) ** 2).mean(1)}
-    return {"l_transition": float(err["model"].mean()),
-            "l_reward": float(((r_pred - r) ** 2).mean()), "mean_reward": float(r.var()),
-            "mean_state": float(err["mean_state"].mean()), "copy_state": float(err["copy_state"].mean()),
-            "per_action": {E.ACTIONS[k]: {**{p: float(e[a == k].mean()) for p, e in err.items()},
-                                          "n": int((a == k).sum())} for k in range(E.N_ACTIONS) if (a == k).any()}}
+@torch.no_grad()
+def val_transitions(cfg, model, world, val_sets, device, transitions, predict):
+    """The validation of environment model learning (rpa.train_envmodel): on the randomized teacher's transitions of
+    each val split (rpa.teacher_transitions, a fixed seed, so that every validation sees the same ones) and the model's
+    predictions of them (rpa.predict_transitions), l_transition and l_reward (Eqs. 7-8), beside two predictors that
+    imagine nothing, the average next state of those transitions (mean_state) and a copy of the current state
+    (copy_state), and the reward's variance (mean_reward, the l_reward of its mean); overall and per action."""
+    model.eval()
+    res = {}
+    for name, ep in val_sets.items():
+        env = E.R2RBatch(world, ep, cfg.batch_size, max_steps=cfg.max_steps)
+        rng = np.random.default_rng(12345)
+        n = len(ep) if cfg.val_max <= 0 else min(cfg.val_max, len(ep))
+        batches = []  # per batch of episodes: s_t, a_t, s_{t+1}, r_t and the predicted s'_{t+1}, r'_t
+        for start in range(0, n, cfg.batch_size):
+            obs = env.reset(np.arange(start, min(start + cfg.batch_size, n)))
+            batch = transitions(cfg, env, obs, rng)
+            batches.append([*batch[:4], *(v.cpu().numpy() for v in predict(model, obs, batch, device))])
+        s, a, s1, r, s_pred, r_pred = map(np.concatenate, zip(*batches))  # (N, F), (N,), (N, F), (N,), (N, F), (N,)
+        err = {"model": ((s_pred - s1) ** 2).mean(1),  # (N,) squared error per transition
+               "mean_state": ((s1.mean(0) - s1) ** 2).mean(1), "copy_state": ((s - s1) ** 2).mean(1)}
+        res[name] = {"l_transition": float(err["model"].mean()),
+                     "l_reward": float(((r_pred - r) ** 2).mean()), "mean_reward": float(r.var()),
+                     "mean_state": float(err["mean_state"].mean()), "copy_state": float(err["copy_state"].mean()),
+                     "per_action": {E.ACTIONS[k]: {**{p: float(e[a == k].mean()) for p, e in err.items()},
+                                                   "n": int((a == k).sum())}
+                                    for k in range(E.N_ACTIONS) if (a == k).any()}}
+    model.train()
+    return res
 
 
 def validates(cfg, iteration):

@@ -3,8 +3,8 @@ features' content, its flags, its checkpoints) and one made from other inputs st
 checkpoint is accepted by config, not by shape (--envmodel, --init), a flag meaningless for the phase is refused,
 an ablation that would copy a row is skipped; log rows are bounded, and a log that does not match its last.pt
 is refused on resume; a ResNet file is known by its content; an export infer_numpy.py cannot run is refused; Ctrl-C
-while rpa.py imports is one line. train.sh runs on test_train_sh's fake python; rpa.py in this process on the
-synthetic data (in a child process for Ctrl-C)."""
+while a command imports is one line. train.sh runs on test_train_sh's fake python; rpa.py in this process on the
+synthetic data (each command in a child process for Ctrl-C)."""
 import base64
 import dataclasses
 import hashlib
@@ -338,7 +338,7 @@ def test_an_export_of_what_infer_numpy_does_not_implement_is_refused(phase, fiel
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Ctrl-C while rpa.py imports torch (seconds): one line and exit 130, as in main()
+# Ctrl-C while a command imports torch or numpy (seconds): one line and exit 130, as in main()
 
 
 BLOCKED_IMPORT = """
@@ -358,21 +358,28 @@ sys.meta_path.insert(0, Blocked())
 """
 
 
-@pytest.mark.parametrize("module", ["numpy", "torch"])
-def test_ctrl_c_while_rpa_py_imports_is_one_line_and_exit_130(module, tmp_path):
-    """SIGINT to `python rpa.py ...` while it imports torch (the issue's: a traceback), or numpy, its first import: a
+COMMANDS = {"rpa.py": ["rpa.py", "eval", "none.pt"], "infer_numpy.py": ["infer_numpy.py", "none.npz"],
+            **{m: ["-m", "support." + m, "--help"] for m in ("report", "imagine", "bench", "gpu_check", "r2r_tools")}}
+
+
+@pytest.mark.parametrize("command, module", [("rpa.py", "numpy"), ("rpa.py", "torch"), ("infer_numpy.py", "numpy"),
+                                             ("report", "numpy"), ("imagine", "torch"), ("bench", "torch"),
+                                             ("gpu_check", "numpy"), ("r2r_tools", "numpy")])
+def test_ctrl_c_while_a_command_imports_is_one_line_and_exit_130(command, module, tmp_path):
+    """SIGINT to each command while it imports torch (the issue's: a traceback), or numpy, its first import: a
     sitecustomize holds the import until the signal has come, so the test waits on a file, never on a clock. One
-    line, "error: interrupted ...", exit 130, nothing on stdout. Planted bug caught: the guard around rpa.py's
-    imports removed (a traceback, and SIGINT's own exit status)."""
+    line, "error: interrupted ...", exit 130, nothing on stdout. Planted bugs caught: the hook of support/__init__.py
+    not installed (the support commands and rpa.py: a traceback and SIGINT's own exit status); infer_numpy.py's guard
+    around its imports removed (the same)."""
     (tmp_path / "sitecustomize.py").write_text(BLOCKED_IMPORT)
     ready = tmp_path / "ready"
     env = dict(os.environ, BLOCK_IMPORT=module, BLOCK_READY=str(ready),
                PYTHONPATH=os.pathsep.join(filter(None, [str(tmp_path), os.environ.get("PYTHONPATH")])))
-    proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "rpa.py"), "eval", str(tmp_path / "none.pt")],
-                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    proc = subprocess.Popen([sys.executable, *COMMANDS[command]], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # as Ctrl-C finds it
     try:
-        until(lambda: ready.exists() or proc.poll() is not None, "rpa.py reaching import %s" % module)
+        until(lambda: ready.exists() or proc.poll() is not None, "%s reaching import %s" % (command, module))
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=120)
     finally:

@@ -112,6 +112,10 @@ def test_readme_is_short_and_shows_before_it_tells():
         if not f.endswith("__init__.py"):
             assert "| `support/%s` |" % os.path.basename(f) in md, f
     assert "ResNet-152" in md.split("## Results", 1)[1].split("\n## ", 1)[0]  # where results are shown
+    for name in ("rpa.py", "env_r2r.py", "infer_numpy.py"):  # "what each of the three files is, in lines", true
+        with open(os.path.join(ROOT, name)) as f:
+            n = len(f.read().splitlines())
+        assert "| `%s` | %d lines: " % (name, n) in screen, (name, n)
 
 
 def test_python_commands_name_a_file_or_module_whose_parser_accepts_them(monkeypatch, capsys):

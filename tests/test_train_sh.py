@@ -483,7 +483,7 @@ def test_the_stages_their_arguments_and_a_rerun_that_skips_them(fake, synth_dir,
     assert snapshot(run / "results.md") == report and "kept as it was" in again.stderr
     assert all("%s: done, skipped" % name in again.stderr for name in TRAINED)
     machines = (run / "machines.txt").read_text().splitlines()  # one line per invocation: its time and CPU
-    assert len(machines) == 2 and all(re.match(r"^\d{4}-\d\d-\d\dT\S+Z .+, %d cores, OMP_NUM_THREADS=1$" % (
+    assert len(machines) == 2 and all(re.match(r"^\d{4}-\d\d-\d\dT\S+Z .+, %d cores, OMP_NUM_THREADS=1, code \S+$" % (
         os.cpu_count()), m) for m in machines), machines  # every core, not nproc's OMP_NUM_THREADS
     log = run / "eval" / "log.txt"
     first = log.read_text()
