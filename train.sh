@@ -284,7 +284,9 @@ machine() {
   cpu=$(sed -n 's/^model name[[:space:]]*: //p' /proc/cpuinfo 2>/dev/null | head -n 1) || true
   if grep -qw avx512f /proc/cpuinfo 2>/dev/null; then simd=AVX-512
   elif grep -qw avx2 /proc/cpuinfo 2>/dev/null; then simd=AVX2; fi
-  code=$(git describe --always --dirty 2>/dev/null) || code=unknown  # (train.sh runs in its own folder)
+  if code=$(git describe --always 2>/dev/null); then  # train.sh runs in its own folder; dirty: its code alone
+    git diff --quiet HEAD -- '*.py' train.sh requirements.txt 2>/dev/null || code=$code-dirty
+  else code=unknown; fi
   echo "$(date -u +%FT%TZ) ${cpu:-unknown CPU}, $simd, $(nproc --all) cores," \
     "OMP_NUM_THREADS=${OMP_NUM_THREADS:-unset}, code ${code:-unknown}"
 }

@@ -677,14 +677,23 @@ def gate(runs, name):
             "mean": mean, "n": len(rs), "verdict": word(mean)}
 
 
+def code_commit(root=os.path.dirname(os.path.dirname(os.path.abspath(__file__)))):
+    """The code's commit (git describe), "-dirty" when a tracked code file differs from it: results, records and docs
+    written since do not count (train.sh's machine() says the same of the code that trained)."""
+    git = ["git", "-C", root]
+    try:
+        commit = subprocess.run(git + ["describe", "--always"], capture_output=True, text=True).stdout.strip()
+        dirty = subprocess.run(git + ["diff", "--quiet", "HEAD", "--", "*.py", "train.sh", "requirements.txt"],
+                               capture_output=True).returncode
+    except OSError:
+        return ""
+    return commit + ("-dirty" if commit and dirty else "")
+
+
 def collect(runs, wall=None, commit=None, report_command=None):
     """Everything the report says, as one JSON-able dict (results.json)."""
     first, seeds, env = runs[0], [r["seed"] for r in runs], [r["envmodel"] for r in runs]
-    try:
-        commit = commit or subprocess.run(["git", "-C", os.path.dirname(os.path.abspath(__file__)), "describe",
-                                           "--always", "--dirty"], capture_output=True, text=True).stdout.strip()
-    except OSError:
-        pass
+    commit = commit or code_commit()
     def over_seeds(statuses):  # the NumPy check's status over the seeds
         got = set(statuses)
         return "differ" if "differ" in got else got.pop() if len(got) == 1 else "not run for seed %s" % (

@@ -139,6 +139,30 @@ def test_a_record_reported_alone_keeps_its_own_episode_png_and_its_numbers(tmp_p
     assert "](episode.png)" not in md and "](val_sr.png)" in md
 
 
+def test_the_commit_a_report_names_is_dirty_for_code_alone(tmp_path):
+    """A report written into results/ must not call the code that wrote it dirty (the first study's reports said
+    d88517c-dirty: each report made the tree dirty for the next). report.code_commit in a small repository: clean,
+    then a result changed (still clean), then a .py file changed (dirty); no repository: "". Planted bug caught: the
+    pathspec dropped (the result's change made it dirty)."""
+    def git(*args):
+        subprocess.run(["git", "-C", str(tmp_path), "-c", "user.name=t", "-c", "user.email=t@t", *args], check=True,
+                       capture_output=True)
+    assert report.code_commit(str(tmp_path)) == ""
+    git("init", "-q")
+    (tmp_path / "results").mkdir()
+    for name, text in (("a.py", "x = 1\n"), ("train.sh", "true\n"), ("results/r.md", "1\n")):
+        (tmp_path / name).write_text(text)
+    git("add", ".")
+    git("commit", "-q", "-m", "one")
+    head = subprocess.run(["git", "-C", str(tmp_path), "describe", "--always"], capture_output=True,
+                          text=True).stdout.strip()
+    assert report.code_commit(str(tmp_path)) == head
+    (tmp_path / "results" / "r.md").write_text("2\n")
+    assert report.code_commit(str(tmp_path)) == head
+    (tmp_path / "a.py").write_text("x = 2\n")
+    assert report.code_commit(str(tmp_path)) == head + "-dirty"
+
+
 def test_records_from_before_and_after_the_dense_validations_are_reported_apart(tmp_path, capsys):
     """Seeds whose checkpoints differ in a field that only the newer code has: one that it lacks reads as rpa.Config's
     default, what the code before it ran. A record of today's cpu preset (val_last_k 4: its stages validate densely
