@@ -1,5 +1,5 @@
 """Fixtures: a small synthetic R2R data directory, and the real data of $R2R_DATA (tests skip without it,
-or fail with one line when CI is set or R2R_DATA is not a data folder).
+or fail with one line when CI is set or R2R_DATA is not a data folder), whole or cut to a few scans (real_few).
 
 The synthetic scan "synthA" is laid out so that headings, navigable sets and teacher actions can be
 checked by hand (heading clockwise from +y, as the simulator; positions in metres, z up):
@@ -160,6 +160,36 @@ def real_dir():
     return os.environ["R2R_DATA"]
 
 
+# Six small scans of the real data (20 to 50 viewpoints each): two of val_unseen, four of train and val_seen.
+FEW_SCANS = ("8194nk5LbLH", "x8F5xyUWy9e", "Pm6F8kyY3z2", "17DRP5sb8fy", "jh4fc5c5qoQ", "JF19kD82Mey")
+
+
+def cut_to_scans(real_dir, root, scans):
+    """Write into root the data folder real_dir cut to the tasks of scans (train, val_seen, val_unseen; the
+    connectivity folder and R2R_test.json linked, not copied); returns root. The links point at the absolute path
+    of real_dir: a relative one (.ci/run's R2R_DATA=../shared/r2r) would be read from root and dangle."""
+    real_dir = os.path.abspath(real_dir)
+    os.symlink(os.path.join(real_dir, "connectivity"), os.path.join(root, "connectivity"))
+    os.symlink(os.path.join(real_dir, "R2R_test.json"), os.path.join(root, "R2R_test.json"))
+    for split in ("train", "val_seen", "val_unseen"):
+        with open(os.path.join(real_dir, "R2R_%s.json" % split)) as f:
+            items = [t for t in json.load(f) if t["scan"] in scans]
+        assert items, "no %s task of %s in %s" % (split, ", ".join(scans), real_dir)
+        with open(os.path.join(root, "R2R_%s.json" % split), "w") as f:
+            json.dump(items, f)
+    assert os.path.isfile(os.path.join(root, "connectivity", "scans.txt")), root
+    return str(root)
+
+
+@pytest.fixture(scope="session")
+def real_few(real_dir, tmp_path_factory):
+    """The real data of $R2R_DATA cut to the tasks of FEW_SCANS (train 158 paths, val_seen 16, val_unseen 62; every
+    graph kept, test as it is): enough for the smoke phases and train.sh's smoke pipeline. On the whole data they
+    load 72 scans: their geometric features (35 s once per session on the 2-core machine) and, in each process,
+    their graphs and the train split's 14,000 instructions (5 s); on these six, under a second."""
+    return cut_to_scans(real_dir, str(tmp_path_factory.mktemp("r2r_few")), FEW_SCANS)
+
+
 def pytest_configure(config):
     config.addinivalue_line("markers", "slow: takes a minute or more (train.sh end to end); "
                                        "leave out with -m 'not slow'")
@@ -212,12 +242,12 @@ needs_data = pytest.mark.skipif(
 
 
 @pytest.fixture(scope="session")
-def smoke_real():
-    """The real data's val_seen and val_unseen on the smoke preset, (cfg, world, episodes, vocab): the smoke
-    phases train on val_seen to stay fast."""
+def smoke_real(real_few):
+    """val_seen and val_unseen of a few scans of the real data (real_few) on the smoke preset, (cfg, world,
+    episodes, vocab): the smoke phases train on val_seen to stay fast."""
     import rpa
     from support import runs
-    cfg = rpa.make_config("smoke")
+    cfg = rpa.make_config("smoke", data_dir=real_few)
     world, eps, vocab = runs.load_splits(cfg, ["val_seen", "val_unseen"])
     return cfg, world, eps, vocab
 

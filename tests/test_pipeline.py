@@ -1,11 +1,11 @@
 """train.sh end to end and the report over it (Sec. 4: the experiments' chain XE -> RL -> RPA, its controls,
 Tables 1-2): support/report.py on synthetic run directories laid out as train.sh lays them out, then the whole
-pipeline, `PRESET=smoke bash train.sh` on the real data.
+pipeline, `PRESET=smoke bash train.sh` on a few scans of the real data (conftest.real_few).
 
-SLOW: the test_train_sh_* tests share one train.sh run into a temporary RUNS folder (two minutes or so on two
-cores, most of it the geometric features of the scans, computed into the session's temporary cache), whose rl
-stage is killed once and resumed; they check that every cell of the report comes from a measurement file, that
-the resumed stage ends as an uninterrupted one, that a rerun skips every stage, and that ABLATION=1 adds Table 2.
+SLOW: the test_train_sh_* tests share one train.sh run into a temporary RUNS folder (a minute or so on two
+cores, most of it the start of its 20-odd processes), whose rl stage is killed once and resumed; they check that
+every cell of the report comes from a measurement file, that the resumed stage ends as an uninterrupted one, that
+a rerun skips every stage, and that ABLATION=1 adds Table 2.
 They need the R2R data ($R2R_DATA). Leave them out with `-k "not train_sh"`; run only them with `-k train_sh`.
 """
 import json
@@ -316,18 +316,22 @@ def test_a_record_reports_as_its_run_and_is_refused_where_it_would_overwrite(tmp
     assert run_report(rec, data_dir=synth_dir) == 2 and "record.json" in capsys.readouterr().err
 
 
-def test_help():
-    out = subprocess.run(conftest.command("support.report", "--help"), capture_output=True, text=True, cwd=ROOT)
-    assert out.returncode == 0 and "--strict" in out.stdout and "results.md" in out.stdout
-    out = subprocess.run(conftest.command("support.report", "--wall", "x"), capture_output=True, text=True, cwd=ROOT)
-    assert out.returncode == 2 and out.stderr.startswith("error:")
+def test_help(capsys):
+    with pytest.raises(SystemExit) as exit:
+        report.main(["--help"])
+    out = capsys.readouterr().out
+    assert exit.value.code == 0 and "--strict" in out and "results.md" in out
+    with pytest.raises(SystemExit) as exit:
+        report.main(["--wall", "x"])
+    assert exit.value.code == 2 and capsys.readouterr().err.startswith("error:")
 
 
 # ----------------------------------------------------------------------------------------------------------
-# The whole pipeline (slow): one `PRESET=smoke bash train.sh` on the real data, shared by every test below. Its rl
-# stage is SIGKILLed once, after its checkpoint of iteration 2 of 4, which stops train.sh; the same command again
-# resumes that stage and finishes. The tests read the finished run folder; the last one adds ABLATION=1's stages
-# to it (an ablation on a finished seed, as train.sh allows), so it runs after the others.
+# The whole pipeline (slow): one `PRESET=smoke bash train.sh` on a few scans of the real data (conftest.real_few:
+# every graph, the tasks of six small scans), shared by every test below. Its rl stage is SIGKILLed once, after its
+# checkpoint of iteration 2 of 4, which stops train.sh; the same command again resumes that stage and finishes. The
+# tests read the finished run folder; the last one adds ABLATION=1's stages to it (an ablation on a finished seed, as
+# train.sh allows), so it runs after the others.
 
 WRAPPER = '''#!{python}
 """PYTHON for train.sh: runs everything with {python}; logs each `rpa.py train`; SIGKILLs the stage
@@ -369,22 +373,25 @@ def train_sh(runs, data, python=sys.executable, check=True, **settings):
 
 
 @pytest.fixture(scope="module")
-def pipeline(real_dir, tmp_path_factory):
-    """PRESET=smoke bash train.sh on the real data, its rl stage killed by SIGKILL after iteration 2 of 4 (the
-    first run), then the same command again, which must resume that stage and finish (out, the second)."""
-    if subprocess.run([sys.executable, "-c", "import numpy, scipy, torch, pytest, hypothesis, matplotlib"]).returncode:
+def pipeline(real_few, tmp_path_factory):
+    """PRESET=smoke bash train.sh on a few scans of the real data, its rl stage killed by SIGKILL after iteration 2
+    of 4 (the first run), then the same command again, which must resume that stage and finish (out, the second)."""
+    try:  # train.sh's check of its Python, this one: import numpy, scipy, torch, pytest, hypothesis, matplotlib
+        for name in ("numpy", "scipy", "torch", "pytest", "hypothesis", "matplotlib"):
+            __import__(name)
+    except ImportError:
         pytest.skip("this Python lacks a package train.sh needs; it would set up a .venv")
     tmp = tmp_path_factory.mktemp("train_sh")
     runs, log, mark = str(tmp / "runs"), str(tmp / "train_calls.txt"), str(tmp / "killed")
     wrapper = tmp / "python"
     wrapper.write_text(WRAPPER.format(python=sys.executable, kill="rl", log=log, mark=mark))
     wrapper.chmod(wrapper.stat().st_mode | stat.S_IEXEC)
-    first, first_seconds = train_sh(runs, real_dir, python=str(wrapper), check=False)
+    first, first_seconds = train_sh(runs, real_few, python=str(wrapper), check=False)
     rl = os.path.join(runs, "smoke-geometry-s0", "rl")
     state = {"rc": first.returncode, "iteration": R.load_checkpoint(os.path.join(rl, "last.pt"), rpa.Config)["iteration"]
              if os.path.exists(os.path.join(rl, "last.pt")) else None, "done": os.path.exists(os.path.join(rl, "done.json"))}
-    out, seconds = train_sh(runs, real_dir, python=str(wrapper))
-    return {"runs": runs, "run": os.path.join(runs, "smoke-geometry-s0"), "data": real_dir, "out": out,
+    out, seconds = train_sh(runs, real_few, python=str(wrapper))
+    return {"runs": runs, "run": os.path.join(runs, "smoke-geometry-s0"), "data": real_few, "out": out,
             "seconds": first_seconds + seconds, "first": first, "first_state": state, "wrapper": str(wrapper),
             "log": log, "calls": open(log).read().splitlines()}
 
@@ -397,9 +404,7 @@ def test_train_sh_report_has_every_cell_measured(pipeline):
     assert len(list(our_cells(res))) == (3 + 10 * 2) * 2  # 3 baselines, 10 runs x best/last
     assert set(res["wall"]["stages"]) == set(STAGES) and all(st["done"] for st in res["wall"]["stages"].values())
     assert res["wall"]["train_sh_seconds"] > 0
-    out = subprocess.run(conftest.command("support.report", run, "--strict"), cwd=ROOT,
-                         capture_output=True, text=True)
-    assert out.returncode == 0, out.stderr
+    assert report.main([run, "--strict"]) == 0
 
 
 def test_train_sh_results_equal_the_metrics_files(pipeline):

@@ -41,13 +41,6 @@ def cli(*args, check=None, script="rpa.py", **kw):
     return p
 
 
-def assert_one_line_error(p):
-    assert p.returncode == 2, (p.returncode, p.stderr[-1500:])
-    lines = [x for x in p.stderr.strip().splitlines() if x.strip() and not x.startswith("\r")]
-    assert lines[-1].startswith("error: "), p.stderr
-    assert "Traceback" not in p.stderr, p.stderr
-
-
 def main_error(main, argv, capsys):
     """Run a CLI's main() in this process: it must answer one line "error: ..." on stderr and exit 2."""
     capsys.readouterr()
@@ -122,10 +115,9 @@ def test_another_seed_gives_another_run(synth_dir, tmp_path):
 # Resume after a real SIGKILL of a real process
 
 
-def test_resume_after_sigkill_ends_as_an_uninterrupted_run(synth_dir, tmp_path):
+def test_resume_after_sigkill_ends_as_an_uninterrupted_run(synth_dir, tmp_path, capsys):
     flags = ["train", "--phase", "rl", "--preset", "smoke", "--data-dir", synth_dir, "--batch-size", "4",
              "--iters", "80", "--ckpt-every", "2", "--val-every", "40", "--quiet"]
-    whole_run = cli(*flags, "--out", str(tmp_path / "whole"), check=0)
     killed = str(tmp_path / "killed")
     proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "rpa.py"), *flags, "--out", killed], cwd=ROOT,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -139,15 +131,18 @@ def test_resume_after_sigkill_ends_as_an_uninterrupted_run(synth_dir, tmp_path):
     proc.wait()
     it = R.load_checkpoint(last, rpa.Config)["iteration"]
     assert 10 <= it < 80
-    p = cli(*flags, "--out", killed)  # without --resume: refused, nothing lost
-    assert_one_line_error(p)
+    main_error(rpa.main, [*flags, "--out", killed], capsys)  # without --resume: refused, nothing lost
     assert R.load_checkpoint(last, rpa.Config)["iteration"] == it
+    whole_run = subprocess.Popen(conftest.command("rpa.py", *flags, "--out", tmp_path / "whole"), cwd=ROOT,
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # beside the resumed run
     done = cli(*flags, "--out", killed, "--resume", check=0)
+    whole_out, whole_err = whole_run.communicate(timeout=300)
+    assert whole_run.returncode == 0, whole_err[-2000:]
     whole = same_checkpoint(os.path.join(killed, "last.pt"), str(tmp_path / "whole" / "last.pt"))
     assert whole["iteration"] == 80
     same_checkpoint(os.path.join(killed, "best.pt"), str(tmp_path / "whole" / "best.pt"))
     assert (tmp_path / "whole" / "log.jsonl").read_text() == open(os.path.join(killed, "log.jsonl")).read()
-    assert done.stdout.splitlines()[-1] == whole_run.stdout.splitlines()[-1]  # the same final metrics
+    assert done.stdout.splitlines()[-1] == whole_out.splitlines()[-1]  # the same final metrics
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -337,17 +332,14 @@ def test_an_output_that_is_one_of_the_inputs_is_refused(runs, tmp_path, capsys):
     shutil.copy(runs["npz"], npz)
     os.symlink(ckpt, str(tmp_path / "link.pt"))
     before = files_of(tmp_path)
-    assert_one_line_error(cli("export", ckpt, ckpt))
-    assert_one_line_error(cli("eval", ckpt, "--out", ckpt, "--data-dir", runs["data"]))
+    main_error(rpa.main, ["export", ckpt, ckpt], capsys)
+    main_error(rpa.main, ["eval", ckpt, "--out", ckpt, "--data-dir", runs["data"]], capsys)
     assert "is an input" in main_error(rpa.main, ["export", ckpt, tmp_path / "link.pt"], capsys)  # the same file
-    p = cli(npz, "--out", npz, "--data-dir", runs["data"], script="infer_numpy.py")
-    assert_one_line_error(p)
-    assert "is an input" in p.stderr
+    assert "is an input" in main_error(N.main, [npz, "--out", npz, "--data-dir", runs["data"]], capsys)
     assert files_of(tmp_path) == before
     data = files_of(runs["data"])
     task = os.path.join(runs["data"], "R2R_val_seen.json")
-    assert_one_line_error(cli("--data-dir", runs["data"], "eval", "--split", "val_seen", "--out", task,
-                              script="support.r2r_tools"))
+    main_error(r2r_tools.main, ["--data-dir", runs["data"], "eval", "--split", "val_seen", "--out", task], capsys)
     assert files_of(runs["data"]) == data
 
 
@@ -394,7 +386,7 @@ def exit_after_sigint(proc, out, timeout=180):
                              % (timeout, rows, proc.stderr.read()[-8000:])) from None
 
 
-def test_a_second_training_into_a_busy_folder_is_refused_and_ctrl_c_leaves_it_resumable(runs, tmp_path):
+def test_a_second_training_into_a_busy_folder_is_refused_and_ctrl_c_leaves_it_resumable(runs, tmp_path, capsys):
     out = str(tmp_path / "run")
     flags = ["train", "--phase", "xe", "--out", out, *runs["flags"], "--iters", "100000", "--val-every", "100000",
              "--ckpt-every", "20"]
@@ -410,9 +402,8 @@ def test_a_second_training_into_a_busy_folder_is_refused_and_ctrl_c_leaves_it_re
     first = start()
     try:
         wait_for_rows(first, out, 5)  # the first run owns the folder; no checkpoint yet needed
-        second = cli(*flags)
-        assert_one_line_error(second)
-        assert "in use by another run (process %d)" % first.pid in second.stderr
+        second = main_error(rpa.main, flags, capsys)  # in this process: the lock is the first's, a real one
+        assert "in use by another run (process %d)" % first.pid in second
         wait_for_rows(first, out, 45)  # past a checkpoint
         assert exit_after_sigint(first, out) == 130
     finally:
@@ -446,9 +437,9 @@ def test_non_finite_numbers_are_refused_and_never_saved(runs, tmp_path, capsys):
     run = str(tmp_path / "xe")
     shutil.copytree(runs["xe"], run)
     before = files_of(run)
-    p = cli("train", "--phase", "xe", "--out", run, "--resume", *runs["flags"], "--lr", "inf")
-    assert_one_line_error(p)
-    assert "--lr inf: not a finite number" in p.stderr and files_of(run) == before
+    err = main_error(rpa.main, ["train", "--phase", "xe", "--out", run, "--resume", *runs["flags"], "--lr", "inf"],
+                     capsys)
+    assert "--lr inf: not a finite number" in err and files_of(run) == before
     out = tmp_path / "inf"
     for flags, says in ((["--lr", "1e39"], "--lr 1e+39 is out of range (1e-12 to 1)"),
                         (["--lr", "2"], "--lr 2.0 is out of range"),
@@ -755,7 +746,7 @@ def test_a_feature_cache_of_nan_is_recomputed_not_trusted(synth_dir, tmp_path):
     (["train", "--phase", "xe", "--out", "OUT", "--features", "resnet:BINARY"], "rpa.py",
      "BINARY:1: expected 6 tab-separated fields"),
 ])
-def test_more_bad_input_gets_one_line_and_exit_2(args, script, says, synth_dir, tmp_path):
+def test_more_bad_input_gets_one_line_and_exit_2(args, script, says, synth_dir, tmp_path, capsys):
     """Each of these ended in a traceback (StopIteration, UnicodeDecodeError) or ran on. Planted bugs caught:
     load_tasks without the repeated-split check; bench_infer's --batch and --seed as plain ints; the ResNet
     reader opening the file as UTF-8 text."""
@@ -764,9 +755,9 @@ def test_more_bad_input_gets_one_line_and_exit_2(args, script, says, synth_dir, 
     args = [str(tmp_path / a) if a in ("OUT", "R.json") else a.replace("BINARY", str(tmp_path / "BINARY"))
             for a in args]
     data = ["--data-dir", synth_dir] if script != "support.bench" else []
-    p = cli(*(data + args if script == "support.r2r_tools" else args + data), script=script)
-    assert_one_line_error(p)
-    assert says.replace("BINARY", str(tmp_path / "BINARY")) in p.stderr, p.stderr
+    main = {"support.r2r_tools": r2r_tools.main, "support.bench": bench.main, "rpa.py": rpa.main}[script]
+    line = main_error(main, data + args if script == "support.r2r_tools" else args + data, capsys)
+    assert says.replace("BINARY", str(tmp_path / "BINARY")) in line, line
     assert not (tmp_path / "OUT").exists()
 
 
@@ -775,22 +766,19 @@ def test_more_bad_input_gets_one_line_and_exit_2(args, script, says, synth_dir, 
 # No output of any CLI may be, or lie inside, anything the command reads (its checkpoint or export, the data
 # folder, the feature cache, a ResNet file), compared as resolved real paths; and `rpa.py train --out` starts
 # afresh only in a folder that holds no work of a run (no best.pt, no rows in log.jsonl) and nothing else but
-# train.sh's and temporary files. Every case runs the real CLI in a subprocess and compares the hashes of every
-# file before and after: a refusal is one line "error: ...", exit 2, and no file changed.
+# train.sh's and temporary files. Every case runs the CLI's main() in this process (a refusal is the code's, not the
+# process's) and compares the hashes of every file before and after: a refusal is one line "error: ...", exit 2,
+# and no file changed.
 
 SMOKE = ["--preset", "smoke", "--batch-size", "4", "--iters", "4", "--ckpt-every", "2", "--val-every", "2", "--quiet"]
 
 
-def run_cli(script, *args):
-    return subprocess.run(conftest.command(script, *args), capture_output=True, text=True, cwd=ROOT, timeout=300)
+MAINS = {"rpa.py": rpa.main, "infer_numpy.py": N.main, "support.r2r_tools": r2r_tools.main}
 
 
-def refused(p, says):
-    """One error line (after any progress lines), naming the cause; exit 2; no traceback."""
-    errors = [x for x in p.stderr.splitlines() if x.startswith("error: ")]
-    assert p.returncode == 2 and len(errors) == 1 and p.stderr.strip().splitlines()[-1] == errors[0], \
-        (p.returncode, p.stderr[-2000:])
-    assert "Traceback" not in p.stderr and says in errors[0], errors[0]
+def run_cli(capsys, script, *args):
+    """The command's main() in this process: its one line "error: ..." of exit 2 (main_error), else the test fails."""
+    return main_error(MAINS[script], args, capsys)
 
 
 def hashes(*folders):
@@ -827,8 +815,8 @@ def made(tmp_path_factory):
             "cache": cache, "cached": cached[0]}
 
 
-def assert_refused_untouched(p, says, *folders, before):
-    refused(p, says)
+def assert_refused_untouched(line, says, *folders, before):
+    assert says in line, line
     assert hashes(*folders) == before
 
 
@@ -855,18 +843,18 @@ DATA_CASES = {  # name: (script, args given the data folder D, the checkpoint C 
 
 
 @pytest.mark.parametrize("case", list(DATA_CASES))
-def test_an_output_in_the_data_folder_is_refused(case, made):
+def test_an_output_in_the_data_folder_is_refused(case, made, capsys):
     """Planted bugs caught: check_output without its "lies in" rule (every case; the overwrites went through
     with exit 0); rpa.py eval's outputs checked against the checkpoints only (the rpa cases); env_r2r.py eval
     checked against the task files only (scans.txt); infer_numpy.py against its export only (the graph)."""
     script, args = DATA_CASES[case]
     before = hashes(made["data"])
-    p = run_cli(script, *args(made["data"], made["ckpt"], made["npz"]))
-    assert_refused_untouched(p, "which this command reads", made["data"], before=before)
+    line = run_cli(capsys, script, *args(made["data"], made["ckpt"], made["npz"]))
+    assert_refused_untouched(line, "which this command reads", made["data"], before=before)
     assert not os.path.exists(os.path.join(made["data"], "runs"))
 
 
-def test_an_output_in_the_feature_cache_is_refused(made, tmp_path):
+def test_an_output_in_the_feature_cache_is_refused(made, tmp_path, capsys):
     """The default cache ($R2R_CACHE) and an explicit --cache-dir. Planted bug caught: env_r2r.inputs_of without
     the cache folder (each command overwrote the cached features, exit 0)."""
     before = hashes(made["cache"], made["data"])
@@ -877,22 +865,22 @@ def test_an_output_in_the_feature_cache_is_refused(made, tmp_path):
                                          "--out", cached]),
                          ("rpa.py", ["train", "--phase", "xe", "--data-dir", D, *SMOKE, "--out",
                                      os.path.join(made["cache"], "run")])):
-        assert_refused_untouched(run_cli(script, *args), "which this command reads", made["cache"], made["data"],
-                                 before=before)
+        assert_refused_untouched(run_cli(capsys, script, *args), "which this command reads", made["cache"],
+                                 made["data"], before=before)
     assert not os.path.exists(os.path.join(made["cache"], "run"))
 
 
-def test_an_output_onto_the_resnet_file_is_refused(made, tmp_path):
+def test_an_output_onto_the_resnet_file_is_refused(made, tmp_path, capsys):
     """`--features resnet:PATH --out PATH`. Planted bug caught: env_r2r.inputs_of without the ResNet file."""
     tsv = tmp_path / "resnet.tsv"
     tsv.write_text("synthA\ta0\t640\t480\t60\tAAAA\n")
     before = hashes(str(tmp_path))
-    p = run_cli("rpa.py", "eval", made["ckpt"], "--data-dir", made["data"], "--features", "resnet:%s" % tsv,
-            "--out", tsv)
-    assert_refused_untouched(p, "is an input", str(tmp_path), before=before)
+    line = run_cli(capsys, "rpa.py", "eval", made["ckpt"], "--data-dir", made["data"], "--features", "resnet:%s" % tsv,
+                   "--out", tsv)
+    assert_refused_untouched(line, "is an input", str(tmp_path), before=before)
 
 
-def test_a_symlink_or_dotdot_into_the_data_folder_is_refused(made, tmp_path):
+def test_a_symlink_or_dotdot_into_the_data_folder_is_refused(made, tmp_path, capsys):
     """An output through a linked folder, a linked file, or `..`; a data folder given through a link. Planted
     bug caught: check_output comparing os.path.abspath, not os.path.realpath (the linked cases went through
     and replaced the task file, exit 0)."""
@@ -911,16 +899,15 @@ def test_a_symlink_or_dotdot_into_the_data_folder_is_refused(made, tmp_path):
                                 os.path.join(D, "connectivity", "synthB_connectivity.json")]),
             ("support.r2r_tools", ["--data-dir", D, "eval", "--agent", "stop", "--out",
                             os.path.join(str(tmp_path / "a"), "..", "data_link", "connectivity", "scans.txt")])):
-        p = run_cli(script, *args)
-        assert_refused_untouched(p, "this command", D, str(tmp_path), before=before)
+        assert_refused_untouched(run_cli(capsys, script, *args), "this command", D, str(tmp_path), before=before)
 
 
 # ----------------------------------------------------------------------------------------------------------
 # rpa.py train --out: a new, empty or run folder, and no other run's work replaced
 
 
-def train(made, out, *extra):
-    return run_cli("rpa.py", "train", "--phase", "xe", "--data-dir", made["data"], *SMOKE, "--out", out, *extra)
+def train(capsys, made, out, *extra):
+    return run_cli(capsys, "rpa.py", "train", "--phase", "xe", "--data-dir", made["data"], *SMOKE, "--out", out, *extra)
 
 
 def rows(n, first=1):
@@ -946,7 +933,7 @@ TRAIN_CASES = {  # name: (what the folder holds, extra flags, the refusal's word
 
 
 @pytest.mark.parametrize("case", list(TRAIN_CASES))
-def test_train_into_a_folder_that_is_not_its_own_is_refused(case, made, tmp_path):
+def test_train_into_a_folder_that_is_not_its_own_is_refused(case, made, tmp_path, capsys):
     """Planted bugs caught: the check of foreign files removed (a user's own file); Run.check_restart
     removed (every log.jsonl / best.pt case: replaced, exit 0)."""
     plant, extra, says = TRAIN_CASES[case]
@@ -954,11 +941,11 @@ def test_train_into_a_folder_that_is_not_its_own_is_refused(case, made, tmp_path
     os.makedirs(out)
     plant(made, out)
     before = hashes(out)
-    assert_refused_untouched(train(made, out, *extra), says, out, before=before)
+    assert_refused_untouched(train(capsys, made, out, *extra), says, out, before=before)
     assert not os.path.exists(os.path.join(out, "last.pt"))
 
 
-def test_a_run_killed_before_its_first_checkpoint_is_refused_then_starts_afresh_once_cleared(made, tmp_path):
+def test_a_run_killed_before_its_first_checkpoint_is_refused_then_starts_afresh_once_cleared(made, tmp_path, capsys):
     """A run killed before its first checkpoint leaves .lock, log.jsonl with rows, a best.pt of an early
     validation, perhaps a temp file. The same command again, without --resume (there is no last.pt), is
     refused and leaves them untouched; once log.jsonl and best.pt are removed (what train.sh does with its own
@@ -986,16 +973,17 @@ def test_a_run_killed_before_its_first_checkpoint_is_refused_then_starts_afresh_
     open(os.path.join(out, "done.json.tmp"), "w").close()  # train.sh's stage output, open while it trains
     open(os.path.join(out, ".tmp-killedwrite"), "w").close()  # a write the kill cut short
     before = hashes(out)
-    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=1800)
-    assert_refused_untouched(p, "holds log.jsonl and best.pt " + HELD, out, before=before)
+    assert "holds log.jsonl and best.pt " + HELD in main_error(rpa.main, cmd[2:], capsys)  # in this process
+    assert hashes(out) == before
     os.remove(log)
     os.remove(os.path.join(out, "best.pt"))
+    whole = str(tmp_path / "whole")
+    beside = subprocess.Popen(cmd[:-1] + [whole], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                              text=True)  # the same run never killed, beside the rerun
     p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=1800)
     assert p.returncode == 0, p.stderr[-2000:]
     assert [json.loads(x)["iteration"] for x in open(log)] == list(range(1, 41))
-    whole = str(tmp_path / "whole")
-    p = subprocess.run(cmd[:-1] + [whole], cwd=ROOT, capture_output=True, text=True, timeout=1800)
-    assert p.returncode == 0, p.stderr[-2000:]
+    assert beside.wait(1800) == 0, beside.stderr.read()[-2000:]
     assert open(log).read() == open(os.path.join(whole, "log.jsonl")).read()  # the same run as one never killed
 
 
@@ -1056,3 +1044,19 @@ def test_real_data_tests_fail_with_one_line_in_ci(tmp_path):
         body = body[: next(i for i, x in enumerate(body) if x.startswith(("_", "=")))]
         assert len(body) == 1 and says in body[0], out
     assert "Traceback" not in out and "def test_" not in out, out
+
+
+def test_real_few_reads_its_data_when_r2r_data_is_relative(synth_dir, tmp_path, monkeypatch):
+    """conftest.cut_to_scans (real_few's folder) given a relative data folder, as .ci/run gives
+    R2R_DATA=../shared/r2r: the cut folder's links must reach the graphs, and the cut data load, from any working
+    folder. Planted bug caught: the links made to the path as given (they dangled from the temporary folder, and
+    every test on real_few was an E in the clean-clone CI of wip/test-speed)."""
+    few = tmp_path / "few"
+    few.mkdir()
+    monkeypatch.chdir(os.path.dirname(synth_dir))
+    few = conftest.cut_to_scans(os.path.basename(synth_dir), str(few), (conftest.SCAN_B,))
+    monkeypatch.chdir(few)
+    assert E.resolve_data_dir(few) == few
+    assert {t["scan"] for t in E.load_tasks(few, "train,val_seen,val_unseen")} == {conftest.SCAN_B}
+    world, episodes, _ = E.load(few, "val_seen", features="none")
+    assert len(episodes) == 3  # task 13's three instructions

@@ -28,7 +28,7 @@ TRAINED = ["xe_sample", "rl", "envmodel", "xe_teacher", "rpa", "rpa_zeros", "rpa
 EVALUATED = {"xe_teacher", "xe_sample", "rl", "rl_cont", "rpa", "rpa_zeros", "rpa_untrained", "rpa_progress",
              "rpa_progress_zeros", "rl_cont_progress"}
 
-FAKE = '''#!{python}
+FAKE = '''#!{python} -S
 """PYTHON for train.sh: appends each call's arguments to $FAKE_LOG and fakes the step in a moment; the set-up's
 import check passes, other `-c` code runs for real. The call whose arguments, joined by spaces, match the regular
 expression $FAKE_FAIL prints a line and fails with exit status 7 (a training run leaves its last.pt first, as

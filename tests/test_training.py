@@ -286,10 +286,10 @@ def test_iteration_flops_counts_the_matmuls_and_the_encoder_lstm():
 
 
 @conftest.needs_data
-def test_bench_gives_each_phase_its_float32_floor():
+def test_bench_gives_each_phase_its_float32_floor(real_few):
     """Each phase's float32 floor; with plain, each phase also beside its plain forms (LanguageEncoder.fast and
-    RecurrentPolicy.fast off)."""
-    cfg = rpa.make_config("smoke")
+    RecurrentPolicy.fast off). On a few scans of the real data: the floors do not depend on how many."""
+    cfg = rpa.make_config("smoke", data_dir=real_few)
     res = bench.bench(cfg, iters=1, plain=True)
     for phase in ("xe", "rl", "rpa"):
         assert res["floor_s_" + phase] == pytest.approx(res["gflop_" + phase] / res["matmul_gflop_per_s"])
