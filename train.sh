@@ -120,7 +120,8 @@ fi
 
 if [ "${1:-}" = "test" ]; then
   shift
-  exec "$PY" -m pytest -q tests "$@"
+  par=(); "$PY" -c "import xdist" 2>/dev/null && par=(-n 2 --dist loadfile)  # two processes, a test file at a time
+  exec "$PY" -m pytest -q tests "${par[@]}" "$@"
 fi
 
 # --- RUNS is this invocation's: locked before anything in it is touched --------------------------------------
