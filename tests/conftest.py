@@ -190,16 +190,6 @@ def real_few(real_dir, tmp_path_factory):
     return cut_to_scans(real_dir, str(tmp_path_factory.mktemp("r2r_few")), FEW_SCANS)
 
 
-# The slowest files first (train.sh's pipeline, its settings, the reliability promises), so that the two processes of
-# `bash train.sh test` (pytest-xdist, a file at a time) end together; within a file the order is as written.
-SLOWEST_FIRST = ("test_pipeline.py", "test_train_sh.py", "test_reliability.py")
-
-
-def pytest_collection_modifyitems(items):
-    rank = {name: k for k, name in enumerate(SLOWEST_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: files move whole
-
-
 def pytest_configure(config):
     config.addinivalue_line("markers", "slow: takes a minute or more (train.sh end to end); "
                                        "leave out with -m 'not slow'")

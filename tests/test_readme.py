@@ -155,7 +155,7 @@ def test_train_sh_commands_run_as_written_on_the_fake_python(synth_dir, tmp_path
         assert p.returncode == 0, "%s: %s" % (line, p.stderr[-2000:])
         calls = [json.loads(c) for c in open(log)]
         if bare(line).endswith(" test"):
-            assert calls == [["pytest", "-q", "tests"]], calls
+            assert calls == [["pytest", "-q", "tests", *test_train_sh.XDIST]], calls
             continue
         trains = [c for c in calls if c[:2] == ["rpa.py", "train"]]
         option = lambda c, name: c[c.index(name) + 1]  # noqa: E731

@@ -8,6 +8,7 @@ moment, so they check train.sh's own logic; one runs the real env_r2r.py on data
 The end-to-end run on the real code is tests/test_pipeline.py (slow)."""
 import fcntl
 import hashlib
+import importlib.util
 import json
 import os
 import pathlib
@@ -21,6 +22,7 @@ import time
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+XDIST = ["-n", "2", "--dist", "loadfile"] if importlib.util.find_spec("xdist") else []  # train.sh test's, where installed
 SETTINGS = ("PRESET", "FEATURES", "SEED", "SEEDS", "DEVICE", "ABLATION", "CONT_ITERS", "EVAL_LIMIT", "RUNS",
             "R2R_DATA", "PYTHON", "FAKE_LOG", "FAKE_FAIL", "JOBS", "OMP_NUM_THREADS", "FAKE_OMP_LOG", "FAKE_WAIT")
 TRAINED = ["xe_sample", "rl", "envmodel", "xe_teacher", "rpa", "rpa_zeros", "rpa_untrained", "rl_cont",
@@ -359,7 +361,7 @@ def test_train_sh_test_takes_no_lock(fake, synth_dir, tmp_path):
     runs = tmp_path / "runs"
     env = {"RUNS": str(runs), "R2R_DATA": synth_dir, "PYTHON": fake[0], "FAKE_LOG": str(fake[1])}
     p = train_sh(env, "test", "-k", "nothing")
-    assert p.returncode == 0 and calls(fake[1]) == [["pytest", "-q", "tests", "-k", "nothing"]], p.stderr
+    assert p.returncode == 0 and calls(fake[1]) == [["pytest", "-q", "tests", *XDIST, "-k", "nothing"]], p.stderr
     assert not runs.exists()
     runs.mkdir()
     with open(runs / ".train.sh.lock", "w") as held:  # another train.sh's lock
