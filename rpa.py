@@ -591,7 +591,7 @@ def train_envmodel(cfg, world, train_ep, val_sets, vocab, out, resume=False, qui
         row = {"iteration": it + 1, "l_transition": l_t.item(), "l_reward": l_r.item()}
         if (it + 1) % cfg.val_every == 0 or it + 1 == cfg.env_iters:
             row["val"] = runs.val_transitions(cfg, model, world, val_sets, device, teacher_transitions,
-                                                   predict_transitions)
+                                              predict_transitions)
         run.log(row, "l_transition %.4f  l_reward %.3f" % (l_t.item(), l_r.item()))
         if (it + 1) % cfg.ckpt_every == 0 or it + 1 == cfg.env_iters:
             run.notes["row"] = row
