@@ -120,7 +120,8 @@ fi
 
 if [ "${1:-}" = "test" ]; then
   shift
-  par=(); "$PY" -c "import xdist" 2>/dev/null && par=(-n 2 --dist loadfile)  # two processes, a test file at a time
+  par=(); "$PY" -c "import xdist" 2>/dev/null && par=(-n 2 --dist loadfile)  # two processes, a test file at a time,
+  [ ${#par[@]} -eq 0 ] || export OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}"  # one thread each: 2 x 2 threads on 2 cores spin
   exec "$PY" -m pytest -q tests "${par[@]}" "$@"
 fi
 

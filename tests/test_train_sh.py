@@ -357,11 +357,14 @@ def test_a_second_train_sh_on_the_same_runs_is_refused_and_changes_nothing(fake,
 def test_train_sh_test_takes_no_lock(fake, synth_dir, tmp_path):
     """`bash train.sh test` (CI) runs the suite whether or not RUNS is locked, and creates nothing there; the
     pipeline is refused while another holds the lock, changing nothing. Planted bug caught: the lock taken
-    before the `test` branch (RUNS created with its lock file, and the tests refused while it was held)."""
-    runs = tmp_path / "runs"
-    env = {"RUNS": str(runs), "R2R_DATA": synth_dir, "PYTHON": fake[0], "FAKE_LOG": str(fake[1])}
+    before the `test` branch (RUNS created with its lock file, and the tests refused while it was held). With
+    xdist's two processes the suite runs at one thread each (two threads each on two cores spin: planted, the
+    export dropped, caught)."""
+    runs, omp = tmp_path / "runs", tmp_path / "omp.txt"
+    env = {"RUNS": str(runs), "R2R_DATA": synth_dir, "PYTHON": fake[0], "FAKE_LOG": str(fake[1]), "FAKE_OMP_LOG": str(omp)}
     p = train_sh(env, "test", "-k", "nothing")
     assert p.returncode == 0 and calls(fake[1]) == [["pytest", "-q", "tests", *XDIST, "-k", "nothing"]], p.stderr
+    assert omp.read_text() == ("1\n" if XDIST else "unset\n")
     assert not runs.exists()
     runs.mkdir()
     with open(runs / ".train.sh.lock", "w") as held:  # another train.sh's lock
