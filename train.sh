@@ -120,8 +120,10 @@ fi
 
 if [ "${1:-}" = "test" ]; then
   shift
-  par=(); "$PY" -c "import xdist" 2>/dev/null && par=(-n 2 --dist loadfile)  # two processes, a test file at a time,
-  [ ${#par[@]} -eq 0 ] || export OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}"  # one thread each: 2 x 2 threads on 2 cores spin
+  par=()
+  if "$PY" -c "import xdist" 2>/dev/null; then  # two processes, a test file at a time, one thread each (2 x 2 spin)
+    par=(-n 2 --dist loadfile); export OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}"
+  fi
   exec "$PY" -m pytest -q tests "${par[@]}" "$@"
 fi
 
