@@ -49,6 +49,9 @@ ABLATION_RUNS = ("rl_global", "rl_success", "rl_discounted")  # Table 2's other 
 POLICY_RUNS = TABLE1_RUNS + ABLATION_RUNS  # each a folder with best.pt and last.pt, evaluated into eval/
 STAGES = ("xe_teacher", "xe_sample", "rl", "rl_cont", "envmodel", "rpa", "rpa_zeros", "rpa_untrained") + \
     PROGRESS_RUNS + ("rpa_plain",) + ABLATION_RUNS  # the training stages' folders, in train.sh's order
+# the stage whose last checkpoint each stage starts from (train.sh's --init); the others start from scratch
+STARTS_FROM = {"rl": "xe_sample", **{n: "xe_sample" for n in ABLATION_RUNS},
+               **{n: "rl" for n in ("rl_cont", "rpa", "rpa_zeros", "rpa_untrained", "rpa_plain") + PROGRESS_RUNS}}
 IMAGINED = ("rpa", "rpa_progress")  # the policies whose look-ahead support/imagine.py analyses (imagine_<name>/)
 # {checkpoint: metrics file, %s the split} of each run: a baseline's one file, a policy's last and best
 FILES = {n: {"measured": "baseline_%s_%%s.json" % n} if n in BASELINES else
@@ -784,25 +787,44 @@ def plot_envmodel(runs):
     return fig
 
 
-def plot_val_sr(runs, val_max):
-    """Validation SR of every policy phase over iterations, a star at the iteration its best.pt holds."""
-    logs = [(n, r["checkpoints"][n]["best_iteration"], read_log(os.path.join(r["run_dir"], n, "log.jsonl")))
-            for n in POLICY_RUNS for r in runs]
+def random_sr(res, split):
+    """Our random agent's SR on split (its mean over the seeds), or None."""
+    return get(next((r for r in res["table1"] if r["name"] == "random"), None), "ours", "measured", split,
+               "metrics", "SR")
+
+
+def plot_val_sr(runs, val_max, random=None):
+    """Validation SR of every policy phase over iterations, a star at the iteration its best.pt holds. A stage
+    that starts from another's last checkpoint (train.sh's --init: STARTS_FROM) begins where that one ends, so
+    the x axis counts the iterations of the whole chain; random: {split: our random agent's SR}, a dashed line."""
+    logs = [(n, r["checkpoints"][n]["best_iteration"], read_log(os.path.join(r["run_dir"], n, "log.jsonl")), k)
+            for n in POLICY_RUNS for k, r in enumerate(runs)]
+    last = {(n, k): max((row["iteration"] for row in rows), default=0) for n, _, rows, k in logs}
+
+    def start(name, k):  # the iteration of the chain at which stage name of seed k begins
+        parent = STARTS_FROM.get(name)
+        return start(parent, k) + last[parent, k] if parent else 0
+
     logs = [x for x in logs if any(series(x[2], "val", s, "SR")[0] for s in SPLITS)]
     if not logs:
         return "no policy phase has logged a validation"
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
-    color = {name: "C%d" % k for k, name in enumerate(dict.fromkeys(n for n, _, _ in logs))}
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.2), sharey=True)
+    color = {name: "C%d" % k for k, name in enumerate(dict.fromkeys(n for n, _, _, _ in logs))}
     for ax, split in zip(axes, SPLITS):
-        for k, (name, best, rows) in enumerate(logs):  # one line per run and seed, the first of a run labelled
+        for j, (name, best, rows, k) in enumerate(logs):  # one line per run and seed, the first of a run labelled
             its, sr = series(rows, "val", split, "SR")
+            x0 = start(name, k)
             pts = dict(zip(its, [100 * v for v in sr]))
-            ax.plot(list(pts), list(pts.values()), "o-", ms=3, color=color[name],
-                    label=None if name in [n for n, _, _ in logs[:k]] else name)
+            ax.plot([x0 + i for i in pts], list(pts.values()), "o-", ms=3, color=color[name],
+                    label=None if name in [n for n, _, _, _ in logs[:j]] else name)
             if best in pts:
-                ax.plot([best], [pts[best]], "*", ms=12, color=color[name])
-        ax.set(title=split, xlabel="iteration", ylabel="SR (%)")
-    axes[1].legend(title="phase (star: best.pt)", fontsize=8)
+                ax.plot([x0 + best], [pts[best]], "*", ms=12, color=color[name])
+        if (random or {}).get(split) is not None:
+            ax.axhline(100 * random[split], ls="--", color="0.5", gid="random", label="random agent")
+        ax.set(title=split, xlabel="iteration of the chain (XE, then RL from it, then the stages from RL)",
+               ylabel="SR (%)")
+    axes[1].legend(*axes[0].get_legend_handles_labels(), title="phase (star: best.pt)", fontsize=8,
+                   loc="center left", bbox_to_anchor=(1.02, 0.5))
     fig.suptitle("Validation SR (%s)" % ("the first %d instructions" % val_max if val_max else "all instructions"))
     return fig
 
@@ -829,8 +851,7 @@ def plot_study(res):
             rows.append((row["name"], label, sr, paired_t(sr), get(row, "paper", "val_unseen", "SR")))
     if not rows:
         return "no last checkpoint has a val_unseen SR"
-    random = get(next((r for r in res["table1"] if r["name"] == "random"), None), "ours", "measured", "val_unseen",
-                 "metrics", "SR")
+    random = random_sr(res, "val_unseen")
     fig, ax = plt.subplots(figsize=(10, 1.6 + 0.42 * len(rows)))
     for y, (name, label, sr, st, paper) in enumerate(rows):
         offsets = np.linspace(-0.12, 0.12, len(sr)) if len(sr) > 1 else [0.0]  # the seeds side by side
@@ -902,7 +923,8 @@ def figures(runs, res, data_dir, out_dir):
     that says why, but in a record (out_dir holds record.json): its file, drawn from the run when it had the
     trajectories that the record leaves out (episode.png), is never replaced by one."""
     episode_fig, episode = plot_episode(runs[0]["run_dir"], data_dir)
-    figs = {"envmodel_loss.png": plot_envmodel(runs), "val_sr.png": plot_val_sr(runs, res["val_max"]),
+    figs = {"envmodel_loss.png": plot_envmodel(runs), "val_sr.png": plot_val_sr(
+        runs, res["val_max"], {s: random_sr(res, s) for s in SPLITS}),
             "episode.png": episode_fig}
     if len(runs) > 1:
         figs[STUDY] = plot_study(res)

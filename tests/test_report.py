@@ -118,16 +118,24 @@ def test_action_stats_by_hand():
 
 def test_the_star_of_val_sr_is_the_iteration_best_pt_holds(tmp_path):
     """report.py does not pick the best iteration again: it marks the one rpa.train_policy saved in best.pt,
-    here 3, though the log's highest val_unseen SR is at 2."""
+    here 3, though the log's highest val_unseen SR is at 2. RL starts from XE's last checkpoint, so it is drawn
+    from where XE ends (its last logged iteration, 10), rl_cont from where RL ends; the random agent is a line."""
     run = str(tmp_path / "run")
+    write(os.path.join(run, "xe_sample", "log.jsonl"), [{"iteration": i} for i in range(1, 11)])
     write(os.path.join(run, "rl", "log.jsonl"), [{"iteration": i, "val": {s: {"SR": sr} for s in report.SPLITS}}
                                                for i, sr in ((1, 0.1), (2, 0.3), (3, 0.2), (4, 0.25))])
+    write(os.path.join(run, "rl_cont", "log.jsonl"), [{"iteration": 2, "val": {s: {"SR": 0.4} for s in report.SPLITS}}])
     ckpts = {n: {"best_iteration": None, "last_iteration": None} for n in report.POLICY_RUNS}
     ckpts["rl"]["best_iteration"] = 3
-    fig = report.plot_val_sr([{"run_dir": run, "seed": 0, "checkpoints": ckpts}], None)
+    fig = report.plot_val_sr([{"run_dir": run, "seed": 0, "checkpoints": ckpts}], None,
+                             {"val_seen": 0.15, "val_unseen": None})
     stars = [(list(line.get_xdata()), list(line.get_ydata())) for ax in fig.axes for line in ax.get_lines()
              if line.get_marker() == "*"]
-    assert stars == [([3], [20.0]), ([3], [20.0])]  # val_seen and val_unseen, SR in percent
+    assert stars == [([13], [20.0]), ([13], [20.0])]  # val_seen and val_unseen, SR in percent
+    cont = [list(line.get_xdata()) for ax in fig.axes for line in ax.get_lines() if line.get_label() == "rl_cont"]
+    assert cont == [[16], [16]]  # each split: 10 of XE, 4 of RL, then its own iteration 2
+    assert [list(line.get_ydata()) for ax in fig.axes for line in ax.get_lines() if line.get_gid() == "random"] == [
+        [15.0, 15.0]]  # val_seen's only: val_unseen has no random SR
 
 
 def test_paper_cells_are_the_papers():
