@@ -24,6 +24,7 @@ import os
 import re
 import shlex
 import shutil
+import textwrap
 import subprocess
 import sys
 import tempfile
@@ -831,11 +832,13 @@ def plot_val_sr(runs, val_max, random=None):
 
 def plot_study(res):
     """study.png, from the cells of results.json: for each model row (Table 1's policies, then Table 2's other
-    rewards) each seed's val_unseen SR of its last checkpoint as a dot, the mean with its 95 % interval (Student's
-    t over the seeds, as paired_t computes it for differences), the paper's value as a diamond where it has one,
-    and our random agent's mean SR as a dashed line. Each artist's gid names what it is ("seeds rpa", "mean rpa",
-    "interval rpa", "paper rpa", "random"), so that a test reads back what was drawn."""
-    rows = []  # (name, label, SR of each seed, paired_t of them, the paper's SR or None)
+    rewards) each seed's val_unseen SR as a dot, the mean with its 95 % interval (Student's t over the seeds, as
+    paired_t computes it for differences), the paper's value as a diamond where it has one, and our random agent's
+    mean SR as a dashed line. The SR is the study's measure, the mean of the last LAST_K validations, where every
+    row has it for each of its seeds; else every row's last checkpoint (a study of older logs). Each artist's gid
+    names what it is ("seeds rpa", "mean rpa", "interval rpa", "paper rpa", "random"), so that a test reads back
+    what was drawn."""
+    rows = []  # (name, label, each seed's SR of the last checkpoint and of the last LAST_K validations, paper's SR)
     for table, rewards in (("table1", False), ("table2", True)):
         for row in res[table] or []:
             if row["name"] not in POLICY_RUNS or rewards and row["name"] == "rl":  # Table 2's rl is Table 1's row
@@ -847,12 +850,18 @@ def plot_study(res):
             label = "Model-free RL, %s reward" % row["row"] if rewards else row["row"]
             if len(measured) < len(per_seed):
                 label += " (seeds %s)" % ", ".join(str(p["seed"]) for p in measured)
-            sr = [100 * p["metrics"]["SR"] for p in measured]
-            rows.append((row["name"], label, sr, paired_t(sr), get(row, "paper", "val_unseen", "SR")))
+            last_k = {p["seed"]: p.get("SR") for p in get(res, "last_k", "models", row["name"], "val_unseen",
+                                                           "per_seed") or []}
+            rows.append((row["name"], label, [100 * p["metrics"]["SR"] for p in measured],
+                         [None if last_k.get(p["seed"]) is None else 100 * last_k[p["seed"]] for p in measured],
+                         get(row, "paper", "val_unseen", "SR")))
+    dense = bool(rows) and all(None not in k for _, _, _, k, _ in rows)
+    rows = [(name, label, k if dense else sr, paired_t(k if dense else sr), paper)
+            for name, label, sr, k, paper in rows]
     if not rows:
         return "no last checkpoint has a val_unseen SR"
     random = random_sr(res, "val_unseen")
-    fig, ax = plt.subplots(figsize=(10, 1.6 + 0.42 * len(rows)))
+    fig, ax = plt.subplots(figsize=(11, 1.8 + 0.42 * len(rows)))
     for y, (name, label, sr, st, paper) in enumerate(rows):
         offsets = np.linspace(-0.12, 0.12, len(sr)) if len(sr) > 1 else [0.0]  # the seeds side by side
         ax.plot(sr, y + np.asarray(offsets), "o", ms=5, color="C0", alpha=0.7, gid="seeds " + name, label="one seed")
@@ -870,10 +879,13 @@ def plot_study(res):
     ax.set_ylim(len(rows) - 0.5, -0.5)  # the first row on top
     ax.set_xlim(0, 5 * math.ceil(max(max(r[2]) for r in rows) / 5) + 1)  # from 0: the legend fits on the left
     ax.grid(axis="x", color="0.9")
-    ax.set_xlabel("val_unseen SR (%), greedy decoding on every instruction, last checkpoints")
+    ax.set_xlabel("val_unseen SR (%%), greedy decoding: %s" % (
+        "the mean of the last %d validations\n(the study's measure), on %s" % (LAST_K, "the first %d instructions" % (
+            res["val_max"]) if res["val_max"] else "every instruction") if dense
+        else "last checkpoints, on every instruction"))
     handles = dict(zip(*ax.get_legend_handles_labels()[::-1]))  # one legend entry a label (its artists look alike)
     ax.legend(handles.values(), handles.keys(), fontsize=7, loc="center left")
-    state = res["feature_note"].split(";")[0].replace(", NOT ", ",\nNOT ")  # geometry: ..., NOT the paper's ResNet
+    state = "\n".join(textwrap.wrap(res["feature_note"].split(";")[0], 90))  # geometry: ..., NOT the paper's ...
     ax.set_title("%s preset, seeds %s: mean [95 %% interval] on the right\nstate: %s" % (
         res["preset"], ", ".join(map(str, res["seeds"])), state), fontsize=8)
     return fig

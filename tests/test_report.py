@@ -505,11 +505,39 @@ def test_the_study_plot_draws_each_seeds_cell(tmp_path):
     title = fig.axes[0].get_title()
     assert title.startswith("cpu preset, seeds 0, 1, 2") and "geometric features" in title and \
         "NOT the paper's ResNet-152" in title
+    assert fig.axes[0].get_xlabel().endswith("last checkpoints, on every instruction")  # no log has a dense end
 
     one = runs[0]
     assert report.main([one]) == 0
     assert "study.png" not in read(os.path.join(one, "results.json"))["plots"]
     assert not os.path.exists(os.path.join(one, "study.png"))
+
+
+def test_the_study_plot_draws_the_last_k_mean_where_every_row_has_it(tmp_path):
+    """study.png draws the study's measure, each seed's mean of its last 4 validations, where every row has it for
+    each of its seeds, and says so; where one seed's stage lacks it (an old log), every row's last checkpoint.
+    Planted bug caught: the last checkpoint drawn whatever the logs have (the first half fails)."""
+    runs = lookahead_seeds(tmp_path)
+    for k, run in enumerate(runs):  # the last four val_unseen SR: RPA's 0.40 on every seed, RL continued's 0.36 + k
+        write(os.path.join(run, "rpa", "log.jsonl"), val_log([0.38, 0.42, 0.40, 0.40]))
+        write(os.path.join(run, "rl_cont", "log.jsonl"), val_log([0.36 + 0.01 * k] * 4))
+        for name in ("rpa_zeros", "rpa_untrained")[:1 + (k < 2)]:
+            write(os.path.join(run, name, "log.jsonl"), val_log([0.35] * 4))
+    assert report.main(runs + ["--commit", "abc1234"]) == 0
+    res = read(os.path.join(str(tmp_path), "cpu-geometry", "results.json"))
+    fig = report.plot_study(res)
+    drawn = {line.get_gid(): list(line.get_xdata()) for line in fig.axes[0].get_lines() if line.get_gid()}
+    assert drawn["seeds rpa"] == pytest.approx([40.0, 40.0, 40.0]) and drawn["mean rpa"] == pytest.approx([40.0])
+    assert drawn["seeds rl_cont"] == pytest.approx([36.0, 37.0, 38.0])
+    assert drawn["seeds rpa_untrained"] == pytest.approx([35.0, 35.0])  # its two seeds
+    assert "the mean of the last 4 validations" in fig.axes[0].get_xlabel()
+
+    write(os.path.join(runs[2], "rpa_zeros", "log.jsonl"), val_log([]))  # seed 2's tau' = 0: every 250 iterations
+    assert report.main(runs + ["--commit", "abc1234"]) == 0
+    fig = report.plot_study(read(os.path.join(str(tmp_path), "cpu-geometry", "results.json")))
+    drawn = {line.get_gid(): list(line.get_xdata()) for line in fig.axes[0].get_lines() if line.get_gid()}
+    assert drawn["seeds rpa"] == pytest.approx([30.0, 32.0, 34.0])  # the last checkpoints, as lookahead_seeds
+    assert fig.axes[0].get_xlabel().endswith("last checkpoints, on every instruction")
 
 
 # ----------------------------------------------------------------------------------------------------------
