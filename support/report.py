@@ -24,10 +24,10 @@ import os
 import re
 import shlex
 import shutil
-import textwrap
 import subprocess
 import sys
 import tempfile
+import textwrap
 
 import matplotlib
 import numpy as np
