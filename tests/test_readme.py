@@ -1,6 +1,6 @@
 """README.md as a reader uses it: every command it shows runs as written, every link leads to a file and heading
-that exist, its results table is the report's over the records, and it stays short; and the top level is the design
-card (three Python files, one support folder, no import cycle).
+that exist, its results table and verdict are the report's over the records, and it stays short; and the top level
+is the design card (three Python files, one support folder, no import cycle).
 
 The commands are the lines of its ```sh blocks and its inline code that starts with `python ` or ends in
 `bash train.sh [test]`. A `python X.py ...` or `python -m support.x ...` must name a file or module that exists
@@ -10,7 +10,8 @@ test_train_sh.py> on the synthetic data, so train.sh's checks of its settings an
 
 Planted bugs caught: a misspelt flag in README (`--splt val_unseen`: "unrecognized arguments"); a setting
 train.sh refuses (`SEED=2 ABLATION=all bash train.sh`: exit 2); a link to a heading that is not there
-(`#deviation-16`); a cell of the results table changed (RPA's 37.5 -> 37.6)."""
+(`#deviation-16`); a cell of the results table changed (RPA's 37.8 -> 37.9); a number of the verdict (U 1.77 ->
+1.78) or the gate's range (0.48 -> 0.49) changed; a U of docs/results.md's five-seed table changed (1.77 -> 1.78)."""
 import argparse
 import glob
 import importlib
@@ -31,6 +32,8 @@ ROOT = conftest.ROOT
 README = os.path.join(ROOT, "README.md")
 MAX_BYTES = 9000  # the issue's limit
 FIRST_SCREEN = 60  # lines: what it is, the files, set-up and the three uses come before the results
+STUDY = os.path.join(ROOT, "results", "study2", "cpu-geometry", "results.json")  # the report README's Results show
+STUDY_COMMAND = "python -m support.report results/study2/cpu-geometry-s[0-4]"  # the command that wrote it
 INLINE = re.compile(r"`([^`\n]+)`")
 TRAIN_SH = re.compile(r"^(\w+=\S+ )*bash train\.sh( test)?$")  # settings as shell words, then the script
 
@@ -135,7 +138,7 @@ def test_python_commands_name_a_file_or_module_whose_parser_accepts_them(monkeyp
         err = capsys.readouterr().err
         assert isinstance(got, argparse.Namespace) or got == 0 and "--help" in argv, "%s: %s" % (line, err)
         checked.append(line)
-    assert {"python -m support.report results/cpu-geometry-s[0-4]", "python infer_numpy.py rpa.npz --split val_unseen",
+    assert {STUDY_COMMAND, "python infer_numpy.py rpa.npz --split val_unseen",
             "python rpa.py export runs/cpu-geometry-s0/rpa/last.pt rpa.npz"} <= set(map(bare, checked)), checked
 
 
@@ -185,28 +188,101 @@ def test_every_link_leads_to_a_file_and_heading():
             assert f.read(8) == b"\x89PNG\r\n\x1a\n", image
 
 
-def test_the_results_table_is_the_reports_over_the_records():
-    """Each row of README's table: the mean ± sd of the last checkpoints' SR in results/cpu-geometry/results.json
-    (`python -m support.report results/cpu-geometry-s[0-4]`), and the paper's cells, as the report formats them."""
-    md = text()
-    assert "python -m support.report results/cpu-geometry-s[0-4]" in md
-    with open(os.path.join(ROOT, "results", "cpu-geometry", "results.json")) as f:
-        res = json.load(f)
-    assert res["seeds"] == [0, 1, 2, 3, 4] and res["preset"] == "cpu" and res["features"] == "geometry"
+def check_table(md, res):
+    """Each row of README's table: the report's last-4 mean ± sd over the seeds (Random, which has no validations: its
+    one evaluation a seed), and the paper's cells, as the report formats them."""
+    of, measure = len(res["seeds"]), report.MEASURES[1]
     rows = {r["row"]: r for r in res["table1"]}
     table = md.split("| model | val_unseen SR | val_seen SR |", 1)[1].split("\n\n", 1)[0].splitlines()[2:]
-    assert len(table) >= 8, table
+    assert len(table) >= 11, table
+    f = lambda v: report.fmt(v, "SR")  # noqa: E731
     for line in table:
         label, *cells = [c.strip() for c in line.strip().strip("|").split("|")]
         row = rows[label]
-        ours = row["ours"].get("last") or row["ours"]["measured"]
-        want = [report.stat_md({k: cell[k]["SR"] if k != "mean" else cell["metrics"]["SR"]
-                                for k in ("mean", "std", "n")}, lambda v: report.fmt(v, "SR"), len(cell["per_seed"]))
-                for cell in (ours["val_unseen"], ours["val_seen"])]
+        last_k = res["last_k"]["models"].get(row["name"])
+        if last_k:
+            want = [report.stat_md(last_k[s][measure], f, of) for s in ("val_unseen", "val_seen")]
+        else:
+            o = row["ours"]["measured"]
+            want = [report.stat_md({"mean": o[s]["metrics"]["SR"], "std": o[s]["std"]["SR"], "n": o[s]["n"]["SR"]},
+                                   f, of) for s in ("val_unseen", "val_seen")]
         paper = row["paper"]
         want.append("%s (%s)" % tuple(report.fmt(paper[s]["SR"], "SR") for s in ("val_unseen", "val_seen"))
                     if paper else "–")
-        assert cells == want, label
+        assert cells == want, (label, cells, want)
+
+
+def check_verdict(md, res):
+    """The verdict's numbers, in its order: RPA minus each of its three controls, then the progress look-ahead minus
+    its two, each the paired mean [95 % interval] of the headline measure, with its U where no difference is shown
+    and "RPA ahead" where the interval lies above 0; and the range of the gate's r over the seeds."""
+    verdict = md.split("**Verdict**", 1)[1].split("\n\n", 1)[0].replace("\n", " ")
+    key = "val_unseen SR, " + report.MEASURES[1]
+    for block, controls in (("lookahead", ("rl_cont", "rpa_zeros", "rpa_untrained")),
+                            ("progress", ("rpa_progress_zeros", "rl_cont_progress"))):
+        for c in controls:
+            x = res["comparisons"][block]["controls"][c][key]
+            said = "%+.2f [%.2f, %.2f]" % (x["mean"], *x["ci"])
+            said += {"no difference shown": " (U %.2f)" % x["U"], "RPA ahead": ": RPA ahead"}.get(x["verdict"], "")
+            assert said in verdict, (c, said)
+            verdict = verdict.split(said, 1)[1]  # in this order
+    r = [p["r"] for p in res["gate"]["models"]["rpa_progress"]["per_seed"]]
+    assert "r = %.2f-%.2f < %s" % (min(r), max(r), report.GATE) in md, r
+
+
+def test_the_results_table_and_verdict_are_the_reports_over_the_records():
+    """README's table and verdict: results/study2/cpu-geometry/results.json, the report over seeds 0-4's records."""
+    md = text()
+    assert STUDY_COMMAND in md
+    with open(STUDY) as f:
+        res = json.load(f)
+    assert res["seeds"] == [0, 1, 2, 3, 4] and res["preset"] == "cpu" and res["features"] == "geometry"
+    check_table(md, res)
+    check_verdict(md, res)
+
+
+def test_the_studys_report_is_what_report_py_makes_of_its_records(tmp_path):
+    """results/study2/cpu-geometry/results.json, which README and docs read, is support/report.py's over the five
+    records today: every field but the command, the folder and the commit that wrote it (a record's metric changed
+    by hand, or a report left behind a change to report.py, is caught)."""
+    records = sorted(glob.glob(os.path.join(ROOT, "results", "study2", "cpu-geometry-s[0-4]")))
+    assert len(records) == 5, records
+    p = subprocess.run([sys.executable, "-m", "support.report", *records, "--out", str(tmp_path / "study")], cwd=ROOT,
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    with open(tmp_path / "study" / "results.json") as f:
+        made = json.load(f)
+    with open(STUDY) as f:
+        kept = json.load(f)
+    for key in ("command", "out_dir", "commit"):
+        made.pop(key), kept.pop(key)
+    assert made == kept
+
+
+FIVE_SEEDS = {"RPA minus RL continued": ("lookahead", "rl_cont"), "RPA minus tau' = 0": ("lookahead", "rpa_zeros"),
+              "RPA minus the untrained environment model": ("lookahead", "rpa_untrained"),
+              "`rpa_progress` minus `rpa_progress_zeros`": ("progress", "rpa_progress_zeros"),
+              "`rpa_progress` minus `rl_cont_progress`": ("progress", "rl_cont_progress"),
+              "`rpa_progress` minus RPA (not a headline)": ("progress", "rpa")}
+
+
+def test_the_second_studys_five_seed_table_in_docs_is_the_reports():
+    """docs/results.md's "Five seeds" table: each difference's paired mean, sd, 95 % interval, U and verdict by both
+    measures, as results/study2/cpu-geometry/results.json has them (a planted 1.77 -> 1.78 is caught)."""
+    with open(os.path.join(ROOT, "docs", "results.md"), encoding="utf-8") as f:
+        doc = f.read().split("### Five seeds", 1)[1]
+    with open(STUDY) as f:
+        res = json.load(f)
+    lines = ("| difference |" + doc.split("| difference |", 1)[1]).split("\n\n", 1)[0].splitlines()[2:]
+    assert [line.split("|")[1].strip() for line in lines] == list(FIVE_SEEDS), lines
+    for line in lines:
+        label, *cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        block, control = FIVE_SEEDS[label]
+        d = res["comparisons"][block]["controls"][control]
+        k, last = d["val_unseen SR, " + report.MEASURES[1]], d["val_unseen SR"]
+        want = ["%+.2f, %.2f" % (k["mean"], k["sd"]), "[%.2f, %.2f]" % tuple(k["ci"]), "%.2f" % k["U"], k["verdict"],
+                "%+.2f, %.2f" % (last["mean"], last["sd"]), "[%.2f, %.2f]" % tuple(last["ci"])]
+        assert cells == want, (label, cells, want)
 
 
 # ----------------------------------------------------------------------------------------------------------
