@@ -1,7 +1,8 @@
 """The report of train.sh's runs beside the paper (Wang et al., ECCV 2018): results.md, results.json and plots.
 
 results.json holds each cell of ours with its source file; the plots are envmodel_loss.png (Figure 3), val_sr.png,
-episode.png (Figure 5) and, over several seeds, study.png (every model's val_unseen SR, one dot per seed).
+episode.png (Figure 5) and, over several seeds, study.png (every model's val_unseen SR, one dot per seed) and
+differences.png (each model minus each control, paired by seed: the verdict).
 
     python -m support.report runs/cpu-geometry-s0 [--wall 3600] [--strict]        # one run: writes into its directory
     python -m support.report runs/cpu-geometry-s0 runs/cpu-geometry-s1 [--out runs/cpu-geometry]   # seeds: mean ± sd
@@ -91,8 +92,11 @@ MEASURES = ("last checkpoint", "last %d validations" % LAST_K)  # the two measur
 PLOTS = {"envmodel_loss.png": "Environment model losses (the paper's Figure 3)",
          "val_sr.png": "Validation SR over iterations",
          "episode.png": "One val_unseen episode of the RPA model (the paper's Figure 5)",
-         "study.png": "The study: each model's val_unseen SR, one dot per seed, beside the paper"}
-STUDY = "study.png"  # drawn over several seeds only: one seed has no interval
+         "study.png": "The study: each model's val_unseen SR, one dot per seed, beside the paper",
+         "differences.png": "The verdict: each model minus each of its controls, paired by seed"}
+OVER_SEEDS = ("study.png", "differences.png")  # drawn over several seeds only: one seed has no interval
+SMALLEST_EFFECT = 2.0  # points of val_unseen SR: the smallest effect worth reporting, fixed before the second study's
+# runs (docs/results.md, "Protocol"); differences.png draws it
 ENVMODEL_TARGET = 0.5  # the environment model's next-state MSE over the better trivial predictor's
 # (row, name): a baseline agent, a training run evaluated at its last and best checkpoints, or None: a row only the
 # paper has (its Teacher- and Student-forcing rows are Anderson et al.'s models, CVPR 2018). A row the paper has
@@ -891,6 +895,54 @@ def plot_study(res):
     return fig
 
 
+def plot_differences(res):
+    """differences.png, from the comparisons of results.json: each model minus each of its controls in val_unseen SR,
+    in points, by the block's headline measure (the mean of the last LAST_K validations, else the last checkpoint):
+    each seed's paired difference as a dot, their mean with its two-sided 95 % interval and U, the one-sided 95 %
+    bound (paired_t); 0 and the smallest effect worth reporting, +-SMALLEST_EFFECT, as lines. Each artist's gid names
+    what it is ("seeds rpa-rl_cont", "mean ...", "interval ...", "U ...", "zero", "smallest effect"), so that a test
+    reads back what was drawn."""
+    rows = []  # (gid, label, the paired_t of the headline val_unseen SR), block by block
+    for block in res["comparisons"].values():
+        for ctrl, c in block["controls"].items():
+            st = next(v for v in c.values() if isinstance(v, dict) and v.get("split") == "val_unseen" and
+                      v.get("metric") == "SR" and v.get("headline"))
+            if st["n"]:
+                rows.append(("%s-%s" % (block["model"], ctrl), "%s minus\n%s" % (
+                    block["row"], "\n".join(textwrap.wrap(c["row"], 48))), st))
+    if not rows:
+        return "no model and control share a seed with a val_unseen SR"
+    fig, ax = plt.subplots(figsize=(11, 1.8 + 0.6 * len(rows)))
+    for y, (gid, label, st) in enumerate(rows):
+        d = st["differences"]
+        offsets = np.linspace(-0.15, 0.15, len(d)) if len(d) > 1 else [0.0]  # the seeds side by side
+        ax.plot(d, y + np.asarray(offsets), "o", ms=5, color="C0", alpha=0.7, gid="seeds " + gid, label="one seed")
+        ax.plot([st["mean"]], [y], "|", ms=16, mew=2.5, color="k", gid="mean " + gid, label="mean, 95 % interval (t)")
+        if st["ci"]:
+            ax.plot(st["ci"], [y, y], "-", lw=1.5, color="k", gid="interval " + gid)
+            ax.plot([st["U"]], [y], "<", ms=7, color="C3", gid="U " + gid,
+                    label="U: the largest gain the data leave open (one-sided 95 %)")
+        ax.text(1.01, y, "%+.2f" % st["mean"] + (" [%.2f, %.2f]\nU %.2f" % (*st["ci"], st["U"]) if st["ci"] else ""),
+                transform=ax.get_yaxis_transform(), va="center", fontsize=8)
+    ax.axvline(0, color="k", lw=0.8, gid="zero")
+    for x in (-SMALLEST_EFFECT, SMALLEST_EFFECT):
+        ax.axvline(x, ls=":", color="0.4", gid="smallest effect", label="±%g points: the smallest effect worth "
+                   "reporting" % SMALLEST_EFFECT)
+    ax.set_yticks(range(len(rows)), [r[1] for r in rows], fontsize=8)
+    ax.set_ylim(len(rows) - 0.5, -0.5)  # the first row on top
+    ax.grid(axis="x", color="0.9")
+    measures = {st["measure"] for _, _, st in rows}
+    ax.set_xlabel("val_unseen SR, model minus control, paired by seed (points): %s" % (
+        "the mean of the last %d validations (the study's measure)" % LAST_K if measures == {MEASURES[1]}
+        else " or ".join(sorted(measures))))
+    handles = dict(zip(*ax.get_legend_handles_labels()[::-1]))  # one legend entry a label
+    ax.legend(handles.values(), handles.keys(), fontsize=7, ncol=2, loc="upper center", bbox_to_anchor=(0.5, -0.16))
+    state = "\n".join(textwrap.wrap(res["feature_note"].split(";")[0], 90))
+    ax.set_title("%s preset, seeds %s: mean [95 %% interval] and U on the right\nstate: %s" % (
+        res["preset"], ", ".join(map(str, res["seeds"])), state), fontsize=8)
+    return fig
+
+
 def plot_episode(run, data_dir):
     """The paper's Figure 5: the RPA best checkpoint's first val_unseen success (NE < 3 m), else its first episode,
     on its scan's graph from above, the annotated path against the agent's; and that episode."""
@@ -939,7 +991,7 @@ def figures(runs, res, data_dir, out_dir):
         runs, res["val_max"], {s: random_sr(res, s) for s in SPLITS}),
             "episode.png": episode_fig}
     if len(runs) > 1:
-        figs[STUDY] = plot_study(res)
+        figs.update({"study.png": plot_study(res), "differences.png": plot_differences(res)})
     out, record = {}, os.path.isfile(os.path.join(out_dir, RECORD))
     for name, fig in figs.items():
         status = "not run: " + fig if isinstance(fig, str) else "ok"
@@ -1216,7 +1268,7 @@ def main(argv=None):
             print(json.dumps({"record": args.record}))
             return 0
         runs, out = read_runs(args.runs, args.out, ("results.md", "results.json", *(
-            n for n in PLOTS if n != STUDY or len(args.runs) > 1)))
+            n for n in PLOTS if n not in OVER_SEEDS or len(args.runs) > 1)))
         res = collect(runs, args.wall, args.commit, "python -m support.report " + shlex.join(argv))
         pngs, episode = figures(runs, res, args.data_dir, out)
         res.update(out_dir=os.path.abspath(out), plots={k: status for k, (status, _) in pngs.items()}, episode=episode)

@@ -93,8 +93,8 @@ def test_an_out_onto_a_run_it_reads_or_any_other_run_or_record_is_refused(tmp_pa
     for one, run in zip(cell["per_seed"], (g0, g1)):
         with open(os.path.join(run, "eval", "rpa_last_val_unseen.metrics.json")) as f:
             assert one["metrics"] == json.load(f)
-    assert sorted(os.listdir(stem)) == ["envmodel_loss.png", "episode.png", "results.json", "results.md", "study.png",
-                                        "val_sr.png"]
+    assert sorted(os.listdir(stem)) == ["differences.png", "envmodel_loss.png", "episode.png", "results.json",
+                                        "results.md", "study.png", "val_sr.png"]
 
 
 # ----------------------------------------------------------------------------------------------------------

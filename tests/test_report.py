@@ -540,6 +540,56 @@ def test_the_study_plot_draws_the_last_k_mean_where_every_row_has_it(tmp_path):
     assert fig.axes[0].get_xlabel().endswith("last checkpoints, on every instruction")
 
 
+def test_the_differences_plot_draws_each_comparisons_paired_differences(tmp_path):
+    """differences.png, over several seeds: one row per model and control of the comparisons, in their order; its
+    dots the seeds' paired val_unseen SR differences (points) by the block's headline measure, their mean, 95 %
+    interval and U (one-sided 95 %), and the lines at 0 and at +-2 points. Planted bugs caught: the val_seen SR drawn
+    (the dense part: RPA minus RL continued 0 there, val_seen's last 4 being 0.5 for both); U drawn at the interval's
+    upper end (4.48, not 3.69); the last checkpoint drawn whatever the block's headline (the dense part: 1, 2, 3)."""
+    runs = progress_seeds(tmp_path)
+    assert report.main(runs + ["--commit", "abc1234"]) == 0
+    out = os.path.join(str(tmp_path), "cpu-geometry")
+    res, md = read(os.path.join(out, "results.json")), open(os.path.join(out, "results.md")).read()
+    assert res["plots"]["differences.png"] == "ok" and "](differences.png)" in md
+    import matplotlib.image
+    assert matplotlib.image.imread(os.path.join(out, "differences.png")).shape[:2] >= (300, 600)
+    fig = report.plot_differences(res)
+    ax = fig.axes[0]
+    drawn = {line.get_gid(): list(line.get_xdata()) for line in ax.get_lines() if line.get_gid()}
+    rows = ["rpa-rl_cont", "rpa-rpa_zeros", "rpa-rpa_untrained", "rpa_progress-rpa_progress_zeros",
+            "rpa_progress-rl_cont_progress", "rpa_progress-rpa"]
+    assert [t.get_text().split("\n")[0] for t in ax.get_yticklabels()] == ["RPA minus"] * 3 + [
+        "RPA, progress look-ahead (beyond the paper) minus"] * 3
+    assert [g[len("seeds "):] for g in drawn if g.startswith("seeds ")] == rows
+    expected = {"rpa-rl_cont": [1, 2, 3], "rpa-rpa_zeros": [5, 6, 7], "rpa-rpa_untrained": [0, 2],
+                "rpa_progress-rpa_progress_zeros": [0, 1, -1], "rpa_progress-rl_cont_progress": [4, 5, 6],
+                "rpa_progress-rpa": [3, 4, 2]}
+    for gid, d in expected.items():
+        assert drawn["seeds " + gid] == pytest.approx(d, abs=1e-9), gid
+        assert drawn["mean " + gid] == pytest.approx([sum(d) / len(d)], abs=1e-9), gid
+    assert drawn["interval rpa-rl_cont"] == pytest.approx([-0.484138, 4.484138], abs=1e-6)
+    assert drawn["U rpa-rl_cont"] == pytest.approx([2 + 2.919986 / math.sqrt(3)], abs=1e-6)  # t_{0.95, 2} sd / sqrt 3
+    assert drawn["U rpa-rpa_untrained"] == pytest.approx([1 + 6.313752 * math.sqrt(2) / math.sqrt(2)], abs=1e-5)
+    assert drawn["zero"] == [0, 0] and drawn["smallest effect"] == [2.0, 2.0]  # the last of -2 and +2
+    assert ax.get_xlabel().endswith("(points): last checkpoint")  # no log has a dense end
+
+    for k, run in enumerate(runs):  # the last four val_unseen SR: RPA 0.40, its controls 0.37; val_seen 0.5 for all
+        write(os.path.join(run, "rpa", "log.jsonl"), val_log([0.40] * 4))
+        for name in ("rl_cont", "rpa_zeros", "rpa_untrained")[:2 + (k < 2)]:  # the untrained model: seeds 0 and 1
+            write(os.path.join(run, name, "log.jsonl"), val_log([0.37] * 4))
+    assert report.main(runs + ["--commit", "abc1234"]) == 0
+    fig = report.plot_differences(read(os.path.join(out, "results.json")))
+    drawn = {line.get_gid(): list(line.get_xdata()) for line in fig.axes[0].get_lines() if line.get_gid()}
+    assert drawn["seeds rpa-rl_cont"] == pytest.approx([3, 3, 3]) and drawn["seeds rpa-rpa_untrained"] == \
+        pytest.approx([3, 3])  # the lookahead block's headline: the last 4 validations
+    assert drawn["seeds rpa_progress-rpa"] == pytest.approx([3, 4, 2])  # its block's: the last checkpoint
+    assert fig.axes[0].get_xlabel().endswith("(points): last 4 validations or last checkpoint")
+
+    one = runs[0]
+    assert report.main([one]) == 0
+    assert "differences.png" not in read(os.path.join(one, "results.json"))["plots"]
+
+
 # ----------------------------------------------------------------------------------------------------------
 # Beyond the paper: the progress look-ahead and its controls, the oracles of support/imagine.py and the gate
 
