@@ -243,8 +243,9 @@ def test_the_results_table_and_verdict_are_the_reports_over_the_records():
 
 def test_the_studys_report_is_what_report_py_makes_of_its_records(tmp_path):
     """results/study2/cpu-geometry/results.json, which README and docs read, is support/report.py's over the five
-    records today: every field but the command, the folder and the commit that wrote it (a record's metric changed
-    by hand, or a report left behind a change to report.py, is caught)."""
+    records today: every field but the command, the folder and the commit that wrote it, the records' folders read
+    from the checkout's root (a record's metric changed by hand, or a report left behind a change to report.py, is
+    caught; so was, in a clean clone, the absolute path of the checkout that wrote it)."""
     records = sorted(glob.glob(os.path.join(ROOT, "results", "study2", "cpu-geometry-s[0-4]")))
     assert len(records) == 5, records
     p = subprocess.run([sys.executable, "-m", "support.report", *records, "--out", str(tmp_path / "study")], cwd=ROOT,
@@ -256,6 +257,8 @@ def test_the_studys_report_is_what_report_py_makes_of_its_records(tmp_path):
         kept = json.load(f)
     for key in ("command", "out_dir", "commit"):
         made.pop(key), kept.pop(key)
+    for res in (made, kept):  # absolute where they were read: results/study2/<record>, under another root in a clone
+        res["run_dirs"] = ["/".join(d.split(os.sep)[-3:]) for d in res["run_dirs"]]
     assert made == kept
 
 
