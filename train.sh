@@ -417,8 +417,9 @@ done
 LANES=1
 if [ ${#seeds[@]} -eq 1 ] && [ "$JOBS" -ge 2 ]; then
   # One seed, JOBS >= 2: its stages in two lanes (together), one torch thread each unless OMP_NUM_THREADS says
-  # otherwise, as the seeds of a study run: 91-112 min on the 2-core machine (docs/speed.md), against 156 min of
-  # stage times one after the other.
+  # otherwise, as the seeds of a study run: on the 2-core machine the first study's seeds (steps 1 and 2) took
+  # 91-112 min, against 156 min of stage times one after the other; the second study's, with step 3 (the progress
+  # stages) and the oracles, about 3 h (docs/speed.md).
   LANES=2; export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
   pipeline "${seeds[0]}"
 elif [ "$JOBS" -eq 1 ]; then
