@@ -834,6 +834,25 @@ def plot_val_sr(runs, val_max, random=None):
     return fig
 
 
+def draw_seeds(ax, y, values, st, gid, spread):
+    """One row of study.png or differences.png at height y: each seed's value as a dot (side by side within
+    +-spread), their mean and its 95 % interval (st, paired_t's), each artist's gid "seeds GID", "mean GID",
+    "interval GID"."""
+    offsets = np.linspace(-spread, spread, len(values)) if len(values) > 1 else [0.0]
+    ax.plot(values, y + np.asarray(offsets), "o", ms=5, color="C0", alpha=0.7, gid="seeds " + gid, label="one seed")
+    ax.plot([st["mean"]], [y], "|", ms=16, mew=2.5, color="k", gid="mean " + gid, label="mean, 95 % interval (t)")
+    if st["ci"]:
+        ax.plot(st["ci"], [y, y], "-", lw=1.5, color="k", gid="interval " + gid)
+
+
+def study_title(res, right):
+    """The title of study.png and differences.png: preset, seeds, what stands on the right, and the state features
+    (geometry: ..., NOT the paper's ...)."""
+    state = "\n".join(textwrap.wrap(res["feature_note"].split(";")[0], 90))
+    return "%s preset, seeds %s: %s on the right\nstate: %s" % (res["preset"], ", ".join(map(str, res["seeds"])),
+                                                               right, state)
+
+
 def plot_study(res):
     """study.png, from the cells of results.json: for each model row (Table 1's policies, then Table 2's other
     rewards) each seed's val_unseen SR as a dot, the mean with its 95 % interval (Student's t over the seeds, as
@@ -867,11 +886,7 @@ def plot_study(res):
     random = random_sr(res, "val_unseen")
     fig, ax = plt.subplots(figsize=(11, 1.8 + 0.42 * len(rows)))
     for y, (name, label, sr, st, paper) in enumerate(rows):
-        offsets = np.linspace(-0.12, 0.12, len(sr)) if len(sr) > 1 else [0.0]  # the seeds side by side
-        ax.plot(sr, y + np.asarray(offsets), "o", ms=5, color="C0", alpha=0.7, gid="seeds " + name, label="one seed")
-        ax.plot([st["mean"]], [y], "|", ms=16, mew=2.5, color="k", gid="mean " + name, label="mean, 95 % interval (t)")
-        if st["ci"]:
-            ax.plot(st["ci"], [y, y], "-", lw=1.5, color="k", gid="interval " + name)
+        draw_seeds(ax, y, sr, st, name, 0.12)
         if paper is not None:
             ax.plot([100 * paper], [y], "D", ms=6, color="C3", gid="paper " + name,
                     label="the paper (its Table 1 or 2)")
@@ -889,9 +904,7 @@ def plot_study(res):
         else "last checkpoints, on every instruction"))
     handles = dict(zip(*ax.get_legend_handles_labels()[::-1]))  # one legend entry a label (its artists look alike)
     ax.legend(handles.values(), handles.keys(), fontsize=7, loc="center left")
-    state = "\n".join(textwrap.wrap(res["feature_note"].split(";")[0], 90))  # geometry: ..., NOT the paper's ...
-    ax.set_title("%s preset, seeds %s: mean [95 %% interval] on the right\nstate: %s" % (
-        res["preset"], ", ".join(map(str, res["seeds"])), state), fontsize=8)
+    ax.set_title(study_title(res, "mean [95 % interval]"), fontsize=8)
     return fig
 
 
@@ -914,12 +927,8 @@ def plot_differences(res):
         return "no model and control share a seed with a val_unseen SR"
     fig, ax = plt.subplots(figsize=(11, 1.8 + 0.6 * len(rows)))
     for y, (gid, label, st) in enumerate(rows):
-        d = st["differences"]
-        offsets = np.linspace(-0.15, 0.15, len(d)) if len(d) > 1 else [0.0]  # the seeds side by side
-        ax.plot(d, y + np.asarray(offsets), "o", ms=5, color="C0", alpha=0.7, gid="seeds " + gid, label="one seed")
-        ax.plot([st["mean"]], [y], "|", ms=16, mew=2.5, color="k", gid="mean " + gid, label="mean, 95 % interval (t)")
+        draw_seeds(ax, y, st["differences"], st, gid, 0.15)
         if st["ci"]:
-            ax.plot(st["ci"], [y, y], "-", lw=1.5, color="k", gid="interval " + gid)
             ax.plot([st["U"]], [y], "<", ms=7, color="C3", gid="U " + gid,
                     label="U: the largest gain the data leave open (one-sided 95 %)")
         ax.text(1.01, y, "%+.2f" % st["mean"] + (" [%.2f, %.2f]\nU %.2f" % (*st["ci"], st["U"]) if st["ci"] else ""),
@@ -937,9 +946,7 @@ def plot_differences(res):
         else " or ".join(sorted(measures))))
     handles = dict(zip(*ax.get_legend_handles_labels()[::-1]))  # one legend entry a label
     ax.legend(handles.values(), handles.keys(), fontsize=7, ncol=2, loc="upper center", bbox_to_anchor=(0.5, -0.16))
-    state = "\n".join(textwrap.wrap(res["feature_note"].split(";")[0], 90))
-    ax.set_title("%s preset, seeds %s: mean [95 %% interval] and U on the right\nstate: %s" % (
-        res["preset"], ", ".join(map(str, res["seeds"])), state), fontsize=8)
+    ax.set_title(study_title(res, "mean [95 % interval] and U"), fontsize=8)
     return fig
 
 
