@@ -1278,7 +1278,9 @@ def main(argv=None):
             n for n in PLOTS if n not in OVER_SEEDS or len(args.runs) > 1)))
         res = collect(runs, args.wall, args.commit, "python -m support.report " + shlex.join(argv))
         pngs, episode = figures(runs, res, args.data_dir, out)
-        res.update(out_dir=os.path.abspath(out), plots={k: status for k, (status, _) in pngs.items()}, episode=episode)
+        # the runs as the report's folder reaches them, so that a committed report names no machine's root
+        res.update(run_dirs=[os.path.relpath(d, out) for d in res["run_dirs"]],
+                   plots={k: status for k, (status, _) in pngs.items()}, episode=episode)
         md = render(res).encode()
         for name, (_, data) in pngs.items():
             if data is not None:

@@ -299,7 +299,7 @@ def test_a_record_reports_as_its_run_and_is_refused_where_it_would_overwrite(tmp
     assert ours["preset"] == "smoke" and ours["envmodel"]["per_seed"][0]["iteration"] == 4
     assert ours["diagnostics"]["rpa"]["val_unseen"]["summary"]["length_mean"]["n"] == 1
     assert theirs["plots"]["episode.png"] != "ok" and theirs["plots"]["val_sr.png"] == "ok"
-    for key in ("run_dirs", "out_dir", "command", "plots", "episode"):
+    for key in ("command", "plots", "episode"):  # run_dirs: "." in both
         ours.pop(key), theirs.pop(key)
     assert theirs == ours
     capsys.readouterr()

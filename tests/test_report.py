@@ -207,7 +207,7 @@ def test_one_run_writes_into_it_and_reads_an_old_envmodel_log(tmp_path):
     assert report.main([run, "--wall", "77"]) == 0
     res = read(os.path.join(run, "results.json"))
     md = open(os.path.join(run, "results.md")).read()
-    assert res["seeds"] == [0] and res["run_dirs"] == [os.path.abspath(run)]
+    assert res["seeds"] == [0] and res["run_dirs"] == ["."] and "out_dir" not in res
     rpa = res["table1"][-1]
     cell = rpa["ours"]["last"]["val_unseen"]
     assert cell["metrics"] == read(os.path.join(run, cell["source"])) and cell["std"]["SR"] is None
