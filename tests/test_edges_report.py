@@ -122,7 +122,7 @@ def test_a_record_reported_alone_keeps_its_own_episode_png_and_its_numbers(tmp_p
         committed = json.load(f)
     assert ours["plots"] == {"envmodel_loss.png": "ok", "val_sr.png": "ok", "episode.png": (
         "not run: no eval/rpa_best_val_unseen.results.json; the record's own episode.png is kept")}
-    for key in ("command", "commit", "run_dirs", "out_dir"):
+    for key in ("command", "commit"):
         ours.pop(key), committed.pop(key)
     assert ours == committed
     assert ours["comparisons"]["lookahead"]["headline"]["measure"] == "last checkpoint"  # validated every 250

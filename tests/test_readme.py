@@ -255,10 +255,10 @@ def test_the_studys_report_is_what_report_py_makes_of_its_records(tmp_path):
         made = json.load(f)
     with open(STUDY) as f:
         kept = json.load(f)
-    for key in ("command", "out_dir", "commit"):
+    for key in ("command", "commit"):
         made.pop(key), kept.pop(key)
-    for res in (made, kept):  # absolute where they were read: results/study2/<record>, under another root in a clone
-        res["run_dirs"] = ["/".join(d.split(os.sep)[-3:]) for d in res["run_dirs"]]
+    for res, folder in ((made, tmp_path / "study"), (kept, os.path.dirname(STUDY))):  # relative to the report
+        res["run_dirs"] = [os.path.relpath(os.path.join(folder, d), ROOT) for d in res["run_dirs"]]
     assert made == kept
 
 
