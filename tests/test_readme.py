@@ -11,7 +11,8 @@ test_train_sh.py> on the synthetic data, so train.sh's checks of its settings an
 Planted bugs caught: a misspelt flag in README (`--splt val_unseen`: "unrecognized arguments"); a setting
 train.sh refuses (`SEED=2 ABLATION=all bash train.sh`: exit 2); a link to a heading that is not there
 (`#deviation-16`); a cell of the results table changed (RPA's 37.8 -> 37.9); a number of the verdict (U 1.77 ->
-1.78) or the gate's range (0.48 -> 0.49) changed; a U of docs/results.md's five-seed table changed (1.77 -> 1.78)."""
+1.78) or the gate's range (0.48 -> 0.49) changed; a U of docs/results.md's five-seed table changed (1.77 -> 1.78); a U of the five-seed report's results.json changed
+(1.77 -> 1.78: both its tests fail)."""
 import argparse
 import glob
 import importlib
@@ -23,6 +24,7 @@ import shlex
 import subprocess
 import sys
 
+import pytest
 
 import conftest
 import test_train_sh
@@ -34,6 +36,9 @@ MAX_BYTES = 9000  # the issue's limit
 FIRST_SCREEN = 60  # lines: what it is, the files, set-up and the three uses come before the results
 STUDY = os.path.join(ROOT, "results", "study2", "cpu-geometry", "results.json")  # the report README's Results show
 STUDY_COMMAND = "python -m support.report results/study2/cpu-geometry-s[0-4]"  # the command that wrote it
+FIVE = os.path.join(ROOT, "results", "study2", "five-seeds", "results.json")  # the report after five seeds, which
+# decided the three more (docs/results.md, "Five seeds"), kept as it was drawn
+REPORTS = {STUDY: ("cpu-geometry-s[0-4]", 5), FIVE: ("cpu-geometry-s[0-4]", 5)}  # each report: its records' glob
 INLINE = re.compile(r"`([^`\n]+)`")
 TRAIN_SH = re.compile(r"^(\w+=\S+ )*bash train\.sh( test)?$")  # settings as shell words, then the script
 
@@ -241,23 +246,26 @@ def test_the_results_table_and_verdict_are_the_reports_over_the_records():
     check_verdict(md, res)
 
 
-def test_the_studys_report_is_what_report_py_makes_of_its_records(tmp_path):
-    """results/study2/cpu-geometry/results.json, which README and docs read, is support/report.py's over the five
-    records today: every field but the command, the folder and the commit that wrote it, the records' folders read
-    from the checkout's root (a record's metric changed by hand, or a report left behind a change to report.py, is
-    caught; so was, in a clean clone, the absolute path of the checkout that wrote it)."""
-    records = sorted(glob.glob(os.path.join(ROOT, "results", "study2", "cpu-geometry-s[0-4]")))
-    assert len(records) == 5, records
+@pytest.mark.parametrize("kept_path", list(REPORTS), ids=lambda p: os.path.basename(os.path.dirname(p)))
+def test_the_studys_reports_are_what_report_py_makes_of_their_records(tmp_path, kept_path):
+    """results/study2/cpu-geometry/results.json, which README and docs read, and five-seeds/, which docs read, are
+    support/report.py's over their records today: every field but the command, the folder and the commit that wrote
+    it, the records' folders read from the checkout's root (a record's metric changed by hand, or a report left
+    behind a change to report.py, is caught; so was, in a clean clone, the absolute path of the checkout that wrote
+    it)."""
+    pattern, count = REPORTS[kept_path]
+    records = sorted(glob.glob(os.path.join(ROOT, "results", "study2", pattern)))
+    assert len(records) == count, records
     p = subprocess.run([sys.executable, "-m", "support.report", *records, "--out", str(tmp_path / "study")], cwd=ROOT,
                        capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-2000:]
     with open(tmp_path / "study" / "results.json") as f:
         made = json.load(f)
-    with open(STUDY) as f:
+    with open(kept_path) as f:
         kept = json.load(f)
     for key in ("command", "commit"):
         made.pop(key), kept.pop(key)
-    for res, folder in ((made, tmp_path / "study"), (kept, os.path.dirname(STUDY))):  # relative to the report
+    for res, folder in ((made, tmp_path / "study"), (kept, os.path.dirname(kept_path))):  # relative to the report
         res["run_dirs"] = [os.path.relpath(os.path.join(folder, d), ROOT) for d in res["run_dirs"]]
     assert made == kept
 
@@ -271,10 +279,10 @@ FIVE_SEEDS = {"RPA minus RL continued": ("lookahead", "rl_cont"), "RPA minus tau
 
 def test_the_second_studys_five_seed_table_in_docs_is_the_reports():
     """docs/results.md's "Five seeds" table: each difference's paired mean, sd, 95 % interval, U and verdict by both
-    measures, as results/study2/cpu-geometry/results.json has them (a planted 1.77 -> 1.78 is caught)."""
+    measures, as results/study2/five-seeds/results.json has them (a planted 1.77 -> 1.78 is caught)."""
     with open(os.path.join(ROOT, "docs", "results.md"), encoding="utf-8") as f:
         doc = f.read().split("### Five seeds", 1)[1]
-    with open(STUDY) as f:
+    with open(FIVE) as f:
         res = json.load(f)
     lines = ("| difference |" + doc.split("| difference |", 1)[1]).split("\n\n", 1)[0].splitlines()[2:]
     assert [line.split("|")[1].strip() for line in lines] == list(FIVE_SEEDS), lines
