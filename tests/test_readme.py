@@ -277,12 +277,16 @@ FIVE_SEEDS = {"RPA minus RL continued": ("lookahead", "rl_cont"), "RPA minus tau
               "`rpa_progress` minus RPA (not a headline)": ("progress", "rpa")}
 
 
-def test_the_second_studys_five_seed_table_in_docs_is_the_reports():
+DOC_TABLES = {"### Five seeds": FIVE}  # docs/results.md's sections of the second study: the report each table is
+
+
+@pytest.mark.parametrize("heading", list(DOC_TABLES))
+def test_the_second_studys_tables_in_docs_are_the_reports(heading):
     """docs/results.md's "Five seeds" table: each difference's paired mean, sd, 95 % interval, U and verdict by both
     measures, as results/study2/five-seeds/results.json has them (a planted 1.77 -> 1.78 is caught)."""
     with open(os.path.join(ROOT, "docs", "results.md"), encoding="utf-8") as f:
-        doc = f.read().split("### Five seeds", 1)[1]
-    with open(FIVE) as f:
+        doc = f.read().split(heading, 1)[1]
+    with open(DOC_TABLES[heading]) as f:
         res = json.load(f)
     lines = ("| difference |" + doc.split("| difference |", 1)[1]).split("\n\n", 1)[0].splitlines()[2:]
     assert [line.split("|")[1].strip() for line in lines] == list(FIVE_SEEDS), lines
