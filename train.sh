@@ -377,14 +377,19 @@ pipeline() {
   say "evaluation of ${names[*]} (best and last checkpoints; last with shuffled instructions)"
   evaluate "${names[@]}"
 
-  say "NumPy inference of the RPA model, its best and last checkpoints (must equal PyTorch)"
+  say "NumPy inference of the RPA model, its best and last checkpoints (must equal PyTorch, ties apart)"
   for which in best last; do  # exported again only while a check of it is missing
-    [ -f "$RUN/eval/numpy_rpa_${which}_val_seen.metrics.json" ] &&
-      [ -f "$RUN/eval/numpy_rpa_${which}_val_unseen.metrics.json" ] ||
+    local check=$RUN/eval/numpy_rpa_$which
+    [ -f "${check}_val_seen.metrics.json" ] && [ -f "${check}_val_unseen.metrics.json" ] &&
+      [ -f "${check}_val_seen.parity.json" ] && [ -f "${check}_val_unseen.parity.json" ] ||
       "$PY" rpa.py export "$RUN/rpa/$which.pt" "$RUN/rpa/$which.npz" > /dev/null
     for split in val_seen val_unseen; do
-      stage "$RUN/eval/numpy_rpa_${which}_$split.metrics.json" last_line "$PY" infer_numpy.py "$RUN/rpa/$which.npz" \
-        --split "$split" --limit "$EVAL_LIMIT" --out "$RUN/eval/numpy_rpa_${which}_$split.results.json"
+      stage "${check}_$split.metrics.json" last_line "$PY" infer_numpy.py "$RUN/rpa/$which.npz" \
+        --split "$split" --limit "$EVAL_LIMIT" --out "${check}_$split.results.json"
+      # where the trajectories part, if they do: a float32 tie of two logits, or a difference (support/parity.py)
+      stage "${check}_$split.parity.json" "$PY" -m support.parity "$RUN/rpa/$which.npz" --split "$split" \
+        --limit "$EVAL_LIMIT" --pytorch "$RUN/eval/rpa_${which}_$split.results.json" \
+        --numpy "${check}_$split.results.json"
     done
   done
   if fresh "$RUN" "$RUN"; then say "report of seed $1: no stage output newer than $RUN/results.md, kept as it was"
@@ -395,15 +400,16 @@ pipeline() {
   say "done: $RUN/results.md"
 }
 
-# fresh OUT RUN...: OUT/results.md exists and no stage output of the RUNs (a baseline, a done.json, a metrics file,
-# an oracle's table.md)
+# fresh OUT RUN...: OUT/results.md exists and no stage output of the RUNs (a baseline, a done.json, a metrics or parity
+# file, an oracle's table.md)
 # is newer: the report is redone only when something new was made (a rerun that trains nothing keeps the report and
 # its wall time, "train.sh: N s", the time of the invocation that last made something), or when a report was cut
 # short (results.md is its last file). After changing the report's code: python -m support.report RUN --wall N.
 fresh() {
   local out=$1; shift
   [ -f "$out/results.md" ] &&
-    [ -z "$(find "$@" \( -name 'baseline_*.json' -o -name done.json -o -name '*.metrics.json' -o -name table.md \) \
+    [ -z "$(find "$@" \( -name 'baseline_*.json' -o -name done.json -o -name '*.metrics.json' -o -name '*.parity.json' \
+      -o -name table.md \) \
       -newer "$out/results.md" -print -quit)" ]
 }
 

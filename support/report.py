@@ -11,8 +11,9 @@ differences.png (each model minus each control, paired by seed: the verdict).
 
 Reads only what the pipeline measured; a missing file is "not run". Writes into the one run it reports alone (a
 record: a plot it cannot draw keeps the record's file) or into a folder of its own, never into another run folder or
-record. Exit 0; 1 when infer_numpy.py does not reproduce the PyTorch metrics of RPA; 2 on bad input (one line, nothing
-written) or, with --strict, an empty cell; 130 on Ctrl-C (one line).
+record. Exit 0; 1 when infer_numpy.py does not reproduce the PyTorch metrics or trajectories of RPA (a trajectory
+that parts at a float32 tie, support/parity.py, counts as reproduced); 2 on bad input (one line, nothing written) or,
+with --strict, an empty cell; 130 on Ctrl-C (one line).
 What each row and table means: docs/results.md, "The report".
 """
 import argparse
@@ -59,6 +60,8 @@ IMAGINED = ("rpa", "rpa_progress")  # the policies whose look-ahead support/imag
 FILES = {n: {"measured": "baseline_%s_%%s.json" % n} if n in BASELINES else
          {w: "eval/%s_%s_%%s.metrics.json" % (n, w) for w in ("last", "best")} for n in BASELINES + POLICY_RUNS}
 NUMPY_TOL = 1e-9  # infer_numpy.py against PyTorch: each metric and pose within this, absolute
+TIE_TOL = 1e-5  # a trajectory that parts where NumPy's logits of its action and PyTorch's are within this is a tie
+# of float32 rounding (support/parity.py; PyTorch's and NumPy's logits agree within 4e-6: docs/numpy.md, "Ties")
 RUN_NAME = re.compile(r"^(?P<preset>[^-]+)-(?P<features>.+)-s(?P<seed>\d+)$")  # train.sh: <preset>-<features>-s<seed>
 RUN_FIELDS = {"features", "data_dir", "seed", "device", "feedback", "reward", "iters", "predictor_residual",
               "imagination"}  # config fields that train.sh sets per run: the seeds of one preset may differ in them
@@ -68,7 +71,7 @@ NUMPY_STATUS = ("equal", "differ", "not run")  # read_large's numpy_check status
 # the files of a run that its record copies: each stage's log, done.json and metrics, the baselines, and what
 # support/imagine.py measured (imagination.json, table.md; not its ~100 KB imagination.png, one decision's picture)
 KEPT = re.compile(r"^(baseline_\w+\.json|machines\.txt|imagine_\w+/(imagination\.json|table\.md)|"
-                  r"[\w.-]+/(done\.json|log\.jsonl|wall_s|[\w.-]+\.metrics\.json|log\w*\.txt))$")
+                  r"[\w.-]+/(done\.json|log\.jsonl|wall_s|[\w.-]+\.(metrics|parity)\.json|log\w*\.txt))$")
 NO_OP = "no-op"  # a pose that does not change in mid-episode: camera up at the top or down at the bottom
 ACTION_KINDS = E.ACTIONS + (NO_OP,)
 MOVES = {(1, 0): "right", (-1, 0): "left", (0, 1): "up", (0, -1): "down"}  # (heading, elevation) in steps
@@ -233,6 +236,22 @@ def both_status(statuses):
     return "not run" if not run else "differ" if any(s != "equal" for s in run) else "equal"
 
 
+def ties_of(path, apart):
+    """The parting steps (support/parity.py's file at path) of the episodes whose trajectories differ (apart), where
+    each is a tie: NumPy's logit of its action and of PyTorch's within TIE_TOL; [] where there is no such file, it
+    names other episodes, or one parting is not a tie."""
+    x = read(path)
+    if x is None:
+        return []
+    need(path, isinstance(x, dict) and isinstance(x.get("differ"), list) and all(
+        isinstance(d, dict) and isinstance(d.get("instr_id"), str) and (d.get("gap") is None or E.is_number(
+            d["gap"])) for d in x["differ"]), "the file", x, "support/parity.py's (differ: [{instr_id, gap}, ...])")
+    ties = [{k: d.get(k) for k in ("instr_id", "step", "numpy", "pytorch", "gap")} for d in x["differ"]]
+    ok = sorted(d["instr_id"] for d in ties) == sorted(apart) and all(
+        d["gap"] is not None and 0 <= d["gap"] <= TIE_TOL for d in ties)
+    return ties if ok else []
+
+
 def numpy_check(run):
     """infer_numpy.py against PyTorch on the RPA model's trajectories, per split: its metrics within NUMPY_TOL, its
     trajectories the same. {"status": of the two checkpoints together (both_status), "splits": the best
@@ -248,14 +267,17 @@ def numpy_check(run):
             if np_m is None or pt_m is None:
                 splits[s] = "not run" if np_m is None else "no PyTorch metrics to compare with"
                 continue
-            same = [r["instr_id"] for r in pt] == [r["instr_id"] for r in nq] and all(
-                len(a["trajectory"]) == len(b["trajectory"]) and all(p[0] == q[0] and np.allclose(
-                    p[1:], q[1:], rtol=0, atol=NUMPY_TOL) for p, q in zip(a["trajectory"], b["trajectory"]))
-                for a, b in zip(pt, nq))
+            same = [r["instr_id"] for r in pt] == [r["instr_id"] for r in nq]
+            apart = [a["instr_id"] for a, b in zip(pt, nq) if not same or len(a["trajectory"]) != len(
+                b["trajectory"]) or not all(p[0] == q[0] and np.allclose(p[1:], q[1:], rtol=0, atol=NUMPY_TOL)
+                                            for p, q in zip(a["trajectory"], b["trajectory"]))]
+            ties = ties_of(stem % "numpy_" + ".parity.json", apart) if apart else []
             splits[s] = {"differ": {k: (pt_m.get(k), np_m.get(k)) for k in sorted(set(pt_m) | set(np_m))
                                     if not (k in pt_m and k in np_m and abs(pt_m[k] - np_m[k]) <= NUMPY_TOL)},
                          "trajectories": "not compared (a results file is missing)" if not (pt and nq) else
-                         "identical (%d episodes)" % len(pt) if same else "differ"}
+                         "identical (%d episodes)" % len(pt) if not apart else
+                         "identical but for %d ties of %d episodes" % (len(ties), len(pt)) if ties else "differ",
+                         **({"ties": ties} if ties else {})}
         checks[w] = {"status": split_status(splits), "splits": splits}
     return {"status": both_status([c["status"] for c in checks.values()]), "splits": checks["best"]["splits"],
             "last": checks["last"]}
@@ -1158,6 +1180,13 @@ def numpy_md(nc):
         text = "**differ**" if st == "differ" else st if st != "not run" else "not run (%s)" % (
             "; ".join(why) if w == "last" and why else "no eval/numpy_rpa_%s_*.metrics.json" % w)
         lines.append("- %s checkpoint: %s" % (w, text))
+    ties = [(one["seed"], w, s, t) for one in nc["per_seed"] for w, splits in (("best", one.get("splits", {})), (
+        "last", one.get("last", {}).get("splits", {}))) for s, v in splits.items() if isinstance(v, dict)
+        for t in v.get("ties", [])]
+    lines += ["- a tie (support/parity.py: where the trajectories part, NumPy's logit of its action minus that of "
+              "PyTorch's is %.3g, within %g): seed %s, %s checkpoint, %s, episode %s, step %s, NumPy %s, PyTorch %s"
+              % (t["gap"], TIE_TOL, "unknown" if seed is None else seed, w, s, t["instr_id"], t["step"], t["numpy"],
+                 " or ".join(t["pytorch"] or ["none"])) for seed, w, s, t in ties]
     return lines
 
 
@@ -1192,8 +1221,8 @@ def render(res):
     lines = ["# Results: %s preset, %s features, %s %s" % (res["preset"], res["features"] or "unknown", seed_word,
                                                            seed_list), ""]
     if nc["status"] == "differ":
-        lines += ["**FAIL: the NumPy inference of the RPA model does not reproduce the PyTorch metrics** (see the "
-                  "NumPy check below).", ""]
+        lines += ["**FAIL: the NumPy inference of the RPA model does not reproduce the PyTorch metrics or "
+                  "trajectories** (see the NumPy check below).", ""]
     lines += [
         "- **Features:** %s" % res["feature_note"],
         "- **Preset:** %s; **%s:** %s; **commit:** %s; **this report:** `%s`" % (
@@ -1293,9 +1322,9 @@ def main(argv=None):
     except (E.DataError, KeyboardInterrupt, BrokenPipeError) as err:
         return E.cli_exit(err)
     if res["numpy_check"]["status"] == "differ":
-        print("FAIL: the NumPy inference of the RPA model does not reproduce the PyTorch metrics: %s" % json.dumps(
-            [{"seed": one["seed"], "best": one["splits"], "last": one["last"]["splits"]}
-             for one in res["numpy_check"]["per_seed"]]), file=sys.stderr)
+        print("FAIL: the NumPy inference of the RPA model does not reproduce the PyTorch metrics or trajectories: "
+              + json.dumps([{"seed": one["seed"], "best": one["splits"], "last": one["last"]["splits"]}
+                            for one in res["numpy_check"]["per_seed"]]), file=sys.stderr)
         return 1
     if args.strict and res["missing"]:
         print("error: %d cells have no measurement, e.g. %s" % (len(res["missing"]), res["missing"][0]),

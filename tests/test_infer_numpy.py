@@ -28,6 +28,7 @@ import env_r2r as E
 import infer_numpy as N
 import rpa
 from support import bench as bench_infer
+from support import parity, report
 from support import runs
 from support import runs as R
 import pickle
@@ -58,6 +59,8 @@ TOL = dict(rtol=1e-5, atol=1e-5)
 # python -c NO_TORCH SCRIPT ARGS...: runs SCRIPT with `import torch` failing
 NO_TORCH = ("import sys, runpy; sys.modules['torch'] = None; sys.argv = sys.argv[1:]; "
             "runpy.run_path(sys.argv[0], run_name='__main__')")
+NO_TORCH_MODULE = NO_TORCH.replace("run_path", "run_module").replace("sys.argv[0], run_name", "sys.argv[0], "
+                                                                     "alter_sys=True, run_name")  # -m MODULE
 
 
 def make(variant, vocab, feature_dim, path):
@@ -465,6 +468,78 @@ def test_forward_is_never_taken_where_it_is_not_available_in_numpy(synth, tmp_pa
         assert not ((actions == E.FORWARD) & ~can).any()
         assert ((actions == E.FORWARD) == (live & can)).all()
         assert (logits[..., E.FORWARD][~can] < -1e8).all()
+
+
+# ----------------------------------------------------------------------------------------------------------
+# support/parity.py: where the two implementations' trajectories part, a tie or a difference
+
+
+def test_parity_names_the_step_where_trajectories_part_and_its_gap(synth, tmp_path):
+    """support/parity.py on a model whose left and right logits tie at every step (the head's last rows equal) and
+    "PyTorch" trajectories made from NumPy's: one that takes the other turn where NumPy turned (a tie: a gap within
+    TIE_TOL, the other turn named), one that turns left where NumPy did something else (a difference: the gap is
+    NumPy's logit of its action minus that of left, measured here), the rest identical (not listed); the CLI, run
+    with `import torch` failing, writes the same JSON on stdout. Planted bugs caught: the state a step late
+    (states[k + 1]: no action gives the pose); the gap of NumPy's action against itself (0 where it is not a tie)."""
+    d, world, _, vocab = synth
+    _, episodes, _ = E.load(d, "val_seen", vocab=vocab)
+    n, tied = len(episodes), str(tmp_path / "tied.npz")
+    for seed in range(20):  # the first random agent that, tied, both turns and does something else
+        _, ckpt = bench_infer.random_agent(vocab, world.feature_dim, "smoke", "rl", seed, spread=3.0, stop_bias=1.0)
+        params, meta = bench_infer.exported(ckpt, str(tmp_path / "m.npz"))
+        with np.load(tmp_path / "m.npz") as z:
+            flat = dict(z)
+        fc = "policy.head.fc%d." % len(params["policy"]["head"])
+        for k in ("weight", "bias"):  # left's row for right's: the two logits tie
+            flat[fc + k][E.RIGHT] = flat[fc + k][E.LEFT]
+        np.savez(tied, **flat)
+        params, meta = N.load_export(tied)
+        cfg = meta["config"]
+        env = E.R2RBatch(world, episodes, 100, max_steps=cfg["max_steps"])
+        logits, actions = N.rollout(params, cfg, env, env.reset(np.arange(n)))
+        mine = env.trajectories()
+        turns = [(k, b) for k in range(len(actions)) for b in range(n)
+                 if actions[k, b] in (E.LEFT, E.RIGHT) and len(mine[b]["trajectory"]) > k + 1]
+        others = [(k, b) for k in range(len(actions)) for b in range(n) if actions[k, b] not in (E.LEFT, E.RIGHT)
+                  and len(mine[b]["trajectory"]) > k + 1 and turns and b != turns[0][1]]
+        if turns and others:
+            break
+    assert turns and others
+    pytorch = json.loads(json.dumps(mine))
+    for (k, b), a in ((turns[0], E.LEFT + E.RIGHT - actions[turns[0]]), (others[0], E.LEFT)):
+        vp, view = (x[b] for x in env.history[k])
+        p = parity.pose(world, world.transition[vp * E.N_VIEWS + view, a])
+        pytorch[b]["trajectory"] = mine[b]["trajectory"][: k + 1] + [p, p]  # the other action, then stop
+    numpy_ = {r["instr_id"]: r["trajectory"] for r in mine}
+    res = parity.compare(params, cfg, world, episodes, {r["instr_id"]: r["trajectory"] for r in pytorch}, numpy_, 100)
+    (kt, bt), (ko, bo) = turns[0], others[0]
+    tie, diff = sorted(res["differ"], key=lambda x: x["instr_id"] != mine[bt]["instr_id"])
+    assert res["episodes"] == n and len(res["differ"]) == 2
+    assert (tie["instr_id"], tie["step"], tie["numpy"], tie["pytorch"]) == (
+        mine[bt]["instr_id"], kt, E.ACTIONS[actions[kt, bt]], [E.ACTIONS[E.LEFT + E.RIGHT - actions[kt, bt]]])
+    assert 0 <= tie["gap"] <= report.TIE_TOL
+    assert (diff["instr_id"], diff["step"], diff["numpy"], diff["pytorch"]) == (
+        mine[bo]["instr_id"], ko, E.ACTIONS[actions[ko, bo]], ["left"])
+    assert diff["gap"] == pytest.approx(float(logits[ko, bo, actions[ko, bo]] - logits[ko, bo, E.LEFT]), abs=1e-6)
+    assert diff["gap"] > 1e-2 and diff["logits"] == logits[ko, bo].tolist()
+
+    pt_file, np_file = tmp_path / "pt.json", tmp_path / "np.json"
+    pt_file.write_text(json.dumps(pytorch))
+    np_file.write_text(json.dumps(mine))
+    cli = subprocess.run([sys.executable, "-c", NO_TORCH_MODULE, "support.parity", tied, "--split", "val_seen",
+                          "--data-dir", d, "--pytorch", str(pt_file), "--numpy", str(np_file)],
+                         cwd=ROOT, capture_output=True, text=True)
+    assert cli.returncode == 0, cli.stderr
+    assert json.loads(cli.stdout) == dict(json.loads(json.dumps(res)), split="val_seen")
+    assert "2 of %d trajectories differ" % n in cli.stderr
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(mine[1:]))  # one episode short
+    for args, msg in (([np_file.name.replace("np", "none")], "cannot read"), ([str(bad)], "different instructions"),
+                      ([str(np_file), "--out", tied], "refusing")):
+        cli = subprocess.run([sys.executable, "-m", "support.parity", tied, "--split", "val_seen", "--data-dir", d,
+                              "--pytorch", str(pt_file), "--numpy", *args], cwd=ROOT, capture_output=True, text=True)
+        lines = cli.stderr.strip().splitlines()
+        assert (cli.returncode, len(lines)) == (2, 1) and msg in lines[0], (args, cli.stderr)
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -428,6 +428,11 @@ def test_train_sh_numpy_inference_equals_pytorch(pipeline):
         assert read(os.path.join(run, "eval", "numpy_rpa_best_%s.metrics.json" % s)).keys() == \
             read(os.path.join(run, "eval", "rpa_best_%s.metrics.json" % s)).keys()
     assert "NumPy metrics equal PyTorch" in open(os.path.join(run, "results.md")).read()
+    for w in ("best", "last"):  # support/parity.py after each: no trajectory parts
+        for s in report.SPLITS:
+            parity = read(os.path.join(run, "eval", "numpy_rpa_%s_%s.parity.json" % (w, s)))
+            n = len(read(os.path.join(run, "eval", "numpy_rpa_%s_%s.results.json" % (w, s))))
+            assert (parity["differ"], parity["split"], parity["episodes"]) == ([], s, n) and n > 0
 
 
 def test_train_sh_plots_are_pngs(pipeline):

@@ -815,6 +815,48 @@ def test_the_numpy_check_reads_the_best_and_the_last_checkpoints(tmp_path, capsy
     assert report.main([rec]) == 1
 
 
+def test_a_trajectory_that_parts_at_a_tie_is_equal_and_one_that_does_not_is_a_failure(tmp_path, capsys):
+    """The NumPy check with support/parity.py's file: a trajectory that parts from PyTorch's where NumPy's logits of
+    the two actions are within TIE_TOL is a tie (status equal, exit 0, the tie listed in results.md, its file kept in
+    a record); a gap above it, none (no action gives PyTorch's pose), a file naming another episode, or no file:
+    differ, exit 1. Planted bugs caught: ties_of not reading the gap (every parting a tie: exit 0 at a gap of 1e-4);
+    not matching the episodes (exit 0 where the file names another); KEPT without parity files (the record's
+    results.md lists no tie)."""
+    run = make_seed(tmp_path, 0, sr=0.3, tl=9.0, episodes=[STOP])
+    numpy_files(run, "best")
+    numpy_files(run, "last")
+    np_res = os.path.join(run, "eval", "numpy_rpa_last_val_seen.results.json")
+    write(np_res, [{"instr_id": "0_0", "trajectory": LRFS}])  # the same metrics, another trajectory
+    parity = os.path.join(run, "eval", "numpy_rpa_last_val_seen.parity.json")
+    one = {"instr_id": "0_0", "step": 0, "numpy": "left", "pytorch": ["stop"], "logits": [1.0] * 6}
+    for gap, iid, code in ((0.0, "0_0", 0), (report.TIE_TOL, "0_0", 0), (1e-4, "0_0", 1), (None, "0_0", 1),
+                           (0.0, "1_0", 1)):
+        write(parity, {"episodes": 1, "differ": [dict(one, gap=gap, instr_id=iid)], "split": "val_seen"})
+        capsys.readouterr()
+        assert report.main([run]) == code, (gap, iid)
+        nc = read(os.path.join(run, "results.json"))["numpy_check"]
+        traj = nc["per_seed"][0]["last"]["splits"]["val_seen"]["trajectories"]
+        assert (nc["status"], traj) == (("equal", "identical but for 1 ties of 1 episodes") if code == 0 else
+                                        ("differ", "differ")), (gap, iid)
+        assert ("FAIL" in capsys.readouterr().err) == (code == 1)
+    write(parity, {"episodes": 1, "differ": [dict(one, gap=0.0)], "split": "val_seen"})
+    assert report.main([run]) == 0
+    tie = ("- a tie (support/parity.py: where the trajectories part, NumPy's logit of its action minus that of "
+           "PyTorch's is 0, within 1e-05): seed 0, last checkpoint, val_seen, episode 0_0, step 0, NumPy left, "
+           "PyTorch stop")
+    assert tie in open(os.path.join(run, "results.md")).read()
+    rec = str(tmp_path / "record")
+    report.write_record(run, rec)
+    assert os.path.isfile(os.path.join(rec, "eval", "numpy_rpa_last_val_seen.parity.json"))
+    assert report.main([rec]) == 0  # a record of no checkpoint: its seed unknown
+    assert tie.replace("seed 0", "seed unknown") in open(os.path.join(rec, "results.md")).read()
+    os.unlink(parity)  # no file: the trajectories differ
+    assert report.main([run]) == 1
+    write(parity, {"differ": [{"instr_id": 3}]})  # not parity.py's: one line, exit 2
+    assert report.main([run]) == 2
+    assert "numpy_rpa_last_val_seen.parity.json: the file is" in capsys.readouterr().err
+
+
 # ----------------------------------------------------------------------------------------------------------
 # Bad input: one line "error: ...", exit 2, and no file created or changed; through report.main in this process
 # (what `python -m support.report` answers, without a process's imports), the torn log through the real CLI

@@ -588,6 +588,7 @@ FAILS = [  # (the call that fails, the file its stage would have written, the ca
     (r"^rpa.py train .*--imagination zeros", "rpa_zeros/done.json", "rpa.py train rpa_zeros --resume"),
     (r"^rpa.py eval .*--shuffle-instructions", "eval/rpa_last_val_unseen.shuffled.metrics.json", "rpa.py eval"),
     (r"^infer_numpy.py .*val_unseen", "eval/numpy_rpa_best_val_unseen.metrics.json", "infer_numpy.py"),
+    (r"^support.parity .*val_unseen", "eval/numpy_rpa_best_val_unseen.parity.json", "support.parity"),
     (r"^support.report", "results.md", "support.report"),
 ]
 
