@@ -276,7 +276,8 @@ def numpy_check(run):
                                     if not (k in pt_m and k in np_m and abs(pt_m[k] - np_m[k]) <= NUMPY_TOL)},
                          "trajectories": "not compared (a results file is missing)" if not (pt and nq) else
                          "identical (%d episodes)" % len(pt) if not apart else
-                         "identical but for %d ties of %d episodes" % (len(ties), len(pt)) if ties else "differ",
+                         "identical but for %d tie%s of %d episodes" % (len(ties), "s"[:len(ties) > 1], len(pt))
+                         if ties else "differ",
                          **({"ties": ties} if ties else {})}
         checks[w] = {"status": split_status(splits), "splits": splits}
     return {"status": both_status([c["status"] for c in checks.values()]), "splits": checks["best"]["splits"],

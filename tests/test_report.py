@@ -836,7 +836,7 @@ def test_a_trajectory_that_parts_at_a_tie_is_equal_and_one_that_does_not_is_a_fa
         assert report.main([run]) == code, (gap, iid)
         nc = read(os.path.join(run, "results.json"))["numpy_check"]
         traj = nc["per_seed"][0]["last"]["splits"]["val_seen"]["trajectories"]
-        assert (nc["status"], traj) == (("equal", "identical but for 1 ties of 1 episodes") if code == 0 else
+        assert (nc["status"], traj) == (("equal", "identical but for 1 tie of 1 episodes") if code == 0 else
                                         ("differ", "differ")), (gap, iid)
         assert ("FAIL" in capsys.readouterr().err) == (code == 1)
     write(parity, {"episodes": 1, "differ": [dict(one, gap=0.0)], "split": "val_seen"})
