@@ -10,8 +10,10 @@ test_train_sh.py> on the synthetic data, so train.sh's checks of its settings an
 
 Planted bugs caught: a misspelt flag in README (`--splt val_unseen`: "unrecognized arguments"); a setting
 train.sh refuses (`SEED=2 ABLATION=all bash train.sh`: exit 2); a link to a heading that is not there
-(`#deviation-16`); a cell of the results table changed (RPA's 37.8 -> 37.9); a number of the verdict (U 1.77 ->
-1.78) or the gate's range (0.48 -> 0.49) changed; a U of docs/results.md's five-seed table changed (1.77 -> 1.78); a U of the five-seed report's results.json changed
+(`#deviation-16`); a cell of the results table changed (RPA's 37.8 -> 37.9, over five seeds; over eight, RPA's
+val_unseen cell up 0.1); a number of the verdict (U 1.77 -> 1.78; over eight seeds, RPA minus tau' = 0's upper end
+up 0.01) or the gate's range (0.48 -> 0.49) changed; a U of docs/results.md's five-seed table changed (1.77 -> 1.78),
+or of its eight-seed table (RPA minus RL continued's U up 0.01); a U of the five-seed report's results.json changed
 (1.77 -> 1.78: both its tests fail)."""
 import argparse
 import glob
@@ -35,10 +37,10 @@ README = os.path.join(ROOT, "README.md")
 MAX_BYTES = 9000  # the issue's limit
 FIRST_SCREEN = 60  # lines: what it is, the files, set-up and the three uses come before the results
 STUDY = os.path.join(ROOT, "results", "study2", "cpu-geometry", "results.json")  # the report README's Results show
-STUDY_COMMAND = "python -m support.report results/study2/cpu-geometry-s[0-4]"  # the command that wrote it
+STUDY_COMMAND = "python -m support.report results/study2/cpu-geometry-s[0-7]"  # the command that wrote it
 FIVE = os.path.join(ROOT, "results", "study2", "five-seeds", "results.json")  # the report after five seeds, which
 # decided the three more (docs/results.md, "Five seeds"), kept as it was drawn
-REPORTS = {STUDY: ("cpu-geometry-s[0-4]", 5), FIVE: ("cpu-geometry-s[0-4]", 5)}  # each report: its records' glob
+REPORTS = {STUDY: ("cpu-geometry-s[0-7]", 8), FIVE: ("cpu-geometry-s[0-4]", 5)}  # each report: its records' glob
 INLINE = re.compile(r"`([^`\n]+)`")
 TRAIN_SH = re.compile(r"^(\w+=\S+ )*bash train\.sh( test)?$")  # settings as shell words, then the script
 
@@ -236,12 +238,12 @@ def check_verdict(md, res):
 
 
 def test_the_results_table_and_verdict_are_the_reports_over_the_records():
-    """README's table and verdict: results/study2/cpu-geometry/results.json, the report over seeds 0-4's records."""
+    """README's table and verdict: results/study2/cpu-geometry/results.json, the report over seeds 0-7's records."""
     md = text()
     assert STUDY_COMMAND in md
     with open(STUDY) as f:
         res = json.load(f)
-    assert res["seeds"] == [0, 1, 2, 3, 4] and res["preset"] == "cpu" and res["features"] == "geometry"
+    assert res["seeds"] == list(range(8)) and res["preset"] == "cpu" and res["features"] == "geometry"
     check_table(md, res)
     check_verdict(md, res)
 
@@ -277,13 +279,14 @@ FIVE_SEEDS = {"RPA minus RL continued": ("lookahead", "rl_cont"), "RPA minus tau
               "`rpa_progress` minus RPA (not a headline)": ("progress", "rpa")}
 
 
-DOC_TABLES = {"### Five seeds": FIVE}  # docs/results.md's sections of the second study: the report each table is
+DOC_TABLES = {"### Five seeds": FIVE, "### Eight seeds": STUDY}  # docs/results.md's sections of the second study: the report each table is
 
 
 @pytest.mark.parametrize("heading", list(DOC_TABLES))
 def test_the_second_studys_tables_in_docs_are_the_reports(heading):
-    """docs/results.md's "Five seeds" table: each difference's paired mean, sd, 95 % interval, U and verdict by both
-    measures, as results/study2/five-seeds/results.json has them (a planted 1.77 -> 1.78 is caught)."""
+    """docs/results.md's "Five seeds" and "Eight seeds" tables: each difference's paired mean, sd, 95 % interval, U and
+    verdict by both measures, as the five-seed and the eight-seed reports' results.json have them (a planted 1.77 ->
+    1.78 is caught)."""
     with open(os.path.join(ROOT, "docs", "results.md"), encoding="utf-8") as f:
         doc = f.read().split(heading, 1)[1]
     with open(DOC_TABLES[heading]) as f:
