@@ -120,6 +120,10 @@ class World:
         """The teacher's action of a batch, looked up by the edge to the next hop and the view (stop at hop 0): (B,)."""
         return self.teacher_by_hop[self.hop_flat[self.pair(vp, goal)], view]
 
+    def pose(self, vp, view):
+        """The results format's pose [viewpoint id, heading, elevation] of viewpoint index vp, view index view."""
+        return [self.vp_ids[vp], float((view % 12) * HEADING_STEP), float((view // 12 - 1) * HEADING_STEP)]
+
     def vp(self, scan, viewpoint, where="results"):
         try:
             return self.index[(scan, viewpoint)]
@@ -369,9 +373,8 @@ class R2RBatch:
         out = []
         for b, e in enumerate(self.idx):
             steps = [self.history[0]] + [self.history[t + 1] for t, live in enumerate(self.active) if live[b]]
-            traj = [[self.world.vp_ids[vp[b]], float((view[b] % 12) * HEADING_STEP),
-                     float((view[b] // 12 - 1) * HEADING_STEP)] for vp, view in steps]  # viewpoint, heading, elevation
-            out.append({"instr_id": self.episodes.instr_ids[e], "trajectory": traj})
+            out.append({"instr_id": self.episodes.instr_ids[e],
+                        "trajectory": [self.world.pose(vp[b], view[b]) for vp, view in steps]})
         return out
 
 

@@ -22,18 +22,28 @@ import env_r2r as E
 import infer_numpy as N
 
 
+NUMPY_TOL = 1e-9  # the NumPy check, infer_numpy.py against PyTorch: each metric and pose within this, absolute
+
+
+def is_episode(r):
+    """{"instr_id": str, "trajectory": [[viewpoint, heading, elevation], ...]}, the start pose first."""
+    poses = r.get("trajectory") if isinstance(r, dict) else None
+    return isinstance(poses, list) and isinstance(r.get("instr_id"), str) and len(poses) > 0 and all(
+        isinstance(p, list) and len(p) == 3 and isinstance(p[0], str) and all(map(E.is_number, p[1:])) for p in poses)
+
+
+def same_trajectory(a, b):
+    """Two trajectories the same: pose by pose, the viewpoint equal and the angles within NUMPY_TOL."""
+    return len(a) == len(b) and all(p[0] == q[0] and all(abs(x - y) <= NUMPY_TOL for x, y in zip(p[1:], q[1:]))
+                                    for p, q in zip(a, b))
+
+
 def trajectories(path):
-    """{instr_id: poses} of a results file (the official format), in its order."""
+    """{instr_id: poses} of a results file (the official format, each trajectory the start and a pose per action)."""
     x = E.read_json(path)
-    E.need(isinstance(x, list) and all(isinstance(r, dict) and isinstance(r.get("instr_id"), str)
-                                       and isinstance(r.get("trajectory"), list) for r in x),
-           "%s is not a results file (a list of {instr_id, trajectory})" % path)
+    E.need(isinstance(x, list) and all(is_episode(r) and len(r["trajectory"]) >= 2 for r in x),
+           "%s is not a results file (a list of {instr_id, trajectory}, the start and a pose per action)" % path)
     return {r["instr_id"]: r["trajectory"] for r in x}
-
-
-def same_pose(p, q):
-    """Two poses [viewpoint, heading, elevation] the same, angles within 1e-9 (the report's NUMPY_TOL)."""
-    return p[0] == q[0] and all(abs(a - b) <= 1e-9 for a, b in zip(p[1:], q[1:]))
 
 
 def parting(world, logits, actions, states, row, theirs, max_steps):
@@ -44,11 +54,10 @@ def parting(world, logits, actions, states, row, theirs, max_steps):
     their every pose."""
     for k in range(len(actions)):
         vp, view = (x[row] for x in states[k])
-        nxt, mine = world.transition[vp * E.N_VIEWS + view], actions[k, row]  # (A,) the state after each action
-        if k + 1 >= len(theirs):  # not reached: theirs has a pose after each of its actions
-            return {"step": k, "numpy": E.ACTIONS[mine], "pytorch": [], "logits": logits[k, row].tolist(), "gap": None}
+        mine, after = actions[k, row], [world.pose(*divmod(int(n), E.N_VIEWS))  # the pose after each action
+                                        for n in world.transition[vp * E.N_VIEWS + view]]
         ends = k + 2 == len(theirs)  # theirs has no pose after this one: it stopped here, or reached max_steps
-        cand = [a for a in range(N.A) if same_pose(pose(world, nxt[a]), theirs[k + 1])
+        cand = [a for a in range(N.A) if same_trajectory(after[a:a + 1], theirs[k + 1:k + 2])
                 and (a != E.STOP or ends) and (a == E.STOP or not ends or k + 1 >= max_steps)]
         if mine not in cand:
             gap = float(logits[k, row, mine] - logits[k, row, cand].max()) if cand else None
@@ -59,12 +68,6 @@ def parting(world, logits, actions, states, row, theirs, max_steps):
     return None
 
 
-def pose(world, state):
-    """The official results format's pose [viewpoint, heading, elevation] of a state index (R2RBatch.trajectories)."""
-    vp, view = divmod(int(state), E.N_VIEWS)
-    return [world.vp_ids[vp], (view % 12) * E.HEADING_STEP, (view // 12 - 1) * E.HEADING_STEP]
-
-
 def compare(params, cfg, world, episodes, pytorch, numpy_, batch_size, limit=0):
     """{"episodes": N, "differ": [{instr_id, step, numpy, pytorch, logits, gap}, ...]} over the episodes whose
     trajectories differ, each replayed in its evaluation batch (infer_numpy.evaluate's batches)."""
@@ -72,14 +75,13 @@ def compare(params, cfg, world, episodes, pytorch, numpy_, batch_size, limit=0):
     ids = episodes.instr_ids
     E.need(set(pytorch) == set(numpy_) == set(ids), "the two results files and the split's first %d episodes hold "
            "different instructions: are they of this --split and --limit?" % len(ids))
-    differ = [i for i, iid in enumerate(ids)
-              if len(pytorch[iid]) != len(numpy_[iid]) or not all(map(same_pose, pytorch[iid], numpy_[iid]))]
+    differ = [i for i, iid in enumerate(ids) if not same_trajectory(pytorch[iid], numpy_[iid])]
     env, out = E.R2RBatch(world, episodes, batch_size, max_steps=cfg["max_steps"]), []
     for b0 in sorted({i // batch_size * batch_size for i in differ}):
         logits, actions = N.rollout(params, cfg, env, env.reset(np.arange(b0, min(b0 + batch_size, len(ids)))))
         mine = {r["instr_id"]: r["trajectory"] for r in env.trajectories()}
         for i in (i for i in differ if b0 <= i < b0 + batch_size):
-            E.need(len(mine[ids[i]]) == len(numpy_[ids[i]]) and all(map(same_pose, mine[ids[i]], numpy_[ids[i]])),
+            E.need(same_trajectory(mine[ids[i]], numpy_[ids[i]]),
                    "episode %s: this export's NumPy trajectory is not the NumPy results file's (another export, "
                    "--batch or --limit?)" % ids[i])
             part = parting(world, logits, actions, env.history, i - b0, pytorch[ids[i]], cfg["max_steps"])

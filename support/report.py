@@ -35,6 +35,7 @@ import matplotlib
 import numpy as np
 
 import env_r2r as E
+from support.parity import NUMPY_TOL, is_episode, same_trajectory  # the NumPy check's comparison
 from support.runs import read_log
 
 matplotlib.use("Agg")  # no display needed
@@ -59,7 +60,6 @@ IMAGINED = ("rpa", "rpa_progress")  # the policies whose look-ahead support/imag
 # {checkpoint: metrics file, %s the split} of each run: a baseline's one file, a policy's last and best
 FILES = {n: {"measured": "baseline_%s_%%s.json" % n} if n in BASELINES else
          {w: "eval/%s_%s_%%s.metrics.json" % (n, w) for w in ("last", "best")} for n in BASELINES + POLICY_RUNS}
-NUMPY_TOL = 1e-9  # infer_numpy.py against PyTorch: each metric and pose within this, absolute
 TIE_TOL = 1e-5  # a trajectory that parts where NumPy's logits of its action and PyTorch's are within this is a tie
 # of float32 rounding (support/parity.py; PyTorch's and NumPy's logits agree within 4e-6: docs/numpy.md, "Ties")
 RUN_NAME = re.compile(r"^(?P<preset>[^-]+)-(?P<features>.+)-s(?P<seed>\d+)$")  # train.sh: <preset>-<features>-s<seed>
@@ -165,13 +165,6 @@ def is_count(x):
     return isinstance(x, int) and not isinstance(x, bool) and x >= 0
 
 
-def is_episode(r):
-    """{"instr_id": str, "trajectory": [[viewpoint, heading, elevation], ...]}, the start pose first."""
-    poses = get(r, "trajectory")
-    return isinstance(get(r, "instr_id"), str) and isinstance(poses, list) and len(poses) > 0 and all(
-        isinstance(p, list) and len(p) == 3 and isinstance(p[0], str) and all(map(E.is_number, p[1:])) for p in poses)
-
-
 def read(path, kind=None):
     """A JSON file, None when there is none; kind "metrics" ({metric: finite number}) or "results" (episodes)."""
     x = E.read_json(path) if os.path.isfile(path) else None
@@ -268,9 +261,8 @@ def numpy_check(run):
                 splits[s] = "not run" if np_m is None else "no PyTorch metrics to compare with"
                 continue
             same = [r["instr_id"] for r in pt] == [r["instr_id"] for r in nq]
-            apart = [a["instr_id"] for a, b in zip(pt, nq) if not same or len(a["trajectory"]) != len(
-                b["trajectory"]) or not all(p[0] == q[0] and np.allclose(p[1:], q[1:], rtol=0, atol=NUMPY_TOL)
-                                            for p, q in zip(a["trajectory"], b["trajectory"]))]
+            apart = [a["instr_id"] for a, b in zip(pt, nq)
+                     if not same or not same_trajectory(a["trajectory"], b["trajectory"])]
             ties = ties_of(stem % "numpy_" + ".parity.json", apart) if apart else []
             splits[s] = {"differ": {k: (pt_m.get(k), np_m.get(k)) for k in sorted(set(pt_m) | set(np_m))
                                     if not (k in pt_m and k in np_m and abs(pt_m[k] - np_m[k]) <= NUMPY_TOL)},

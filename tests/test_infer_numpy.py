@@ -508,7 +508,7 @@ def test_parity_names_the_step_where_trajectories_part_and_its_gap(synth, tmp_pa
     pytorch = json.loads(json.dumps(mine))
     for (k, b), a in ((turns[0], E.LEFT + E.RIGHT - actions[turns[0]]), (others[0], E.LEFT)):
         vp, view = (x[b] for x in env.history[k])
-        p = parity.pose(world, world.transition[vp * E.N_VIEWS + view, a])
+        p = world.pose(*divmod(int(world.transition[vp * E.N_VIEWS + view, a]), E.N_VIEWS))
         pytorch[b]["trajectory"] = mine[b]["trajectory"][: k + 1] + [p, p]  # the other action, then stop
     numpy_ = {r["instr_id"]: r["trajectory"] for r in mine}
     res = parity.compare(params, cfg, world, episodes, {r["instr_id"]: r["trajectory"] for r in pytorch}, numpy_, 100)
